@@ -1,0 +1,501 @@
+"""Real and quaternion PCA of mesh sequences (thesis chapter 4).
+
+Both estimators solve (4.1) -- or its mass-weighted form (4.10) -- for the frames of a mesh
+sequence with each frame's centroid removed (4.21).  The mean shape is not subtracted across
+frames by default, so the first component carries it (section 6.2.2).
+
+* :class:`PCA` stacks each frame's x, y, z into one real vector of length 3n.
+* :class:`QPCA` writes every vertex as a pure quaternion ``x i + y j + z k`` (section 4.1), so
+  a frame is a quaternion vector of length n, components are quaternion vectors and weights are
+  quaternions; the subspace is invariant to right-multiplying frames by unit quaternions (4.25).
+
+Solvers: ``"snapshots"`` diagonalizes the f x f (quaternion) Gram matrix ``Y* M Y`` (4.7, 4.13)
+and lifts its eigenvectors with ``u = Y v / sqrt(λ)`` (4.9, 4.15); ``"covariance"`` diagonalizes
+the covariance ``M^1/2 Y Y* M^1/2`` (4.2, 4.11) and maps back with ``U' = M^-1/2 U`` (4.12);
+``"auto"`` picks the smaller problem.  The Gram matrix is accumulated over blocks of vertices so
+peak memory stays near the input plus O(f^2).  Projection uses ``W = U* M Y`` (4.17, 4.19); a
+quaternion reconstruction ``U W`` drops its real part (section 4.3).
+"""
+
+from __future__ import annotations
+
+import warnings
+
+import numpy as np
+import scipy.linalg
+
+from . import preprocessing as pre
+from .qlinalg import qeigh, qeigvalsh
+from .quaternion import QArray
+
+__all__ = ["PCA", "QPCA"]
+
+SOLVERS = ("auto", "snapshots", "covariance")
+
+
+class _ShapePCA:
+    """Shared machinery of :class:`PCA` and :class:`QPCA`; see their docstrings."""
+
+    #: memory in floats of one component per vertex (3 for PCA, 4 for QPCA)
+    floats_per_vertex: int = 3
+    _rank_rtol = 1e-11
+
+    def __init__(self, n_components=None, solver="auto", mass=None, center="centroid", subtract_mean=False):
+        self.n_components = n_components
+        self.solver = solver
+        self.mass = mass
+        self.center = center
+        self.subtract_mean = subtract_mean
+
+    # ---------------------------------------------------------------- parameters and data
+    def get_params(self) -> dict:
+        return {k: getattr(self, k) for k in ("n_components", "solver", "mass", "center", "subtract_mean")}
+
+    def _check_params(self):
+        if self.solver not in SOLVERS:
+            raise ValueError(f"solver must be one of {SOLVERS}, got {self.solver!r}")
+        if self.center not in pre.CENTERS:
+            raise ValueError(f"center must be one of {pre.CENTERS}, got {self.center!r}")
+
+    def _prepare(self, vertices, faces):
+        """Validate, compute masses, centroids and (optionally) the mean frame of the training data."""
+        self._check_params()
+        v = self._check_data(vertices)
+        masses = pre.vertex_masses(self.mass, v, faces)
+        c = pre.centroids(v, self.center, masses)
+        mean = None
+        if self.subtract_mean:
+            mean = np.empty(v.shape[1:])
+            for sl in pre.vertex_blocks(v.shape[1], v.shape[0], v.shape[2]):
+                mean[sl] = (v[:, sl] - c[:, None, :]).mean(axis=0)
+        return v, masses, c, mean
+
+    def _check_data(self, vertices) -> np.ndarray:
+        return pre.check_vertices(vertices)
+
+    def _blocks(self, v, c, mean):
+        """Yield (slice, centered float64 block (frames, b, d)) over vertex blocks."""
+        for sl in pre.vertex_blocks(v.shape[1], v.shape[0], v.shape[2]):
+            block = v[:, sl].astype(float) - c[:, None, :]
+            if mean is not None:
+                block -= mean[sl]
+            yield sl, block
+
+    # ---------------------------------------------------------------- fitting
+    def fit(self, vertices, faces=None):
+        """Fit the subspace to the frames ``vertices`` (frames, n, 3); ``faces`` for mass weighting."""
+        v, masses, c, mean = self._prepare(vertices, faces)
+        f, n = v.shape[:2]
+        max_rank = self._max_rank(f, n)
+        mode, value = pre.check_n_components(self.n_components, max_rank)
+        solver = self.solver
+        if solver == "auto":
+            solver = "snapshots" if f <= self._covariance_size(n) else "covariance"
+        sqrt_m = None if masses is None else np.sqrt(masses)
+
+        if solver == "snapshots":
+            G = self._gram(v, c, mean, sqrt_m)
+            total = self._trace(G)
+            k = max_rank if mode == "energy" else value
+            lam, V = self._eig(G, k)
+        else:
+            Gamma = self._covariance(v, c, mean, sqrt_m)
+            total = self._trace(Gamma)
+            k = max_rank if mode == "energy" else value
+            lam, V = self._eig(Gamma, k)
+
+        lam = np.clip(lam, 0.0, None)
+        if mode == "energy":
+            ratio = np.cumsum(lam) / total if total > 0 else np.ones_like(lam)
+            k = int(min(len(lam), np.searchsorted(ratio, value - 1e-12) + 1))
+        rank = int(np.count_nonzero(lam > self._rank_rtol * max(lam[0], np.finfo(float).tiny) * max(f, n)))
+        if rank < k:
+            warnings.warn(
+                f"the data have numerical rank {rank}; keeping {rank} of the {k} requested components",
+                RuntimeWarning,
+                stacklevel=2,
+            )
+            k = max(rank, 1)
+        lam, V = lam[:k], V[:, :k]
+
+        if solver == "snapshots":
+            components = self._lift(v, c, mean, V, np.sqrt(lam))
+            weights = self._snapshot_weights(V, np.sqrt(lam))
+        else:
+            components = self._unweight(V, sqrt_m)
+        components, phase = self._canonical(components)
+
+        self.masses_ = masses
+        self.centroids_ = c
+        self.mean_ = mean
+        self.solver_ = solver
+        self.n_frames_, self.n_vertices_ = f, n
+        self.n_components_ = k
+        self.eigenvalues_ = lam
+        self.total_variance_ = float(total)
+        self.explained_variance_ratio_ = lam / total if total > 0 else np.zeros_like(lam)
+        self.components_ = components
+        if solver == "snapshots":
+            self.weights_ = self._apply_phase_to_weights(weights, phase)
+        else:
+            self.weights_ = self._project(v, c, mean)
+        return self
+
+    def fit_transform(self, vertices, faces=None) -> np.ndarray:
+        return self.fit(vertices, faces).weights_
+
+    def _check_fitted(self):
+        if not hasattr(self, "components_"):
+            raise RuntimeError(f"this {type(self).__name__} is not fitted yet; call fit(vertices, faces) first")
+
+    # ---------------------------------------------------------------- projection
+    def frame_centroids(self, vertices) -> np.ndarray:
+        """Centroids of new frames by the fitted centering rule (4.22 or 4.23)."""
+        self._check_fitted()
+        v = self._check_frames(vertices)
+        return pre.centroids(v, self.center, self.masses_)
+
+    def _check_frames(self, vertices) -> np.ndarray:
+        v = self._check_data(vertices)
+        if v.shape[1] != self.n_vertices_:
+            raise ValueError(f"frames have {v.shape[1]} vertices but the model was fitted on {self.n_vertices_}")
+        return v
+
+    def transform(self, vertices) -> np.ndarray:
+        """Weights of frames in the subspace, ``W = U* M Y`` (4.17, 4.19), each frame centred first."""
+        self._check_fitted()
+        v = self._check_frames(vertices)
+        return self._project(v, pre.centroids(v, self.center, self.masses_), self.mean_)
+
+    def inverse_transform(self, weights, centroids=None) -> np.ndarray:
+        """Frames (frames, n, 3) from weights, ``Y = U W`` (4.18); real parts dropped for QPCA.
+
+        The result is centred (the fitted mean frame is added back if it was subtracted); pass
+        ``centroids`` (frames, 3), e.g. from :meth:`frame_centroids`, to translate the frames back.
+        """
+        self._check_fitted()
+        frames = self._reconstruct(self._check_weights(weights))
+        if self.mean_ is not None:
+            frames = frames + self.mean_[..., :3]
+        if centroids is not None:
+            frames = frames + np.asarray(centroids, dtype=float)[:, None, :3]
+        return frames
+
+    def reconstruct(self, vertices, n_components: int | None = None) -> np.ndarray:
+        """Project frames on the first ``n_components`` components and map back, in place (with centroids)."""
+        self._check_fitted()
+        v = self._check_frames(vertices)
+        c = pre.centroids(v, self.center, self.masses_)
+        w = self._project(v, c, self.mean_)
+        k = self.n_components_ if n_components is None else int(n_components)
+        if not 1 <= k <= self.n_components_:
+            raise ValueError(f"n_components must be in 1..{self.n_components_}, got {k}")
+        w = w.copy()
+        w[:, k:] = 0
+        return self.inverse_transform(w, c)
+
+    def spectrum(self, vertices, faces=None) -> np.ndarray:
+        """All eigenvalues (descending) of the Gram or covariance matrix these parameters fit.
+
+        This is the full variance distribution of Figure 6.3, of length min(f, rank bound);
+        :meth:`fit` computes only the ones it keeps.
+        """
+        v, masses, c, mean = self._prepare(vertices, faces)
+        f, n = v.shape[:2]
+        sqrt_m = None if masses is None else np.sqrt(masses)
+        if f <= self._covariance_size(n):
+            return np.clip(self._eigvals(self._gram(v, c, mean, sqrt_m)), 0.0, None)
+        return np.clip(self._eigvals(self._covariance(v, c, mean, sqrt_m)), 0.0, None)[:f]
+
+    def projector(self) -> np.ndarray | QArray:
+        """The (n x n quaternion or 3n x 3n real) projector ``U U* M`` onto the subspace (4.20)."""
+        raise NotImplementedError
+
+
+class PCA(_ShapePCA):
+    """Real PCA of a mesh sequence, x, y, z stacked per vertex (thesis section 3.1, chapter 6).
+
+    Parameters
+    ----------
+    n_components : int, float or None
+        Number of components, or the fraction of the variance (4.6) to keep, or None for all.
+    solver : {"auto", "snapshots", "covariance"}
+        Method of snapshots on the f x f Gram matrix, or the 3n x 3n covariance matrix.
+    mass : None, "first", "median", int or array (n,)
+        Mass weighting (4.10): the frame whose barycentric mass matrix is used ("median": the
+        frame with the median total triangle area), or vertex masses; None for no weighting.
+    center : {"centroid", "mass", "none"}
+        Per-frame centring by the mean (4.22) or the centre of mass (4.23).
+    subtract_mean : bool
+        Also subtract the mean (centred) frame; by default the first component carries it.
+
+    Attributes
+    ----------
+    components_ : ndarray (K, n, 3)
+        Orthonormal (M-orthonormal with mass weighting) components.
+    eigenvalues_ : ndarray (K,)
+        Eigenvalues λ of the Gram matrix, descending (λ = σ², 4.5).
+    explained_variance_ratio_ : ndarray (K,)
+        λ_i / Σ λ, the quantity of (4.6) per component.
+    weights_ : ndarray (frames, K)
+        Weights of the training frames.
+    centroids_ : ndarray (frames, 3), masses_ : ndarray (n,) or None, mean_ : ndarray or None.
+    """
+
+    floats_per_vertex = 3
+
+    def _max_rank(self, f, n):
+        return min(f, 3 * n)
+
+    def _covariance_size(self, n):
+        return 3 * n
+
+    def _gram(self, v, c, mean, sqrt_m):
+        f = v.shape[0]
+        G = np.zeros((f, f))
+        for sl, block in self._blocks(v, c, mean):
+            if sqrt_m is not None:
+                block *= sqrt_m[sl, None]
+            A = block.reshape(f, -1)
+            G += A @ A.T
+        return G
+
+    def _covariance(self, v, c, mean, sqrt_m):
+        A = np.concatenate([b for _, b in self._blocks(v, c, mean)], axis=1).reshape(v.shape[0], -1)
+        if sqrt_m is not None:
+            A = A * np.repeat(sqrt_m, 3)[None, :]
+        return A.T @ A
+
+    @staticmethod
+    def _trace(G):
+        return float(np.trace(G))
+
+    @staticmethod
+    def _eig(G, k):
+        N = G.shape[0]
+        lam, V = scipy.linalg.eigh(G, subset_by_index=[N - k, N - 1], check_finite=False)
+        return lam[::-1], V[:, ::-1]
+
+    @staticmethod
+    def _eigvals(G):
+        return scipy.linalg.eigvalsh(G, check_finite=False)[::-1]
+
+    def _lift(self, v, c, mean, V, s):
+        """Components ``u_i = Y v_i / sqrt(λ_i)`` of (4.9)/(4.15), block by block."""
+        f, n = v.shape[:2]
+        U = np.empty((V.shape[1], n, 3))
+        scaled = V / s
+        for sl, block in self._blocks(v, c, mean):
+            U[:, sl] = (block.reshape(f, -1).T @ scaled).T.reshape(V.shape[1], -1, 3)
+        return U
+
+    @staticmethod
+    def _snapshot_weights(V, s):
+        # W = U* M Y = Λ^-1/2 V^T (Y^T M Y) = Λ^1/2 V^T, stored frames x K
+        return V * s
+
+    def _unweight(self, V, sqrt_m):
+        U = V.T.reshape(V.shape[1], -1, 3)
+        return U if sqrt_m is None else U / sqrt_m[None, :, None]
+
+    @staticmethod
+    def _canonical(U):
+        """Sign convention: the largest-magnitude entry of every component is positive."""
+        flat = U.reshape(U.shape[0], -1)
+        signs = np.sign(flat[np.arange(len(flat)), np.abs(flat).argmax(axis=1)])
+        signs[signs == 0] = 1.0
+        return U * signs[:, None, None], signs
+
+    @staticmethod
+    def _apply_phase_to_weights(W, signs):
+        return W * signs[None, :]
+
+    def _project(self, v, c, mean):
+        f = v.shape[0]
+        W = np.zeros((f, self.components_.shape[0]))
+        m = self.masses_
+        for sl, block in self._blocks(v, c, mean):
+            if m is not None:
+                block *= m[sl, None]
+            W += block.reshape(f, -1) @ self.components_[:, sl].reshape(len(self.components_), -1).T
+        return W
+
+    def _check_weights(self, weights):
+        w = np.asarray(weights, dtype=float)
+        if w.ndim != 2 or w.shape[1] != self.n_components_:
+            raise ValueError(f"PCA weights must have shape (frames, {self.n_components_}), got {w.shape}")
+        return w
+
+    def _reconstruct(self, w):
+        K, n = self.components_.shape[:2]
+        return (w @ self.components_.reshape(K, -1)).reshape(len(w), n, 3)
+
+    def projector(self) -> np.ndarray:
+        self._check_fitted()
+        U = self.components_.reshape(self.n_components_, -1).T
+        P = U @ U.T
+        return P if self.masses_ is None else P * np.repeat(self.masses_, 3)[None, :]
+
+
+class QPCA(_ShapePCA):
+    """Quaternion PCA of a mesh sequence (thesis chapter 4): one pure quaternion per vertex.
+
+    Parameters are those of :class:`PCA`.  ``fit`` also accepts general quaternion frames of
+    shape (frames, n, 4) as (w, x, y, z), e.g. frames right-multiplied by unit quaternions.
+
+    Attributes
+    ----------
+    components_ : ndarray (K, n, 4)
+        Orthonormal (M-orthonormal) quaternion components as (w, x, y, z); see :attr:`basis`.
+    eigenvalues_ : ndarray (K,)
+        Real eigenvalues of the quaternion Gram matrix ``Y* M Y`` (4.7, 4.13), descending.
+    explained_variance_ratio_ : ndarray (K,)
+    weights_ : ndarray (frames, K, 4)
+        Quaternion weights ``w_ji`` of the training frames as (w, x, y, z): ``y_i = Σ_j u_j w_ji``.
+    """
+
+    floats_per_vertex = 4
+
+    def _check_data(self, vertices):
+        return pre.check_vertices(vertices, last_axis=(3, 4))
+
+    def _max_rank(self, f, n):
+        return min(f, n)
+
+    def _covariance_size(self, n):
+        return n
+
+    @property
+    def basis(self) -> QArray:
+        """The components as an (n, K) quaternion matrix U."""
+        self._check_fitted()
+        return QArray.from_array(self.components_.transpose(1, 0, 2))
+
+    @staticmethod
+    def _as_quaternions(block) -> QArray:
+        """(frames, b, 3|4) real block -> (b, frames) quaternion matrix."""
+        if block.shape[-1] == 3:
+            return QArray(1j * block[..., 0].T, block[..., 1].T + 1j * block[..., 2].T)
+        return QArray.from_array(block.transpose(1, 0, 2))
+
+    def _gram(self, v, c, mean, sqrt_m):
+        f = v.shape[0]
+        if v.shape[-1] == 4:
+            G = QArray(np.zeros((f, f), complex), np.zeros((f, f), complex))
+            for sl, block in self._blocks(v, c, mean):
+                if sqrt_m is not None:
+                    block *= sqrt_m[sl, None]
+                Y = self._as_quaternions(block)
+                G = G + Y.H @ Y
+            return G
+        # pure frames: G_ab = Σ_v <y_va, y_vb> - y_va x y_vb, from the 3f x 3f Gram of the coordinates
+        C = np.zeros((3 * f, 3 * f))
+        for sl, block in self._blocks(v, c, mean):
+            if sqrt_m is not None:
+                block *= sqrt_m[sl, None]
+            B = np.ascontiguousarray(block.transpose(2, 0, 1)).reshape(3 * f, -1)
+            C += B @ B.T
+        X, Y, Z = slice(0, f), slice(f, 2 * f), slice(2 * f, 3 * f)
+        S = C[X, X] + C[Y, Y] + C[Z, Z]
+        gx = C[Z, Y] - C[Y, Z]
+        gy = C[X, Z] - C[Z, X]
+        gz = C[Y, X] - C[X, Y]
+        return QArray(S + 1j * gx, gy + 1j * gz)
+
+    def _covariance(self, v, c, mean, sqrt_m):
+        Y = self._as_quaternions(np.concatenate([b for _, b in self._blocks(v, c, mean)], axis=1))
+        if sqrt_m is not None:
+            Y = Y * sqrt_m[:, None]
+        return Y @ Y.H
+
+    @staticmethod
+    def _trace(G):
+        return float(np.trace(G.z1).real)
+
+    @staticmethod
+    def _eig(G, k):
+        return qeigh(G, k, check=False)
+
+    @staticmethod
+    def _eigvals(G):
+        return qeigvalsh(G, check=False)
+
+    def _lift(self, v, c, mean, V, s):
+        """Components ``u_i = Y v_i / sqrt(λ_i)`` of (4.9)/(4.15), block by block, as real GEMMs."""
+        f, n = v.shape[:2]
+        K = V.shape[1]
+        U = np.empty((K, n, 4))
+        Vs = V / s
+        if v.shape[-1] == 4:
+            for sl, block in self._blocks(v, c, mean):
+                U[:, sl] = (self._as_quaternions(block) @ Vs).to_array().transpose(1, 0, 2)
+            return U
+        Vr = np.concatenate([Vs.w, Vs.x, Vs.y, Vs.z], axis=1)  # (f, 4K)
+        for sl, block in self._blocks(v, c, mean):
+            b = block.shape[1]
+            P = np.ascontiguousarray(block.transpose(2, 1, 0)).reshape(3 * b, f) @ Vr
+            P = P.reshape(3, b, 4, K)  # coordinate (x, y, z) times part (w, x, y, z)
+            X, Y, Z = P[0], P[1], P[2]
+            # (x i + y j + z k) q for q = (a, b, c, d): i q = (-b, a, -d, c), j q = (-c, d, a, -b), k q = (-d, -c, b, a)
+            U[:, sl, 0] = (-X[:, 1] - Y[:, 2] - Z[:, 3]).T
+            U[:, sl, 1] = (X[:, 0] + Y[:, 3] - Z[:, 2]).T
+            U[:, sl, 2] = (-X[:, 3] + Y[:, 0] + Z[:, 1]).T
+            U[:, sl, 3] = (X[:, 2] - Y[:, 1] + Z[:, 0]).T
+        return U
+
+    @staticmethod
+    def _snapshot_weights(V, s):
+        # W = U* M Y = Λ^-1/2 V* (Y* M Y) = Λ^1/2 V*; stored frames x K: (V*)^T = conj(V)
+        return (V.conj() * s).to_array()
+
+    def _unweight(self, V, sqrt_m):
+        U = V.to_array().transpose(1, 0, 2)
+        return U if sqrt_m is None else U / sqrt_m[None, :, None]
+
+    @staticmethod
+    def _canonical(U):
+        """Phase convention: right-multiply each component by the unit quaternion that makes its
+        largest-modulus entry real and positive (u -> u q leaves the subspace unchanged, 4.25)."""
+        Uq = QArray.from_array(U)  # (K, n)
+        mod = abs(Uq)
+        p = mod.argmax(axis=1)
+        rows = np.arange(U.shape[0])
+        pivot = Uq[rows, p]
+        q = pivot.conj() / np.maximum(mod[rows, p], np.finfo(float).tiny)
+        return (Uq * q[:, None]).to_array(), q
+
+    @staticmethod
+    def _apply_phase_to_weights(W, q):
+        # y = Σ u_j w_j = Σ (u_j q_j)(conj(q_j) w_j): weights are left-multiplied by conj(q_j)
+        Wq = QArray.from_array(W)  # (frames, K)
+        return (q.conj()[None, :] * Wq).to_array()
+
+    def _project(self, v, c, mean):
+        f = v.shape[0]
+        K = self.components_.shape[0]
+        W = QArray(np.zeros((K, f), complex), np.zeros((K, f), complex))
+        m = self.masses_
+        for sl, block in self._blocks(v, c, mean):
+            if m is not None:
+                block *= m[sl, None]
+            Uh = QArray.from_array(self.components_[:, sl]).conj()  # (K, b) = U*
+            W = W + Uh @ self._as_quaternions(block)
+        return W.T.to_array()
+
+    def _check_weights(self, weights):
+        if isinstance(weights, QArray):
+            weights = weights.to_array()
+        w = np.asarray(weights, dtype=float)
+        if w.ndim != 3 or w.shape[1:] != (self.n_components_, 4):
+            raise ValueError(f"QPCA weights must have shape (frames, {self.n_components_}, 4), got {w.shape}")
+        return w
+
+    def _reconstruct(self, w):
+        Y = self.basis @ QArray.from_array(w).T  # (n, frames)
+        return np.stack([Y.x.T, Y.y.T, Y.z.T], axis=-1)
+
+    def projector(self) -> QArray:
+        self._check_fitted()
+        U = self.basis
+        P = U @ U.H
+        return P if self.masses_ is None else P * self.masses_[None, :]

@@ -1,0 +1,129 @@
+"""Input validation and the preprocessing shared by the estimators (thesis sections 4.2.3, 4.4.1).
+
+A mesh sequence is ``vertices`` of shape (frames, n, 3) and ``faces`` of shape (m, 3).  The
+estimators remove each frame's centroid (4.21) -- the plain mean (4.22) or the centre of mass
+(4.23) -- and may weight vertices by a lumped mass matrix computed on one chosen frame, the
+"mass sample" of section 4.2.3.
+"""
+
+from __future__ import annotations
+
+import numbers
+
+import numpy as np
+
+CENTERS = ("centroid", "mass", "none")
+MASS_SAMPLES = ("first", "median")
+
+
+def check_vertices(vertices, *, last_axis=(3,), name="vertices") -> np.ndarray:
+    """Validate a (frames, n, 3) array of finite vertex positions (``last_axis`` may allow 4)."""
+    v = np.asarray(vertices)
+    if v.ndim != 3 or v.shape[-1] not in last_axis:
+        want = " or ".join(f"(frames, n, {d})" for d in last_axis)
+        raise ValueError(f"{name} must have shape {want}, got {v.shape}")
+    if v.shape[0] < 1 or v.shape[1] < 1:
+        raise ValueError(f"{name} must hold at least one frame and one vertex, got shape {v.shape}")
+    if not np.issubdtype(v.dtype, np.number) or np.iscomplexobj(v):
+        raise ValueError(f"{name} must be real numbers, got dtype {v.dtype}")
+    if not np.isfinite(v).all():
+        frame = int(np.flatnonzero(~np.isfinite(v).reshape(v.shape[0], -1).all(axis=1))[0])
+        raise ValueError(f"{name} contain non-finite coordinates (first in frame {frame})")
+    return v
+
+
+def check_faces(faces, n_vertices: int) -> np.ndarray:
+    """Validate an (m, 3) integer array of triangles indexing ``n_vertices`` vertices."""
+    f = np.asarray(faces)
+    if f.ndim != 2 or f.shape[1] != 3 or f.shape[0] < 1:
+        raise ValueError(f"faces must have shape (m, 3) with m >= 1, got {f.shape}")
+    if not np.issubdtype(f.dtype, np.integer):
+        if np.issubdtype(f.dtype, np.floating) and np.all(f == np.round(f)):
+            f = f.astype(np.int64)
+        else:
+            raise ValueError(f"faces must be integers, got dtype {f.dtype}")
+    if f.min() < 0 or f.max() >= n_vertices:
+        raise ValueError(f"faces index vertices outside 0..{n_vertices - 1} (found {int(f.min())}..{int(f.max())})")
+    return f.astype(np.int64, copy=False)
+
+
+def check_n_components(n_components, max_rank: int):
+    """Return ("count", k) or ("energy", fraction) for the estimators' ``n_components``."""
+    if n_components is None:
+        return "count", max_rank
+    if isinstance(n_components, numbers.Integral) and not isinstance(n_components, bool):
+        if not 1 <= n_components <= max_rank:
+            raise ValueError(f"n_components must be between 1 and {max_rank} (the largest possible rank), got {n_components}")
+        return "count", int(n_components)
+    if isinstance(n_components, numbers.Real) and 0.0 < float(n_components) <= 1.0:
+        return "energy", float(n_components)
+    raise ValueError(f"n_components must be a count >= 1 or an energy fraction in (0, 1], got {n_components!r}")
+
+
+def mass_sample_index(mass, vertices: np.ndarray, faces: np.ndarray) -> int:
+    """The frame on which the mass matrix is computed: "first", "median" (median total area) or an index."""
+    from .operators import median_area_frame
+
+    if isinstance(mass, str):
+        if mass == "first":
+            return 0
+        if mass == "median":
+            return int(median_area_frame(vertices, faces))
+        raise ValueError(f"mass must be None, 'first', 'median', a frame index or an (n,) array, got {mass!r}")
+    if isinstance(mass, numbers.Integral) and not isinstance(mass, bool):
+        f = vertices.shape[0]
+        if not -f <= mass < f:
+            raise ValueError(f"mass frame index {mass} is outside 0..{f - 1}")
+        return int(mass) % f
+    raise ValueError(f"mass must be None, 'first', 'median', a frame index or an (n,) array, got {mass!r}")
+
+
+def vertex_masses(mass, vertices: np.ndarray, faces) -> np.ndarray | None:
+    """Lumped vertex masses (the diagonal of M in 4.10) for the estimators' ``mass`` parameter.
+
+    ``None`` means no weighting; an (n,) array is taken as given; otherwise the barycentric mass
+    matrix of the chosen sample frame (section 4.2.3).
+    """
+    if mass is None or mass is False:
+        return None
+    n = vertices.shape[1]
+    if isinstance(mass, np.ndarray) or (isinstance(mass, (list, tuple)) and len(mass) == n):
+        m = np.asarray(mass, dtype=float)
+        if m.shape != (n,):
+            raise ValueError(f"mass array must have shape ({n},), got {m.shape}")
+        if not np.isfinite(m).all() or (m <= 0).any():
+            raise ValueError("mass array must be finite and positive")
+        return m
+    if faces is None:
+        raise ValueError("mass weighting needs the faces: call fit(vertices, faces)")
+    from .operators import vertex_masses as barycentric_masses
+
+    faces = check_faces(faces, n)
+    if mass is True:
+        mass = "median"
+    frame = mass_sample_index(mass, vertices, faces)
+    m = barycentric_masses(np.asarray(vertices[frame], dtype=float), faces)
+    if (m <= 0).any():
+        bad = int(np.flatnonzero(m <= 0)[0])
+        raise ValueError(f"vertex {bad} has zero mass in frame {frame} (unreferenced vertex or degenerate triangles)")
+    return m
+
+
+def centroids(vertices: np.ndarray, center: str, masses: np.ndarray | None) -> np.ndarray:
+    """Per-frame centroids (frames, d): the mean of (4.22), the centre of mass of (4.23), or zeros."""
+    if center not in CENTERS:
+        raise ValueError(f"center must be one of {CENTERS}, got {center!r}")
+    f, _, d = vertices.shape
+    if center == "none":
+        return np.zeros((f, d))
+    if center == "mass":
+        if masses is None:
+            raise ValueError("center='mass' needs mass weighting (mass=...)")
+        return np.einsum("v,fvd->fd", masses, vertices, dtype=float) / masses.sum()
+    return vertices.mean(axis=1, dtype=float)
+
+
+def vertex_blocks(n_vertices: int, n_frames: int, width: int = 3, budget_bytes: int = 32 * 2**20):
+    """Slices over vertices so that one float64 block (frames, b, width) stays within the budget."""
+    b = max(256, budget_bytes // max(1, n_frames * width * 8))
+    return [slice(s, min(s + b, n_vertices)) for s in range(0, n_vertices, b)]
