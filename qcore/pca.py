@@ -134,7 +134,7 @@ class _ShapePCA:
         self.eigenvalues_ = lam
         self.total_variance_ = float(total)
         self.explained_variance_ratio_ = lam / total if total > 0 else np.zeros_like(lam)
-        self.components_ = components
+        self._store_components(components)
         if solver == "snapshots":
             self.weights_ = self._apply_phase_to_weights(weights, phase)
         else:
@@ -145,7 +145,7 @@ class _ShapePCA:
         return self.fit(vertices, faces).weights_
 
     def _check_fitted(self):
-        if not hasattr(self, "components_"):
+        if not hasattr(self, "n_components_"):
             raise RuntimeError(f"this {type(self).__name__} is not fitted yet; call fit(vertices, faces) first")
 
     # ---------------------------------------------------------------- projection
@@ -193,6 +193,21 @@ class _ShapePCA:
         w = w.copy()
         w[:, k:] = 0
         return self.inverse_transform(w, c)
+
+    def partial_reconstructions(self, weights):
+        """Yield the centred reconstructions with the first 1, 2, ..., K components (4.18).
+
+        Built incrementally, one component term ``u_j w_j`` at a time (real parts dropped for
+        QPCA, which is linear), so a whole error curve costs one reconstruction.
+        """
+        self._check_fitted()
+        w = self._check_weights(weights)
+        acc = np.zeros((len(w), self.n_vertices_, 3))
+        if self.mean_ is not None:
+            acc += self.mean_[..., :3]
+        for j in range(self.n_components_):
+            acc += self._component_term(j, w)
+            yield acc
 
     def spectrum(self, vertices, faces=None) -> np.ndarray:
         """All eigenvalues (descending) of the Gram or covariance matrix these parameters fit.
@@ -298,6 +313,9 @@ class PCA(_ShapePCA):
         U = V.T.reshape(V.shape[1], -1, 3)
         return U if sqrt_m is None else U / sqrt_m[None, :, None]
 
+    def _store_components(self, U):
+        self.components_ = U
+
     @staticmethod
     def _canonical(U):
         """Sign convention: the largest-magnitude entry of every component is positive."""
@@ -325,6 +343,9 @@ class PCA(_ShapePCA):
         if w.ndim != 2 or w.shape[1] != self.n_components_:
             raise ValueError(f"PCA weights must have shape (frames, {self.n_components_}), got {w.shape}")
         return w
+
+    def _component_term(self, j, w):
+        return w[:, j, None, None] * self.components_[j][None]
 
     def _reconstruct(self, w):
         K, n = self.components_.shape[:2]
@@ -369,7 +390,16 @@ class QPCA(_ShapePCA):
     def basis(self) -> QArray:
         """The components as an (n, K) quaternion matrix U."""
         self._check_fitted()
-        return QArray.from_array(self.components_.transpose(1, 0, 2))
+        return self.basis_
+
+    @property
+    def components_(self) -> np.ndarray:
+        """The components as a (K, n, 4) real array (w, x, y, z)."""
+        self._check_fitted()
+        return self.basis_.T.to_array()
+
+    def _store_components(self, U: QArray):
+        self.basis_ = U
 
     @staticmethod
     def _as_quaternions(block) -> QArray:
@@ -420,66 +450,58 @@ class QPCA(_ShapePCA):
     def _eigvals(G):
         return qeigvalsh(G, check=False)
 
-    def _lift(self, v, c, mean, V, s):
-        """Components ``u_i = Y v_i / sqrt(λ_i)`` of (4.9)/(4.15), block by block, as real GEMMs."""
+    def _lift(self, v, c, mean, V, s) -> QArray:
+        """Basis ``u_i = Y v_i / sqrt(λ_i)`` of (4.9)/(4.15), block by block, as one real GEMM per block."""
         f, n = v.shape[:2]
         K = V.shape[1]
-        U = np.empty((K, n, 4))
+        U = QArray(np.empty((n, K), complex), np.empty((n, K), complex))
         Vs = V / s
         if v.shape[-1] == 4:
             for sl, block in self._blocks(v, c, mean):
-                U[:, sl] = (self._as_quaternions(block) @ Vs).to_array().transpose(1, 0, 2)
+                U[sl] = self._as_quaternions(block) @ Vs
             return U
         Vr = np.concatenate([Vs.w, Vs.x, Vs.y, Vs.z], axis=1)  # (f, 4K)
         for sl, block in self._blocks(v, c, mean):
             b = block.shape[1]
-            P = np.ascontiguousarray(block.transpose(2, 1, 0)).reshape(3 * b, f) @ Vr
-            P = P.reshape(3, b, 4, K)  # coordinate (x, y, z) times part (w, x, y, z)
-            X, Y, Z = P[0], P[1], P[2]
+            P = (np.ascontiguousarray(block.transpose(2, 1, 0)).reshape(3 * b, f) @ Vr).reshape(3, b, 4, K)
+            X, Y, Z = P[0], P[1], P[2]  # coordinate x, y, z of the frames times part (w, x, y, z) of V
             # (x i + y j + z k) q for q = (a, b, c, d): i q = (-b, a, -d, c), j q = (-c, d, a, -b), k q = (-d, -c, b, a)
-            U[:, sl, 0] = (-X[:, 1] - Y[:, 2] - Z[:, 3]).T
-            U[:, sl, 1] = (X[:, 0] + Y[:, 3] - Z[:, 2]).T
-            U[:, sl, 2] = (-X[:, 3] + Y[:, 0] + Z[:, 1]).T
-            U[:, sl, 3] = (X[:, 2] - Y[:, 1] + Z[:, 0]).T
+            U.z1[sl] = (-X[:, 1] - Y[:, 2] - Z[:, 3]) + 1j * (X[:, 0] + Y[:, 3] - Z[:, 2])
+            U.z2[sl] = (-X[:, 3] + Y[:, 0] + Z[:, 1]) + 1j * (X[:, 2] - Y[:, 1] + Z[:, 0])
         return U
 
     @staticmethod
     def _snapshot_weights(V, s):
         # W = U* M Y = Λ^-1/2 V* (Y* M Y) = Λ^1/2 V*; stored frames x K: (V*)^T = conj(V)
-        return (V.conj() * s).to_array()
+        return V.conj() * s
 
-    def _unweight(self, V, sqrt_m):
-        U = V.to_array().transpose(1, 0, 2)
-        return U if sqrt_m is None else U / sqrt_m[None, :, None]
+    def _unweight(self, V, sqrt_m) -> QArray:
+        return V if sqrt_m is None else V / sqrt_m[:, None]
 
     @staticmethod
-    def _canonical(U):
+    def _canonical(U: QArray):
         """Phase convention: right-multiply each component by the unit quaternion that makes its
         largest-modulus entry real and positive (u -> u q leaves the subspace unchanged, 4.25)."""
-        Uq = QArray.from_array(U)  # (K, n)
-        mod = abs(Uq)
-        p = mod.argmax(axis=1)
-        rows = np.arange(U.shape[0])
-        pivot = Uq[rows, p]
-        q = pivot.conj() / np.maximum(mod[rows, p], np.finfo(float).tiny)
-        return (Uq * q[:, None]).to_array(), q
+        mod = abs(U)  # (n, K)
+        p = mod.argmax(axis=0)
+        cols = np.arange(U.shape[1])
+        q = U[p, cols].conj() / np.maximum(mod[p, cols], np.finfo(float).tiny)
+        return U * q[None, :], q
 
     @staticmethod
-    def _apply_phase_to_weights(W, q):
+    def _apply_phase_to_weights(W: QArray, q):
         # y = Σ u_j w_j = Σ (u_j q_j)(conj(q_j) w_j): weights are left-multiplied by conj(q_j)
-        Wq = QArray.from_array(W)  # (frames, K)
-        return (q.conj()[None, :] * Wq).to_array()
+        return (q.conj()[None, :] * W).to_array()
 
     def _project(self, v, c, mean):
         f = v.shape[0]
-        K = self.components_.shape[0]
+        K = self.n_components_
         W = QArray(np.zeros((K, f), complex), np.zeros((K, f), complex))
         m = self.masses_
         for sl, block in self._blocks(v, c, mean):
             if m is not None:
                 block *= m[sl, None]
-            Uh = QArray.from_array(self.components_[:, sl]).conj()  # (K, b) = U*
-            W = W + Uh @ self._as_quaternions(block)
+            W = W + self.basis_[sl].H @ self._as_quaternions(block)
         return W.T.to_array()
 
     def _check_weights(self, weights):
@@ -489,6 +511,11 @@ class QPCA(_ShapePCA):
         if w.ndim != 3 or w.shape[1:] != (self.n_components_, 4):
             raise ValueError(f"QPCA weights must have shape (frames, {self.n_components_}, 4), got {w.shape}")
         return w
+
+    def _component_term(self, j, w):
+        u = self.basis_[:, j]  # (n,)
+        p = u[None, :] * QArray.from_array(w[:, j])[:, None]  # u_j w_ji, (frames, n)
+        return np.stack([p.z1.imag, p.z2.real, p.z2.imag], axis=-1)
 
     def _reconstruct(self, w):
         Y = self.basis @ QArray.from_array(w).T  # (n, frames)

@@ -1,0 +1,1 @@
+"""The qshape service: HTTP API, persistence and the `qshape` command line."""

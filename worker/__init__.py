@@ -1,0 +1,1 @@
+"""The qshape worker: runs decompositions (the same code for `qshape decompose` and for jobs)."""

@@ -1,0 +1,125 @@
+"""One decomposition, start to finish: what a job runs and what `qshape decompose` runs.
+
+``decompose`` fits the method on every frame, measures the (cross-validated) error curves and
+writes the artifacts of DESIGN.md into a folder: ``result.json`` and ``weights.npy``.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable, Optional
+
+import numpy as np
+
+import qcore
+from qcore.evaluation import error_curve, error_curves
+from qcore.io import MeshSequence
+from qcore.methods import QUATERNION_METHODS, make_estimator
+
+from .artifacts import write_json_atomic, write_npy_atomic
+
+__all__ = ["DecompositionSpec", "decompose"]
+
+Progress = Callable[[str, float, Optional[int]], None]
+
+
+@dataclass(frozen=True)
+class DecompositionSpec:
+    """What to compute: a method name, K or an energy fraction, folds, seed and method parameters."""
+
+    method: str
+    n_components: Optional[int] = None
+    energy: Optional[float] = None
+    folds: Optional[int] = None
+    seed: int = 0
+    params: dict = field(default_factory=dict)
+
+    def estimator(self):
+        if (self.n_components is None) == (self.energy is None):
+            raise ValueError("give exactly one of n_components (K) and energy")
+        if self.energy is not None and not 0.0 < float(self.energy) <= 1.0:
+            raise ValueError(f"energy must be a fraction in (0, 1], got {self.energy}")
+        k = self.n_components if self.n_components is not None else float(self.energy)
+        return make_estimator(self.method, k, self.params)
+
+
+def _jsonable(value):
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, (np.integer, np.floating, np.bool_)):
+        return value.item()
+    return value
+
+
+def sequence_digest(sequence: MeshSequence) -> str:
+    """sha256 of the vertex and face arrays (little-endian float32 / int64), a content hash."""
+    h = hashlib.sha256()
+    h.update(np.ascontiguousarray(sequence.vertices, dtype="<f4").tobytes())
+    h.update(np.ascontiguousarray(sequence.faces, dtype="<i8").tobytes())
+    return h.hexdigest()
+
+
+def decompose(sequence: MeshSequence, spec: DecompositionSpec, out_dir, progress: Progress | None = None) -> dict:
+    """Run ``spec`` on ``sequence``, write the artifacts into ``out_dir`` and return result.json's content."""
+    report = progress or (lambda stage, fraction, iteration=None: None)
+    estimator = spec.estimator()
+    v, faces = sequence.vertices, sequence.faces
+    timings = {}
+
+    report("fit", 0.0, None)
+    t0 = time.perf_counter()
+    model = estimator.fit(v, faces)
+    timings["fit_seconds"] = time.perf_counter() - t0
+
+    report("spectrum", 0.4, None)
+    t0 = time.perf_counter()
+    eigenvalues = model.spectrum(v, faces)
+    timings["spectrum_seconds"] = time.perf_counter() - t0
+
+    report("evaluation", 0.5, None)
+    t0 = time.perf_counter()
+    if spec.folds is None:
+        ks = np.arange(1, model.n_components_ + 1)
+        curves = {
+            "components": ks.tolist(),
+            "train_erms": error_curve(model, v).tolist(),
+            "test_erms": None,
+            "folds": None,
+            "memory_floats": (ks * model.floats_per_vertex * v.shape[1]).tolist(),
+        }
+    else:
+        cv_estimator = make_estimator(spec.method, model.n_components_, spec.params)
+        curves = error_curves(cv_estimator, v, faces, folds=spec.folds, seed=spec.seed)
+    timings["evaluation_seconds"] = time.perf_counter() - t0
+
+    report("writing", 0.95, None)
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    write_npy_atomic(out / "weights.npy", model.weights_.astype(np.float32))
+    total = float(np.sum(eigenvalues))
+    params = {k: _jsonable(val) for k, val in model.get_params().items() if k != "n_components"}
+    result = {
+        "method": spec.method,
+        "quaternion": spec.method in QUATERNION_METHODS,
+        "n_vertices": int(v.shape[1]),
+        "n_frames": int(v.shape[0]),
+        "n_faces": int(faces.shape[0]),
+        "n_components": int(model.n_components_),
+        "params": params,
+        "request": {"n_components": spec.n_components, "energy": spec.energy, "folds": spec.folds, "seed": spec.seed},
+        "solver": model.solver_,
+        "eigenvalues": eigenvalues.tolist(),
+        "explained_variance_ratio": (eigenvalues / total if total > 0 else np.zeros_like(eigenvalues)).tolist(),
+        "error_curves": curves,
+        "input_sha256": sequence_digest(sequence),
+        "qshape_version": qcore.__version__,
+    }
+    timings["write_seconds"] = time.perf_counter() - t0
+    result["timings"] = timings
+    write_json_atomic(out / "result.json", result)
+    report("done", 1.0, None)
+    return result
