@@ -33,12 +33,26 @@ __all__ = ["PCA", "QPCA"]
 SOLVERS = ("auto", "snapshots", "covariance")
 
 
+class _Blocks:
+    """Centred data as vertex blocks, made on demand; a single block is made once and reused."""
+
+    def __init__(self, make, slices):
+        self._make, self._slices = make, slices
+        self._cached = [(slices[0], make(slices[0]))] if len(slices) == 1 else None
+
+    def __iter__(self):
+        if self._cached is not None:
+            return iter(self._cached)
+        return ((sl, self._make(sl)) for sl in self._slices)
+
+
 class _ShapePCA:
     """Shared machinery of :class:`PCA` and :class:`QPCA`; see their docstrings."""
 
     #: memory in floats of one component per vertex (3 for PCA, 4 for QPCA)
     floats_per_vertex: int = 3
-    _rank_rtol = 1e-11
+    #: eigenvalues below rtol * f * eps * λ_1 are at the Gram matrix's rounding level: numerically zero
+    _rank_rtol = 100.0
 
     def __init__(self, n_components=None, solver="auto", mass=None, center="centroid", subtract_mean=False):
         self.n_components = n_components
@@ -73,13 +87,17 @@ class _ShapePCA:
     def _check_data(self, vertices) -> np.ndarray:
         return pre.check_vertices(vertices)
 
-    def _blocks(self, v, c, mean):
-        """Yield (slice, centered float64 block (frames, b, d)) over vertex blocks."""
-        for sl in pre.vertex_blocks(v.shape[1], v.shape[0], v.shape[2]):
-            block = v[:, sl].astype(float) - c[:, None, :]
-            if mean is not None:
-                block -= mean[sl]
-            yield sl, block
+    def _blocks(self, v, c, mean) -> "_Blocks":
+        """The centred frames as float64 blocks over vertices, in this estimator's layout."""
+        return _Blocks(lambda sl: self._centred_block(v, c, mean, sl), pre.vertex_blocks(v.shape[1], v.shape[0], v.shape[2]))
+
+    @staticmethod
+    def _centred_block(v, c, mean, sl) -> np.ndarray:
+        """Frames of vertices ``sl`` minus their centroids (and the mean frame): (frames, b, d)."""
+        block = v[:, sl] - c[:, None, :]
+        if mean is not None:
+            block -= mean[sl]
+        return block
 
     # ---------------------------------------------------------------- fitting
     def fit(self, vertices, faces=None):
@@ -93,13 +111,14 @@ class _ShapePCA:
             solver = "snapshots" if f <= self._covariance_size(n) else "covariance"
         sqrt_m = None if masses is None else np.sqrt(masses)
 
+        blocks = self._blocks(v, c, mean)
         if solver == "snapshots":
-            G = self._gram(v, c, mean, sqrt_m)
+            G = self._gram(blocks, f, sqrt_m)
             total = self._trace(G)
             k = max_rank if mode == "energy" else value
             lam, V = self._eig(G, k)
         else:
-            Gamma = self._covariance(v, c, mean, sqrt_m)
+            Gamma = self._covariance(blocks, sqrt_m)
             total = self._trace(Gamma)
             k = max_rank if mode == "energy" else value
             lam, V = self._eig(Gamma, k)
@@ -108,7 +127,7 @@ class _ShapePCA:
         if mode == "energy":
             ratio = np.cumsum(lam) / total if total > 0 else np.ones_like(lam)
             k = int(min(len(lam), np.searchsorted(ratio, value - 1e-12) + 1))
-        rank = int(np.count_nonzero(lam > self._rank_rtol * max(lam[0], np.finfo(float).tiny) * max(f, n)))
+        rank = int(np.count_nonzero(lam > self._rank_rtol * f * np.finfo(float).eps * max(lam[0], np.finfo(float).tiny)))
         if rank < k:
             warnings.warn(
                 f"the data have numerical rank {rank}; keeping {rank} of the {k} requested components",
@@ -119,7 +138,7 @@ class _ShapePCA:
         lam, V = lam[:k], V[:, :k]
 
         if solver == "snapshots":
-            components = self._lift(v, c, mean, V, np.sqrt(lam))
+            components = self._lift(blocks, n, V, np.sqrt(lam))
             weights = self._snapshot_weights(V, np.sqrt(lam))
         else:
             components = self._unweight(V, sqrt_m)
@@ -138,7 +157,7 @@ class _ShapePCA:
         if solver == "snapshots":
             self.weights_ = self._apply_phase_to_weights(weights, phase)
         else:
-            self.weights_ = self._project(v, c, mean)
+            self.weights_ = self._project(blocks, f)
         return self
 
     def fit_transform(self, vertices, faces=None) -> np.ndarray:
@@ -165,7 +184,7 @@ class _ShapePCA:
         """Weights of frames in the subspace, ``W = U* M Y`` (4.17, 4.19), each frame centred first."""
         self._check_fitted()
         v = self._check_frames(vertices)
-        return self._project(v, pre.centroids(v, self.center, self.masses_), self.mean_)
+        return self._project(self._blocks(v, pre.centroids(v, self.center, self.masses_), self.mean_), v.shape[0])
 
     def inverse_transform(self, weights, centroids=None) -> np.ndarray:
         """Frames (frames, n, 3) from weights, ``Y = U W`` (4.18); real parts dropped for QPCA.
@@ -186,7 +205,7 @@ class _ShapePCA:
         self._check_fitted()
         v = self._check_frames(vertices)
         c = pre.centroids(v, self.center, self.masses_)
-        w = self._project(v, c, self.mean_)
+        w = self._project(self._blocks(v, c, self.mean_), v.shape[0])
         k = self.n_components_ if n_components is None else int(n_components)
         if not 1 <= k <= self.n_components_:
             raise ValueError(f"n_components must be in 1..{self.n_components_}, got {k}")
@@ -218,9 +237,10 @@ class _ShapePCA:
         v, masses, c, mean = self._prepare(vertices, faces)
         f, n = v.shape[:2]
         sqrt_m = None if masses is None else np.sqrt(masses)
+        blocks = self._blocks(v, c, mean)
         if f <= self._covariance_size(n):
-            return np.clip(self._eigvals(self._gram(v, c, mean, sqrt_m)), 0.0, None)
-        return np.clip(self._eigvals(self._covariance(v, c, mean, sqrt_m)), 0.0, None)[:f]
+            return np.clip(self._eigvals(self._gram(blocks, f, sqrt_m)), 0.0, None)
+        return np.clip(self._eigvals(self._covariance(blocks, sqrt_m)), 0.0, None)[:f]
 
     def projector(self) -> np.ndarray | QArray:
         """The (n x n quaternion or 3n x 3n real) projector ``U U* M`` onto the subspace (4.20)."""
@@ -265,18 +285,20 @@ class PCA(_ShapePCA):
     def _covariance_size(self, n):
         return 3 * n
 
-    def _gram(self, v, c, mean, sqrt_m):
-        f = v.shape[0]
+    def _gram(self, blocks, f, sqrt_m):
+        """The Gram matrix ``Y^T M Y`` (f x f), accumulated over vertex blocks."""
         G = np.zeros((f, f))
-        for sl, block in self._blocks(v, c, mean):
+        for sl, block in blocks:
             if sqrt_m is not None:
-                block *= sqrt_m[sl, None]
+                block = block * sqrt_m[sl, None]
             A = block.reshape(f, -1)
             G += A @ A.T
         return G
 
-    def _covariance(self, v, c, mean, sqrt_m):
-        A = np.concatenate([b for _, b in self._blocks(v, c, mean)], axis=1).reshape(v.shape[0], -1)
+    def _covariance(self, blocks, sqrt_m):
+        """The covariance ``M^1/2 Y Y^T M^1/2`` (3n x 3n)."""
+        parts = [b for _, b in blocks]
+        A = np.concatenate(parts, axis=1).reshape(parts[0].shape[0], -1)
         if sqrt_m is not None:
             A = A * np.repeat(sqrt_m, 3)[None, :]
         return A.T @ A
@@ -295,13 +317,13 @@ class PCA(_ShapePCA):
     def _eigvals(G):
         return scipy.linalg.eigvalsh(G, check_finite=False)[::-1]
 
-    def _lift(self, v, c, mean, V, s):
+    def _lift(self, blocks, n, V, s):
         """Components ``u_i = Y v_i / sqrt(λ_i)`` of (4.9)/(4.15), block by block."""
-        f, n = v.shape[:2]
-        U = np.empty((V.shape[1], n, 3))
+        K = V.shape[1]
+        U = np.empty((K, n, 3))
         scaled = V / s
-        for sl, block in self._blocks(v, c, mean):
-            U[:, sl] = (block.reshape(f, -1).T @ scaled).T.reshape(V.shape[1], -1, 3)
+        for sl, block in blocks:
+            U[:, sl] = (scaled.T @ block.reshape(block.shape[0], -1)).reshape(K, -1, 3)
         return U
 
     @staticmethod
@@ -322,20 +344,21 @@ class PCA(_ShapePCA):
         flat = U.reshape(U.shape[0], -1)
         signs = np.sign(flat[np.arange(len(flat)), np.abs(flat).argmax(axis=1)])
         signs[signs == 0] = 1.0
-        return U * signs[:, None, None], signs
+        U *= signs[:, None, None]
+        return U, signs
 
     @staticmethod
     def _apply_phase_to_weights(W, signs):
         return W * signs[None, :]
 
-    def _project(self, v, c, mean):
-        f = v.shape[0]
-        W = np.zeros((f, self.components_.shape[0]))
+    def _project(self, blocks, f):
+        """Weights ``W = U^T M Y`` (4.19), frames x K."""
+        W = np.zeros((f, self.n_components_))
         m = self.masses_
-        for sl, block in self._blocks(v, c, mean):
+        for sl, block in blocks:
             if m is not None:
-                block *= m[sl, None]
-            W += block.reshape(f, -1) @ self.components_[:, sl].reshape(len(self.components_), -1).T
+                block = block * m[sl, None]
+            W += block.reshape(f, -1) @ self.components_[:, sl].reshape(self.n_components_, -1).T
         return W
 
     def _check_weights(self, weights):
@@ -402,29 +425,36 @@ class QPCA(_ShapePCA):
         self.basis_ = U
 
     @staticmethod
-    def _as_quaternions(block) -> QArray:
-        """(frames, b, 3|4) real block -> (b, frames) quaternion matrix."""
-        if block.shape[-1] == 3:
-            return QArray(1j * block[..., 0].T, block[..., 1].T + 1j * block[..., 2].T)
-        return QArray.from_array(block.transpose(1, 0, 2))
+    def _centred_block(v, c, mean, sl) -> np.ndarray:
+        """Coordinate-major centred block (d, frames, b): one (frames x b) matrix per part."""
+        block = np.subtract(v[:, sl].transpose(2, 0, 1), c.T[:, :, None], order="C", dtype=float)
+        if mean is not None:
+            block -= mean[sl].T[:, None, :]
+        return block
 
-    def _gram(self, v, c, mean, sqrt_m):
-        f = v.shape[0]
-        if v.shape[-1] == 4:
-            G = QArray(np.zeros((f, f), complex), np.zeros((f, f), complex))
-            for sl, block in self._blocks(v, c, mean):
-                if sqrt_m is not None:
-                    block *= sqrt_m[sl, None]
+    @staticmethod
+    def _as_quaternions(block) -> QArray:
+        """(3|4, frames, b) coordinate-major block -> (b, frames) quaternion matrix."""
+        if block.shape[0] == 3:
+            return QArray(1j * block[0].T, block[1].T + 1j * block[2].T)
+        return QArray(block[0].T + 1j * block[1].T, block[2].T + 1j * block[3].T)
+
+    def _gram(self, blocks, f, sqrt_m):
+        """The quaternion Gram matrix ``Y* M Y`` (4.7, 4.13), accumulated over vertex blocks."""
+        C = None
+        G = QArray(np.zeros((f, f), complex), np.zeros((f, f), complex))
+        for sl, block in blocks:
+            if sqrt_m is not None:
+                block = block * sqrt_m[sl]
+            if block.shape[0] == 4:
                 Y = self._as_quaternions(block)
                 G = G + Y.H @ Y
+                continue
+            # pure frames: G_ab = Σ_v <y_va, y_vb> - y_va x y_vb, from the 3f x 3f Gram of the coordinates
+            B = block.reshape(3 * f, -1)
+            C = B @ B.T if C is None else C + B @ B.T
+        if C is None:
             return G
-        # pure frames: G_ab = Σ_v <y_va, y_vb> - y_va x y_vb, from the 3f x 3f Gram of the coordinates
-        C = np.zeros((3 * f, 3 * f))
-        for sl, block in self._blocks(v, c, mean):
-            if sqrt_m is not None:
-                block *= sqrt_m[sl, None]
-            B = np.ascontiguousarray(block.transpose(2, 0, 1)).reshape(3 * f, -1)
-            C += B @ B.T
         X, Y, Z = slice(0, f), slice(f, 2 * f), slice(2 * f, 3 * f)
         S = C[X, X] + C[Y, Y] + C[Z, Z]
         gx = C[Z, Y] - C[Y, Z]
@@ -432,8 +462,9 @@ class QPCA(_ShapePCA):
         gz = C[Y, X] - C[X, Y]
         return QArray(S + 1j * gx, gy + 1j * gz)
 
-    def _covariance(self, v, c, mean, sqrt_m):
-        Y = self._as_quaternions(np.concatenate([b for _, b in self._blocks(v, c, mean)], axis=1))
+    def _covariance(self, blocks, sqrt_m):
+        """The quaternion covariance ``M^1/2 Y Y* M^1/2`` (n x n, 4.2 and 4.11)."""
+        Y = self._as_quaternions(np.concatenate([b for _, b in blocks], axis=2))
         if sqrt_m is not None:
             Y = Y * sqrt_m[:, None]
         return Y @ Y.H
@@ -450,21 +481,18 @@ class QPCA(_ShapePCA):
     def _eigvals(G):
         return qeigvalsh(G, check=False)
 
-    def _lift(self, v, c, mean, V, s) -> QArray:
-        """Basis ``u_i = Y v_i / sqrt(λ_i)`` of (4.9)/(4.15), block by block, as one real GEMM per block."""
-        f, n = v.shape[:2]
+    def _lift(self, blocks, n, V, s) -> QArray:
+        """Basis ``u_i = Y v_i / sqrt(λ_i)`` of (4.9)/(4.15), block by block, as real GEMMs."""
         K = V.shape[1]
         U = QArray(np.empty((n, K), complex), np.empty((n, K), complex))
         Vs = V / s
-        if v.shape[-1] == 4:
-            for sl, block in self._blocks(v, c, mean):
-                U[sl] = self._as_quaternions(block) @ Vs
-            return U
         Vr = np.concatenate([Vs.w, Vs.x, Vs.y, Vs.z], axis=1)  # (f, 4K)
-        for sl, block in self._blocks(v, c, mean):
-            b = block.shape[1]
-            P = (np.ascontiguousarray(block.transpose(2, 1, 0)).reshape(3 * b, f) @ Vr).reshape(3, b, 4, K)
-            X, Y, Z = P[0], P[1], P[2]  # coordinate x, y, z of the frames times part (w, x, y, z) of V
+        for sl, block in blocks:
+            if block.shape[0] == 4:
+                U[sl] = self._as_quaternions(block) @ Vs
+                continue
+            # coordinate x, y, z of the frames times part (w, x, y, z) of V: three (b, 4, K) products
+            X, Y, Z = ((block[d].T @ Vr).reshape(-1, 4, K) for d in range(3))
             # (x i + y j + z k) q for q = (a, b, c, d): i q = (-b, a, -d, c), j q = (-c, d, a, -b), k q = (-d, -c, b, a)
             U.z1[sl] = (-X[:, 1] - Y[:, 2] - Z[:, 3]) + 1j * (X[:, 0] + Y[:, 3] - Z[:, 2])
             U.z2[sl] = (-X[:, 3] + Y[:, 0] + Z[:, 1]) + 1j * (X[:, 2] - Y[:, 1] + Z[:, 0])
@@ -479,28 +507,42 @@ class QPCA(_ShapePCA):
         return V if sqrt_m is None else V / sqrt_m[:, None]
 
     @staticmethod
-    def _canonical(U: QArray):
+    def _canonical(U: QArray, rows: int = 65536):
         """Phase convention: right-multiply each component by the unit quaternion that makes its
-        largest-modulus entry real and positive (u -> u q leaves the subspace unchanged, 4.25)."""
-        mod = abs(U)  # (n, K)
-        p = mod.argmax(axis=0)
-        cols = np.arange(U.shape[1])
-        q = U[p, cols].conj() / np.maximum(mod[p, cols], np.finfo(float).tiny)
-        return U * q[None, :], q
+        largest-modulus entry real and positive (u -> u q leaves the subspace unchanged, 4.25).
+
+        Works in place over blocks of rows, so no temporary as large as the basis is made.
+        """
+        n, K = U.shape
+        best = np.full(K, -1.0)
+        pivot = QArray(np.zeros(K, complex), np.zeros(K, complex))
+        for start in range(0, n, rows):
+            part = U[start : start + rows]
+            mod2 = part.norm2()
+            p = mod2.argmax(axis=0)
+            cols = np.arange(K)
+            better = mod2[p, cols] > best
+            best[better] = mod2[p, cols][better]
+            pivot[better] = part[p[better], cols[better]]
+        q = pivot.conj() / np.maximum(np.sqrt(best), np.finfo(float).tiny)
+        for start in range(0, n, rows):
+            sl = slice(start, start + rows)
+            U[sl] = U[sl] * q[None, :]
+        return U, q
 
     @staticmethod
     def _apply_phase_to_weights(W: QArray, q):
         # y = Σ u_j w_j = Σ (u_j q_j)(conj(q_j) w_j): weights are left-multiplied by conj(q_j)
         return (q.conj()[None, :] * W).to_array()
 
-    def _project(self, v, c, mean):
-        f = v.shape[0]
+    def _project(self, blocks, f):
+        """Quaternion weights ``W = U* M Y`` (4.17, 4.19), as a (frames, K, 4) array."""
         K = self.n_components_
         W = QArray(np.zeros((K, f), complex), np.zeros((K, f), complex))
         m = self.masses_
-        for sl, block in self._blocks(v, c, mean):
+        for sl, block in blocks:
             if m is not None:
-                block *= m[sl, None]
+                block = block * m[sl]
             W = W + self.basis_[sl].H @ self._as_quaternions(block)
         return W.T.to_array()
 
