@@ -33,15 +33,14 @@ def kfold_splits(n_frames: int, folds: int, seed=0):
 def error_curve(model, vertices, masses="model") -> np.ndarray:
     """E_RMS (6.1) of ``vertices`` projected on the first 1..K components of a fitted ``model``.
 
-    Frames are centred by the model's rule before comparison.  ``masses``: "model" uses the
-    model's vertex masses when it is mass-weighted (else plain E_RMS), None forces plain
-    E_RMS, an (n,) array weights the error explicitly.
+    Uses the model's own projection: orthogonal (4.17/4.19) for PCA and QPCA, least squares
+    (5.24-5.28) for the sparse methods.  ``masses``: "model" uses the model's vertex masses when
+    it is mass-weighted (else plain E_RMS), None forces plain E_RMS, an (n,) array weights the
+    error explicitly.
     """
     v = np.asarray(vertices, dtype=float)
-    m = model.masses_ if isinstance(masses, str) and masses == "model" else masses
-    centred = v - model.frame_centroids(v)[:, None, :]
-    weights = model.transform(v)
-    return np.array([e_rms(centred, rec, m) for rec in model.partial_reconstructions(weights)])
+    m = getattr(model, "masses_", None) if isinstance(masses, str) and masses == "model" else masses
+    return np.array([e_rms(v, rec, m) for rec in model.reconstructions_by_rank(v)])
 
 
 def _pad(curve: np.ndarray, length: int) -> np.ndarray:
@@ -49,20 +48,24 @@ def _pad(curve: np.ndarray, length: int) -> np.ndarray:
     return curve if len(curve) >= length else np.concatenate([curve, np.full(length - len(curve), curve[-1])])
 
 
-def error_curves(estimator, vertices, faces=None, folds=None, seed=0, masses="model") -> dict:
+def error_curves(estimator, vertices, faces=None, folds=None, seed=0, masses="model", progress=None) -> dict:
     """Training and (with ``folds``) test E_RMS against the number of components and memory.
 
     Returns the ``error_curves`` object of ``result.json``: ``components`` [1..K],
-    ``train_erms``, ``test_erms`` (None without folds), ``folds``, ``memory_floats``.
+    ``train_erms``, ``test_erms`` (None without folds), ``folds``, ``memory_floats`` (floats
+    of K dense components).  ``progress(stage, fraction, fold)`` is called before each fit.
     """
     v = np.asarray(vertices)
+    report = progress or (lambda stage, fraction, iteration=None: None)
     if folds is None:
+        report("evaluation", 0.0, None)
         model = clone(estimator).fit(v, faces)
         k = model.n_components_
         train, test = error_curve(model, v, masses), None
     else:
         models, trains, tests = [], [], []
-        for tr, te in kfold_splits(v.shape[0], folds, seed):
+        for i, (tr, te) in enumerate(kfold_splits(v.shape[0], folds, seed)):
+            report("evaluation", i / folds, i)
             model = clone(estimator).fit(v[tr], faces)
             models.append(model)
             trains.append(error_curve(model, v[tr], masses))

@@ -23,9 +23,10 @@ from __future__ import annotations
 import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.csgraph as csgraph
-import scipy.sparse.linalg as spla
 
 import igl
+
+from .cholesky import SparseCholesky
 
 __all__ = [
     "check_mesh",
@@ -213,14 +214,9 @@ def interleave_xyz(A) -> sp.csr_matrix:
 # ----------------------------------------------------------------------------------------------
 
 
-def _factorize(A):
-    """Sparse LU (SuperLU) of a symmetric positive definite matrix, symmetric ordering."""
-    return spla.splu(
-        sp.csc_matrix(A),
-        permc_spec="MMD_AT_PLUS_A",
-        diag_pivot_thresh=0.0,
-        options={"SymmetricMode": True},
-    )
+def _factorize(A) -> SparseCholesky:
+    """Sparse Cholesky of a symmetric positive definite matrix, for multi-right-hand-side solves."""
+    return SparseCholesky(A)
 
 
 def _boundary_vertices(F: np.ndarray) -> np.ndarray:

@@ -100,8 +100,13 @@ class _ShapePCA:
         return block
 
     # ---------------------------------------------------------------- fitting
-    def fit(self, vertices, faces=None):
-        """Fit the subspace to the frames ``vertices`` (frames, n, 3); ``faces`` for mass weighting."""
+    def fit(self, vertices, faces=None, progress=None):
+        """Fit the subspace to the frames ``vertices`` (frames, n, 3); ``faces`` for mass weighting.
+
+        ``progress(stage, fraction, iteration)``, if given, is called as the fit advances.
+        """
+        if progress is not None:
+            progress("fit", 0.0, None)
         v, masses, c, mean = self._prepare(vertices, faces)
         f, n = v.shape[:2]
         max_rank = self._max_rank(f, n)
@@ -227,6 +232,15 @@ class _ShapePCA:
         for j in range(self.n_components_):
             acc += self._component_term(j, w)
             yield acc
+
+    def reconstructions_by_rank(self, vertices):
+        """Yield frames (frames, n, 3) projected on the first 1, 2, ..., K components, with their centroids."""
+        self._check_fitted()
+        v = self._check_frames(vertices)
+        c = pre.centroids(v, self.center, self.masses_)
+        weights = self._project(self._blocks(v, c, self.mean_), v.shape[0])
+        for rec in self.partial_reconstructions(weights):
+            yield rec + c[:, None, :3]
 
     def spectrum(self, vertices, faces=None) -> np.ndarray:
         """All eigenvalues (descending) of the Gram or covariance matrix these parameters fit.

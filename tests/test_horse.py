@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from qcore import PCA, QPCA
 from qcore.evaluation import error_curve, error_curves
@@ -30,3 +31,35 @@ def test_mass_weighted_qpca_runs_on_the_real_mesh(horse):
     U = model.basis
     G = U.H @ (U * model.masses_[:, None])
     assert np.abs(G.z1 - np.eye(5)).max() < 1e-9 and np.abs(G.z2).max() < 1e-9
+
+
+# ---- the sparse methods (chapter 7) ----------------------------------------------------------
+
+from qcore.methods import make_estimator  # noqa: E402
+from qcore.operators import cotangent_laplacian  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def sparse_models(horse):
+    vertices, faces = horse
+    names = ["splocs", "qsplocs", "splocs_lap", "qsplocs_lap", "splocs_combined", "qsplocs_combined"]
+    return {name: make_estimator(name, 10).fit(vertices, faces) for name in names}
+
+
+def laplacian_energy(model, faces):
+    L = cotangent_laplacian(model.rest_shape_, faces)
+    U = model.components_
+    return sum(float(np.vdot(U[k], L @ U[k])) for k in range(len(U)))
+
+
+@pytest.mark.parametrize("real, quat", [("splocs", "qsplocs"), ("splocs_lap", "qsplocs_lap"), ("splocs_combined", "qsplocs_combined")])
+def test_quaternion_sparse_methods_reach_lower_error(horse, sparse_models, real, quat):
+    vertices, _ = horse
+    assert error_curve(sparse_models[quat], vertices)[-1] < error_curve(sparse_models[real], vertices)[-1]
+
+
+@pytest.mark.parametrize("plain, lap", [("splocs", "splocs_lap"), ("qsplocs", "qsplocs_lap"),
+                                        ("splocs", "splocs_combined"), ("qsplocs", "qsplocs_combined")])
+def test_laplacian_variants_have_lower_laplacian_energy(horse, sparse_models, plain, lap):
+    _, faces = horse
+    assert laplacian_energy(sparse_models[lap], faces) < laplacian_energy(sparse_models[plain], faces)

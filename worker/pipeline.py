@@ -17,7 +17,7 @@ import numpy as np
 import qcore
 from qcore.evaluation import error_curve, error_curves
 from qcore.io import MeshSequence
-from qcore.methods import QUATERNION_METHODS, make_estimator
+from qcore.methods import QUATERNION_METHODS, SPARSE_METHODS, make_estimator
 
 from .artifacts import write_json_atomic, write_npy_atomic
 
@@ -43,7 +43,14 @@ class DecompositionSpec:
         if self.energy is not None and not 0.0 < float(self.energy) <= 1.0:
             raise ValueError(f"energy must be a fraction in (0, 1], got {self.energy}")
         k = self.n_components if self.n_components is not None else float(self.energy)
-        return make_estimator(self.method, k, self.params)
+        return make_estimator(self.method, k, self.estimator_params())
+
+    def estimator_params(self) -> dict:
+        """The method parameters, with ``seed`` as the sparse methods' ``random_state`` unless given."""
+        params = dict(self.params)
+        if self.method in SPARSE_METHODS:
+            params.setdefault("random_state", self.seed)
+        return params
 
 
 def _jsonable(value):
@@ -69,15 +76,18 @@ def decompose(sequence: MeshSequence, spec: DecompositionSpec, out_dir, progress
     v, faces = sequence.vertices, sequence.faces
     timings = {}
 
+    sparse = spec.method in SPARSE_METHODS
     report("fit", 0.0, None)
     t0 = time.perf_counter()
-    model = estimator.fit(v, faces)
+    model = estimator.fit(v, faces, progress=lambda stage, fraction, it=None: report(stage, 0.5 * fraction, it))
     timings["fit_seconds"] = time.perf_counter() - t0
 
-    report("spectrum", 0.4, None)
-    t0 = time.perf_counter()
-    eigenvalues = model.spectrum(v, faces)
-    timings["spectrum_seconds"] = time.perf_counter() - t0
+    eigenvalues = None
+    if not sparse:
+        report("spectrum", 0.5, None)
+        t0 = time.perf_counter()
+        eigenvalues = model.spectrum(v, faces)
+        timings["spectrum_seconds"] = time.perf_counter() - t0
 
     report("evaluation", 0.5, None)
     t0 = time.perf_counter()
@@ -91,8 +101,9 @@ def decompose(sequence: MeshSequence, spec: DecompositionSpec, out_dir, progress
             "memory_floats": (ks * model.floats_per_vertex * v.shape[1]).tolist(),
         }
     else:
-        cv_estimator = make_estimator(spec.method, model.n_components_, spec.params)
-        curves = error_curves(cv_estimator, v, faces, folds=spec.folds, seed=spec.seed)
+        cv_estimator = make_estimator(spec.method, model.n_components_, spec.estimator_params())
+        curves = error_curves(cv_estimator, v, faces, folds=spec.folds, seed=spec.seed,
+                              progress=lambda stage, fraction, fold=None: report(stage, 0.5 + 0.45 * fraction, fold))
     timings["evaluation_seconds"] = time.perf_counter() - t0
 
     report("writing", 0.95, None)
@@ -100,7 +111,6 @@ def decompose(sequence: MeshSequence, spec: DecompositionSpec, out_dir, progress
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     write_npy_atomic(out / "weights.npy", model.weights_.astype(np.float32))
-    total = float(np.sum(eigenvalues))
     params = {k: _jsonable(val) for k, val in model.get_params().items() if k != "n_components"}
     result = {
         "method": spec.method,
@@ -111,13 +121,19 @@ def decompose(sequence: MeshSequence, spec: DecompositionSpec, out_dir, progress
         "n_components": int(model.n_components_),
         "params": params,
         "request": {"n_components": spec.n_components, "energy": spec.energy, "folds": spec.folds, "seed": spec.seed},
-        "solver": model.solver_,
-        "eigenvalues": eigenvalues.tolist(),
-        "explained_variance_ratio": (eigenvalues / total if total > 0 else np.zeros_like(eigenvalues)).tolist(),
         "error_curves": curves,
         "input_sha256": sequence_digest(sequence),
         "qshape_version": qcore.__version__,
     }
+    if sparse:
+        result["e_sparsity"] = model.e_sparsity()
+        result["laplacian_weight"] = model.laplacian_weight_
+        result["history"] = [{k: _jsonable(val) for k, val in h.items()} for h in model.history_]
+    else:
+        total = float(np.sum(eigenvalues))
+        result["solver"] = model.solver_
+        result["eigenvalues"] = eigenvalues.tolist()
+        result["explained_variance_ratio"] = (eigenvalues / total if total > 0 else np.zeros_like(eigenvalues)).tolist()
     timings["write_seconds"] = time.perf_counter() - t0
     result["timings"] = timings
     write_json_atomic(out / "result.json", result)

@@ -1,0 +1,456 @@
+"""Sparse localized deformation components, real and quaternion (thesis chapter 5).
+
+:class:`SPLOCS` minimizes (5.1) with the l1/l2 group norm of (5.4); :class:`QSPLOCS` minimizes
+(5.6) with the quaternion l1 norm of (5.7).  With ``laplacian`` set they add the cotangent
+Laplacian term of (5.12)/(5.20); ``support_maps`` switches the spatially varying strengths
+Λ of (5.5) on or off in the optimization (they always seed the greedy initialization, 5.3.1):
+
+============================  ==================================  ===========================
+method name (DESIGN.md)       parameters                          objective
+============================  ==================================  ===========================
+``splocs`` / ``qsplocs``      defaults                            (5.1)/(5.6) with Λ
+``splocs_lap`` / ``q..._lap`` ``support_maps=False, laplacian``   (5.12)/(5.20), λ2 constant
+``..._combined``              ``laplacian``                       (5.12)/(5.20) with Λ (7.4)
+============================  ==================================  ===========================
+
+Preprocessing (sections 5.6 and 7.1): the frames are scaled uniformly into the [-0.5, 0.5] box
+centred at zero, the rest shape is subtracted (5.3), and the displacements are divided by their
+standard deviation.  The optimization alternates a block-coordinate descent on the weights under
+the constraint max|w_i| = 1 of (5.2), the support maps of (5.5) recomputed from each component's
+centre (all components' geodesic distances solved together), and ADMM on the components
+(Algorithms 4, 5, 6) with the small system factorized once per outer iteration and the sparse
+Laplacian system (λ1 L + ρ I) factorized once per fit.  Components and weights are returned in
+the input's units; projection of new frames is least squares (5.24-5.28).
+"""
+
+from __future__ import annotations
+
+import numbers
+
+import numpy as np
+
+from . import preprocessing as pre
+from .laplacian_solver import LaplacianSolver
+from .operators import HeatGeodesics, cotangent_laplacian, vertex_masses
+from .sparse_algebra import QuaternionAlgebra, RealAlgebra
+
+__all__ = ["SPLOCS", "QSPLOCS", "e_sparsity"]
+
+INITS = ("greedy", "random")
+
+
+def _support_strengths(distances: np.ndarray, d_min: float, d_max: float, lam: float) -> np.ndarray:
+    """Λ_ij of (5.5) from geodesic distances (K, n): λ · clip((d - d_min) / (d_max - d_min), 0, 1), as (n, K)."""
+    return lam * np.clip((distances.T - d_min) / (d_max - d_min), 0.0, 1.0)
+
+
+class _SparseComponents:
+    """The alternating optimization shared by :class:`SPLOCS` and :class:`QSPLOCS`."""
+
+    _algebra = RealAlgebra()
+    floats_per_vertex = 3
+
+    def __init__(
+        self,
+        n_components=10,
+        sparsity=3.0,
+        laplacian=None,
+        support_maps=True,
+        d_min=0.2,
+        d_max=0.6,
+        rho=10.0,
+        n_iter=5,
+        n_admm_iter=20,
+        rest_shape="first",
+        init="greedy",
+        random_state=None,
+        scale_to_box=True,
+        normalize=True,
+    ):
+        self.n_components = n_components
+        self.sparsity = sparsity
+        self.laplacian = laplacian
+        self.support_maps = support_maps
+        self.d_min = d_min
+        self.d_max = d_max
+        self.rho = rho
+        self.n_iter = n_iter
+        self.n_admm_iter = n_admm_iter
+        self.rest_shape = rest_shape
+        self.init = init
+        self.random_state = random_state
+        self.scale_to_box = scale_to_box
+        self.normalize = normalize
+
+    _PARAMS = ("n_components", "sparsity", "laplacian", "support_maps", "d_min", "d_max", "rho", "n_iter",
+               "n_admm_iter", "rest_shape", "init", "random_state", "scale_to_box", "normalize")
+
+    def get_params(self) -> dict:
+        return {k: getattr(self, k) for k in self._PARAMS}
+
+    # ------------------------------------------------------------------ validation
+    def _check_params(self):
+        def positive(name, integer=False, allow_zero=False):
+            v = getattr(self, name)
+            kind = numbers.Integral if integer else numbers.Real
+            ok = isinstance(v, kind) and not isinstance(v, bool) and (v >= 0 if allow_zero else v > 0)
+            if not ok or not np.isfinite(v):
+                what = "integer" if integer else "number"
+                raise ValueError(f"{name} must be a {'non-negative' if allow_zero else 'positive'} {what}, got {v!r}")
+
+        positive("n_components", integer=True)
+        positive("sparsity", allow_zero=True)
+        positive("d_max")
+        positive("d_min", allow_zero=True)
+        positive("rho")
+        positive("n_iter", integer=True, allow_zero=True)
+        positive("n_admm_iter", integer=True)
+        if not self.d_min < self.d_max:
+            raise ValueError(f"d_min must be smaller than d_max, got d_min={self.d_min}, d_max={self.d_max}")
+        if self.laplacian is not None and self.laplacian != "auto":
+            lap = self.laplacian
+            if not isinstance(lap, numbers.Real) or isinstance(lap, bool) or not lap > 0 or not np.isfinite(lap):
+                raise ValueError(f"laplacian must be None, 'auto' (n/250) or a positive number, got {lap!r}")
+        if self.init not in INITS:
+            raise ValueError(f"init must be one of {INITS}, got {self.init!r}")
+        if not isinstance(self.support_maps, (bool, np.bool_)):
+            raise ValueError(f"support_maps must be true or false, got {self.support_maps!r}")
+        if not (self.rest_shape in ("first", "mean") or (isinstance(self.rest_shape, numbers.Integral) and not isinstance(self.rest_shape, bool))):
+            raise ValueError(f"rest_shape must be 'first', 'mean' or a frame index, got {self.rest_shape!r}")
+
+    def _rest(self, v: np.ndarray) -> np.ndarray:
+        if self.rest_shape == "first":
+            return v[0].astype(float)
+        if self.rest_shape == "mean":
+            return v.mean(axis=0, dtype=float)
+        f = v.shape[0]
+        if not -f <= self.rest_shape < f:
+            raise ValueError(f"rest_shape frame index {self.rest_shape} is outside 0..{f - 1}")
+        return v[self.rest_shape].astype(float)
+
+    # ------------------------------------------------------------------ objective
+    def _terms(self, X, state, norms=None) -> dict:
+        """Data, sparsity and Laplacian terms of the objective at components X (weights in state).
+
+        The data term ||Y - X W||^2 = ||Y||^2 - 2 <X, Y W*> + <X* X, W W*> uses the products
+        Y W* and W W* made once per weight update; ``norms`` are X's group norms if known.
+        """
+        A = self._algebra
+        data = state["yy"] - 2.0 * A.inner(X, state["ywt"]) + A.inner(A.gram(X), state["wwt"])
+        norms = A.norms(X) if norms is None else norms
+        sparsity = float(np.vdot(state["strength"], norms))
+        lap = state["lap_solver"].energy(A.columns(X)) if state["lap_solver"] is not None else 0.0
+        return {"data": max(float(data), 0.0), "sparsity": sparsity, "laplacian": lap}
+
+    def _record(self, phase: str, X, W, state, norms=None):
+        """Append the objective at (X, W) to ``history_`` and report progress."""
+        A = self._algebra
+        if phase != "admm":  # a new W: refresh the products the data term needs
+            state["ywt"] = A.cross(state["Y"], W)
+            state["wwt"] = W @ A.adj(W)
+        t = self._terms(X, state, norms)
+        t["total"] = t["data"] + t["sparsity"] + t["laplacian"]
+        t["iteration"] = len(self.history_)
+        t["outer"] = state["outer"]
+        t["phase"] = phase
+        self.history_.append(t)
+        if state["progress"] is not None:
+            total = max(1, state["total_steps"])
+            state["progress"]("optimize", min(1.0, len(self.history_) / total), t["iteration"])
+
+    # ------------------------------------------------------------------ the phases
+    def _initialize(self, Y, geo, n, K, rng):
+        """Algorithm 3 (greedy), or random components and weights (``init="random"``)."""
+        A = self._algebra
+        f = Y.shape[1] // (4 if A.quaternion else 1)
+        if self.init == "random":
+            return A.random(n, K, rng), A.small_random(K, f, rng), np.zeros(K, dtype=np.int64)
+        R = Y.copy()
+        U = A.zeros(n, K)
+        W = A.small_zeros(K, f)
+        centres = np.zeros(K, dtype=np.int64)
+        lam = max(float(self.sparsity), np.finfo(float).tiny)
+        for i in range(K):
+            j = int(np.argmax(A.vertex_energy(R)))  # largest displacement over all samples
+            w = A.vertex_weights(R, j)
+            peak = float(A.modulus(w).max())
+            if peak <= 0:
+                break  # nothing left to explain
+            w = w / peak  # the constraint (5.2)
+            support = 1.0 - _support_strengths(geo.distances([j]), self.d_min, self.d_max, lam) / lam
+            col = A.scale_groups(A.cross(R, w) / float(np.sum(A.modulus(w) ** 2)), support)  # line 6
+            R = R - A.rmul(col, w)  # line 7
+            A.set_column(U, i, col)
+            W[i : i + 1] = w
+            centres[i] = j
+        return U, W, centres
+
+    def _update_weights(self, Y, U, W):
+        """Block-coordinate descent on the rows of W (least squares) with max|w_k| = 1 (5.2).
+
+        Uses G = U* U and P = U* Y, so one sweep costs O(K^2 f) after two products.
+        """
+        A = self._algebra
+        G = A.gram(U)
+        P = A.gram(U, Y)
+        diag = A.diagonal(G)
+        scale = max(float(diag.max(initial=0.0)), np.finfo(float).tiny)
+        for k in range(W.shape[0]):
+            gkk = float(diag[k])
+            if gkk <= 1e-12 * scale:
+                W[k : k + 1] = W[k : k + 1] * 0.0
+                continue
+            w = (P[k : k + 1] - G[k : k + 1] @ W + W[k : k + 1] * gkk) / gkk
+            peak = float(A.modulus(w).max())
+            W[k : k + 1] = w / peak if peak > 0 else w
+        return W
+
+    def _update_strengths(self, U, geo, state, centres):
+        """Support maps (5.5) from the current centres, all geodesic fields in one solve."""
+        norms = self._algebra.norms(U)
+        alive = norms.max(axis=0) > 0
+        centres = np.where(alive, norms.argmax(axis=0), centres)
+        state["strength"] = _support_strengths(geo.distances(centres), self.d_min, self.d_max, float(self.sparsity))
+        return centres
+
+    def _admm(self, U, W, state):
+        """Algorithm 4 (plain) or Algorithms 5/6 (Laplacian) on the components, W fixed.
+
+        The K x K system (2 W W* + ρ I), or (2 W W* + 2ρ I) with the Laplacian, is factorized
+        once (a quaternion Cholesky for QSPLOCS) and its inverse applied in every U-step; the
+        constant part 2 Y W* (...)^-1 of the U-step is formed once.  ``V + U - D`` is kept as
+        ``(U + V) - D`` so each dual update reuses the proximal operator's argument.
+        """
+        A = self._algebra
+        rho = float(self.rho)
+        lap = state["lap_solver"]
+        K = W.shape[0]
+        system = W @ A.adj(W) * 2.0 + A.eye(K) * (2.0 * rho if lap is not None else rho)
+        inv = A.inv_spd(system)
+        fixed = A.rmul(state["ywt"] * 2.0, inv)
+        step = inv * rho
+        threshold = state["strength"] / rho
+        D, VD = U, U * 0.0
+        E, VE = U, U * 0.0
+        for _ in range(int(self.n_admm_iter)):
+            if lap is None:
+                U = fixed + A.rmul(D - VD, step)  # (5.10)
+                XD = U + VD
+                D, norms = self._prox(XD, threshold)  # (5.11), or the l1/l2 group prox for SPLOCS
+                VD = XD - D
+                sparse = D
+            else:
+                U = fixed + A.rmul(D - VD + E - VE, step)  # (5.16) / (5.22)
+                XD, XE = U + VD, U + VE
+                D = A.from_columns(lap.solve(A.columns(XD)), K)  # (5.18)
+                E, norms = self._prox(XE, threshold)  # (5.19) / (5.23)
+                VD, VE = XD - D, XE - E
+                sparse = E
+            self._record("admm", sparse, W, state, norms)
+        return sparse
+
+    def _prox(self, X, threshold):
+        """Group soft-threshold (1 - t / |x|)_+ x of (5.11)/(5.19)/(5.23); returns it and its group norms."""
+        A = self._algebra
+        norms = A.norms(X)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            s = np.where(norms > 0, np.clip(1.0 - threshold / norms, 0.0, None), 0.0)
+        return A.scale_groups(X, s), s * norms
+
+    # ------------------------------------------------------------------ fit
+    def fit(self, vertices, faces, progress=None):
+        """Fit K sparse components to the frames ``vertices`` (frames, n, 3) of mesh ``faces``."""
+        self._check_params()
+        v = pre.check_vertices(vertices)
+        if faces is None:
+            raise ValueError(f"{type(self).__name__} needs the faces (support maps and Laplacian live on the mesh)")
+        faces = pre.check_faces(faces, v.shape[1])
+        f, n, _ = v.shape
+        K = int(self.n_components)
+        if K > n:
+            raise ValueError(f"n_components must be at most the number of vertices ({n}), got {K}")
+        A = self._algebra
+        rng = np.random.default_rng(self.random_state)
+
+        rest = self._rest(v)
+        lo, hi = v.min(axis=(0, 1)).astype(float), v.max(axis=(0, 1)).astype(float)
+        extent = float((hi - lo).max())
+        offset = (lo + hi) / 2 if self.scale_to_box else np.zeros(3)
+        box = 1.0 / extent if (self.scale_to_box and extent > 0) else 1.0
+        disp = (v - rest[None]) * box
+        std = float(disp.std()) if self.normalize else 1.0
+        std = std if std > 0 else 1.0
+        disp /= std
+        rest_scaled = (rest - offset) * box
+
+        Y = A.data(disp)
+        geo = HeatGeodesics(rest_scaled, faces)
+        lap_weight = 0.0
+        if self.laplacian is not None:
+            lap_weight = n / 250.0 if self.laplacian == "auto" else float(self.laplacian)
+        state = {
+            "Y": Y, "yy": A.inner(Y, Y), "progress": progress, "outer": 0,
+            "lap_solver": None,
+            "strength": np.full((n, K), float(self.sparsity)),
+            "total_steps": int(self.n_iter) * (int(self.n_admm_iter) + 1) + 2,
+        }
+        if lap_weight:
+            state["lap_solver"] = LaplacianSolver(cotangent_laplacian(rest_scaled, faces), lap_weight, float(self.rho))
+
+        self.history_ = []
+        U, W, centres = self._initialize(Y, geo, n, K, rng)
+        if self.support_maps:
+            centres = self._update_strengths(U, geo, state, centres)
+        self._record("init", U, W, state)
+        for it in range(int(self.n_iter)):
+            state["outer"] = it + 1
+            W = self._update_weights(Y, U, W)
+            if self.support_maps:
+                centres = self._update_strengths(U, geo, state, centres)
+            self._record("weights", U, W, state)
+            U = self._admm(U, W, state)
+        W = self._update_weights(Y, U, W)
+        self._record("weights", U, W, state)
+
+        order = self._energy_order(U, W)
+        U, W, centres = A.take_columns(U, order), W[order], centres[order]
+        self.n_components_ = K
+        self.n_frames_, self.n_vertices_ = f, n
+        self.rest_shape_ = rest
+        self.scale_, self.offset_, self.std_ = box, offset, std
+        self.laplacian_weight_ = lap_weight
+        self.centres_ = centres
+        self.regularization_ = state["strength"][:, order]
+        self.faces_ = faces
+        self._U = U * (std / box)  # input units
+        self.components_ = A.components_array(self._U)
+        self.weights_ = A.weights_array(W)
+        return self
+
+    def _energy_order(self, U, W) -> np.ndarray:
+        """Components sorted by the squared norm of their contribution, ||u_k||^2 ||w_k||^2."""
+        A = self._algebra
+        energy = (A.norms(U) ** 2).sum(axis=0) * (A.modulus(W) ** 2).sum(axis=1)
+        return np.argsort(-energy, kind="stable")
+
+    # ------------------------------------------------------------------ projection
+    def _check_fitted(self):
+        if not hasattr(self, "components_"):
+            raise RuntimeError(f"this {type(self).__name__} is not fitted yet; call fit(vertices, faces) first")
+
+    def _check_frames(self, vertices) -> np.ndarray:
+        v = pre.check_vertices(vertices)
+        if v.shape[1] != self.n_vertices_:
+            raise ValueError(f"frames have {v.shape[1]} vertices but the model was fitted on {self.n_vertices_}")
+        return v
+
+    def _least_squares(self, v, k=None):
+        """Weights (K, f) of (5.26) for the first k components: W = (U* U)^+ U* (Y - rest)."""
+        A = self._algebra
+        U = self._U if k is None else A.take_columns(self._U, np.arange(k))
+        Y = A.data(v - self.rest_shape_[None])
+        return A.pinvh(A.gram(U)) @ A.gram(U, Y), U
+
+    def transform(self, vertices) -> np.ndarray:
+        """Least-squares weights of frames (5.24-5.26): (frames, K) or (frames, K, 4)."""
+        self._check_fitted()
+        W, _ = self._least_squares(self._check_frames(vertices))
+        return self._algebra.weights_array(W)
+
+    def inverse_transform(self, weights) -> np.ndarray:
+        """Frames ``rest + U W`` (5.27, 5.28), real parts dropped for quaternions: (frames, n, 3)."""
+        self._check_fitted()
+        A = self._algebra
+        W = A.from_weights_array(weights, self.n_components_)
+        return A.frames(A.rmul(self._U, W)) + self.rest_shape_[None]
+
+    def reconstructions_by_rank(self, vertices):
+        """Yield the least-squares reconstructions of frames with the first 1, 2, ..., K components."""
+        self._check_fitted()
+        v = self._check_frames(vertices)
+        A = self._algebra
+        for k in range(1, self.n_components_ + 1):
+            W, U = self._least_squares(v, k)
+            yield A.frames(A.rmul(U, W)) + self.rest_shape_[None]
+
+    def e_sparsity(self, masses=None) -> float:
+        """E_sparsity of (7.1)/(7.2) of the fitted components (mass matrix of the rest shape by default)."""
+        self._check_fitted()
+        if masses is None:
+            masses = vertex_masses(self.rest_shape_, self.faces_)
+        return e_sparsity(self.components_, masses)
+
+
+def e_sparsity(components: np.ndarray, masses: np.ndarray) -> float:
+    """E_sparsity = sqrt( Σ_i Σ_j m_ii ||u_ij|| / (d ||1||_M^2) ) of (7.1) and (7.2).
+
+    ``components`` is (K, n, 3) (real, the l1/l2 group norm) or (K, n, 4) (quaternion modulus).
+    """
+    c = np.asarray(components, dtype=float)
+    norms = np.sqrt((c**2).sum(axis=-1))  # (K, n)
+    m = np.asarray(masses, dtype=float)
+    return float(np.sqrt((norms @ m).sum() / (c.shape[0] * m.sum())))
+
+
+class SPLOCS(_SparseComponents):
+    """Sparse localized deformation components (thesis 5.1, 5.3; Neumann et al. 2013).
+
+    Parameters
+    ----------
+    n_components : int
+        Number K of components.
+    sparsity : float
+        λ of (5.4) (plain and combined) or λ2 of (5.12) (with ``support_maps=False``).
+    laplacian : None, "auto" or float
+        λ1 of the cotangent Laplacian term (5.12); "auto" is n / 250 (section 7.1).
+    support_maps : bool
+        Use the spatially varying strengths Λ of (5.5) in the optimization.
+    d_min, d_max : float
+        Geodesic distances of (5.5), in the units of the [-0.5, 0.5] box.
+    rho : float
+        ADMM penalty ρ.
+    n_iter, n_admm_iter : int
+        Outer iterations (weights, support maps, components) and ADMM iterations per outer one.
+    rest_shape : "first", "mean" or int
+        The rest shape subtracted from the frames (5.3).
+    init : "greedy" or "random"
+        Algorithm 3, or entries uniform in [-1, 1] (seeded by ``random_state``).
+    scale_to_box, normalize : bool
+        The preprocessing of section 5.6 (box scaling; division by the standard deviation).
+
+    Attributes
+    ----------
+    components_ : ndarray (K, n, 3)
+        Sparse displacement components in input units, sorted by their contribution.
+    weights_ : ndarray (frames, K)
+        Weights of the training frames, each component's max |w| = 1 (5.2).
+    rest_shape_ : ndarray (n, 3)
+    history_ : list of dict
+        After the initialization, every weight update and every ADMM iteration: ``data``,
+        ``sparsity``, ``laplacian`` and ``total`` (the objective in normalized units),
+        ``iteration``, ``outer`` and ``phase``.
+    centres_ : ndarray (K,)
+        Each component's support centre (the vertex of largest displacement).
+    regularization_ : ndarray (n, K)
+        The final sparsity strengths: Λ of (5.5) with support maps, else λ everywhere.
+    scale_, offset_, std_ : the preprocessing (box scale, box centre, standard deviation).
+    """
+
+
+class QSPLOCS(_SparseComponents):
+    """Quaternion sparse localized deformation components (thesis 5.2, 5.4).
+
+    Every vertex is a pure quaternion, components and weights are quaternion, the sparsity term
+    is the quaternion l1 norm of (5.7) (λ2 of (5.20) with the Laplacian).  Parameters as for
+    :class:`SPLOCS`; ``init="random"`` draws uniform unit quaternions.
+
+    Attributes
+    ----------
+    components_ : ndarray (K, n, 4)
+        Quaternion components (w, x, y, z) in input units.
+    weights_ : ndarray (frames, K, 4)
+        Quaternion weights, max |w_i| = 1 per component.
+    """
+
+    _algebra = QuaternionAlgebra()
+    floats_per_vertex = 4

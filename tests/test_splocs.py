@@ -1,0 +1,162 @@
+"""The sparse methods of thesis chapter 5 on synthetic meshes with planted localized deformations."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from qcore import QArray
+from qcore.evaluation import error_curve
+from qcore.methods import SPARSE_METHODS, make_estimator
+from qcore.operators import cotangent_laplacian
+from qcore.quaternion import pure
+from qcore.splocs import QSPLOCS, SPLOCS
+from qcore.synthetic import planted_deformations
+
+METHODS = sorted(SPARSE_METHODS)
+
+
+@pytest.fixture(scope="module")
+def planted():
+    v, faces, masks = planted_deformations(40, regions=3, support_radius=0.3, direction="random", seed=0)
+    return v, faces, masks
+
+
+@pytest.fixture(scope="module")
+def fitted(planted):
+    v, faces, _ = planted
+    return {name: make_estimator(name, 3, {"random_state": 0}).fit(v, faces) for name in METHODS}
+
+
+def energy_fractions(components, masks):
+    """(K, regions): the share of each component's squared norm inside each planted region."""
+    c = (components**2).sum(axis=-1)
+    return np.array([[c[k][m].sum() / c[k].sum() for m in masks] for k in range(len(c))])
+
+
+@pytest.mark.parametrize("name", METHODS)
+def test_planted_supports_are_recovered(fitted, planted, name):
+    _, _, masks = planted
+    frac = energy_fractions(fitted[name].components_, masks)
+    best = frac.max(axis=1)
+    assert np.all(best > 0.95), f"components spill out of the planted regions: {np.round(frac, 3)}"
+    assert sorted(frac.argmax(axis=1)) == [0, 1, 2], "every planted region gets its own component"
+
+
+@pytest.mark.parametrize("name", METHODS)
+def test_admm_never_raises_the_objective(fitted, name):
+    h = fitted[name].history_
+    for prev, cur in zip(h, h[1:]):
+        if prev["phase"] == cur["phase"] == "admm" and prev["outer"] == cur["outer"]:
+            assert cur["total"] <= prev["total"] * (1 + 1e-9) + 1e-12, (prev, cur)
+    assert h[-1]["total"] < h[0]["total"]
+
+
+@pytest.mark.parametrize("name", METHODS)
+def test_history_is_the_minimized_objective(fitted, planted, name):
+    """Recompute the objective of (5.1)/(5.6)/(5.12)/(5.20) from the returned model, independently."""
+    v, faces, _ = planted
+    m = fitted[name]
+    box, std = m.scale_, m.std_
+    Y = (v - m.rest_shape_[None]) * box / std
+    U = m.components_ * box / std  # (K, n, 3|4) in normalized units
+    if isinstance(m, QSPLOCS):
+        Uq = QArray.from_array(U).T  # (n, K)
+        Wq = QArray.from_array(m.weights_).T  # (K, f)
+        data = (pure(Y).T - Uq @ Wq).norm2().sum()
+    else:
+        data = ((Y - np.einsum("fk,knc->fnc", m.weights_, U)) ** 2).sum()
+    norms = np.sqrt((U**2).sum(axis=-1)).T  # (n, K)
+    sparsity = (m.regularization_ * norms).sum()
+    lap = 0.0
+    if m.laplacian_weight_:
+        L = cotangent_laplacian((m.rest_shape_ - m.offset_) * box, faces)
+        lap = 0.5 * m.laplacian_weight_ * sum(float(np.vdot(U[k], L @ U[k])) for k in range(len(U)))
+    last = m.history_[-1]
+    np.testing.assert_allclose([last["data"], last["sparsity"], last["laplacian"]], [data, sparsity, lap], rtol=1e-8, atol=1e-9)
+    np.testing.assert_allclose(last["total"], data + sparsity + lap, rtol=1e-8)
+
+
+@pytest.mark.parametrize("cls", [SPLOCS, QSPLOCS])
+def test_seeded_runs_are_reproducible_and_random_init_is_finite(planted, cls):
+    v, faces, _ = planted
+    a = cls(4, init="random", random_state=7, n_iter=2).fit(v, faces)
+    b = cls(4, init="random", random_state=7, n_iter=2).fit(v, faces)
+    c = cls(4, init="random", random_state=8, n_iter=2).fit(v, faces)
+    np.testing.assert_array_equal(a.components_, b.components_)
+    np.testing.assert_array_equal(a.weights_, b.weights_)
+    assert np.isfinite(a.components_).all() and np.isfinite(a.weights_).all()
+    assert not np.allclose(a.components_, c.components_)
+
+
+@pytest.mark.parametrize("name", METHODS)
+def test_weights_satisfy_the_constraint_and_projection_is_least_squares(fitted, planted, name):
+    v, _, _ = planted
+    m = fitted[name]
+    w = m.weights_
+    peak = np.sqrt((w**2).sum(axis=-1)).max(axis=0) if w.ndim == 3 else np.abs(w).max(axis=0)
+    np.testing.assert_allclose(peak[peak > 0], 1.0)  # max |w_i| = 1 (5.2)
+    lsq = m.transform(v)
+    err = ((m.inverse_transform(lsq) - v) ** 2).sum()
+    assert err <= ((m.inverse_transform(w) - v) ** 2).sum() + 1e-12
+    rng = np.random.default_rng(0)
+    for _ in range(5):
+        assert err <= ((m.inverse_transform(lsq + 1e-4 * rng.standard_normal(lsq.shape)) - v) ** 2).sum()
+    curve = error_curve(m, v)
+    assert curve.shape == (3,) and np.all(np.diff(curve) <= 1e-12)
+
+
+def test_quaternion_components_beat_real_ones_on_rotations():
+    """Rotating parts: QSPLOCS reconstructs a twisting tube better than SPLOCS at the same K."""
+    from qcore.synthetic import articulated_tube
+
+    v, faces = articulated_tube(30, n_around=12, n_along=24, joints=2, seed=3)
+    q = QSPLOCS(4, random_state=0).fit(v, faces)
+    r = SPLOCS(4, random_state=0).fit(v, faces)
+    assert error_curve(q, v)[-1] < error_curve(r, v)[-1]
+
+
+def test_laplacian_variants_are_smoother(planted):
+    v, faces, _ = planted
+    def energy(m):
+        L = cotangent_laplacian(m.rest_shape_, faces)
+        U = m.components_
+        return sum(float(np.vdot(U[k], L @ U[k])) for k in range(len(U)))
+    for plain, lap in (("splocs", "splocs_lap"), ("qsplocs", "qsplocs_lap")):
+        a = make_estimator(plain, 3, {"random_state": 0}).fit(v, faces)
+        b = make_estimator(lap, 3, {"random_state": 0, "laplacian": 50.0}).fit(v, faces)
+        assert energy(b) < energy(a)
+
+
+@pytest.mark.parametrize("kwargs, message", [
+    ({"n_components": 0}, "n_components"),
+    ({"sparsity": -1.0}, "sparsity"),
+    ({"d_min": 0.7, "d_max": 0.6}, "d_min"),
+    ({"rho": 0}, "rho"),
+    ({"laplacian": "lots"}, "laplacian"),
+    ({"init": "magic"}, "init"),
+    ({"rest_shape": "middle"}, "rest_shape"),
+    ({"n_admm_iter": 0}, "n_admm_iter"),
+])
+def test_bad_parameters_are_rejected(planted, kwargs, message):
+    v, faces, _ = planted
+    params = {"n_components": 3, **kwargs}
+    with pytest.raises(ValueError, match=message):
+        SPLOCS(**params).fit(v, faces)
+
+
+def test_inputs_are_validated(planted):
+    v, faces, _ = planted
+    with pytest.raises(ValueError, match="faces"):
+        SPLOCS(3).fit(v, None)
+    with pytest.raises(ValueError, match="rest_shape frame index"):
+        SPLOCS(3, rest_shape=99).fit(v, faces)
+    m = SPLOCS(3, n_iter=1).fit(v, faces)
+    with pytest.raises(ValueError, match="vertices"):
+        m.transform(v[:, :10])
+    with pytest.raises(ValueError, match="weights"):
+        m.inverse_transform(np.zeros((2, 5)))
+    with pytest.raises(ValueError, match="energy fraction"):
+        make_estimator("splocs", 0.9)
+    with pytest.raises(ValueError, match="unknown parameter"):
+        make_estimator("splocs", 3, {"laplacian": 1.0})
