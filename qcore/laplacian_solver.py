@@ -25,9 +25,11 @@ class LaplacianSolver:
         self.rho = float(rho)
         self._cholesky = SparseCholesky(self.weighted + self.rho * sp.identity(n, format="csr"))
 
-    def solve(self, X: np.ndarray) -> np.ndarray:
-        """ρ (λ1 L + ρ I)^-1 X for a real (n, k) array X."""
-        return self._cholesky.solve(X) * self.rho
+    def solve(self, X: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+        """ρ (λ1 L + ρ I)^-1 X for a real (n, k) array X (into ``out`` if given)."""
+        out = self._cholesky.solve(X, out=out)
+        out *= self.rho
+        return out
 
     def energy(self, C: np.ndarray) -> float:
         """(λ1 / 2) tr(C^T L C) for real columns C (n, k): the Laplacian term of (5.12)/(5.20)."""

@@ -71,16 +71,25 @@ class RealAlgebra:
         return float(np.vdot(A, B))
 
     @staticmethod
-    def norms(X) -> np.ndarray:
+    def groups(X) -> np.ndarray:
+        """A (n, 3, m) view: axis 1 runs over the group of entry (vertex i, column j)."""
+        return X.reshape(X.shape[0] // 3, 3, X.shape[1])
+
+    @classmethod
+    def norms(cls, X) -> np.ndarray:
         """Group norms ||x_ij||_2 of the xyz triplets, (n, m)."""
-        G = X.reshape(X.shape[0] // 3, 3, X.shape[1])
+        G = cls.groups(X)
         return np.sqrt(np.einsum("icm,icm->im", G, G))
 
-    @staticmethod
-    def scale_groups(X, s):
+    @classmethod
+    def scale_groups(cls, X, s):
         """Every group (vertex i, column j) times the real s_ij."""
-        n3, m = X.shape
-        return (X.reshape(n3 // 3, 3, m) * s[:, None, :]).reshape(n3, m)
+        return (cls.groups(X) * s[:, None, :]).reshape(X.shape)
+
+    @staticmethod
+    def rmul_matrix(S) -> np.ndarray:
+        """The real matrix M with X S = X @ M for big X."""
+        return S
 
     @staticmethod
     def vertex_energy(R) -> np.ndarray:
@@ -241,15 +250,24 @@ class QuaternionAlgebra:
         return float(np.vdot(A, B))
 
     @staticmethod
-    def norms(X) -> np.ndarray:
+    def groups(X) -> np.ndarray:
+        """A (n, 4, m) view: axis 1 runs over the four real parts of entry (i, j)."""
+        return X.reshape(X.shape[0], 4, -1)
+
+    @classmethod
+    def norms(cls, X) -> np.ndarray:
         """Moduli |x_ij| (the l1 groups of 5.7), (n, m)."""
-        G = X.reshape(X.shape[0], 4, -1)
+        G = cls.groups(X)
         return np.sqrt(np.einsum("ipm,ipm->im", G, G))
 
+    @classmethod
+    def scale_groups(cls, X, s):
+        return (cls.groups(X) * s[:, None, :]).reshape(X.shape)
+
     @staticmethod
-    def scale_groups(X, s):
-        n, m4 = X.shape
-        return (X.reshape(n, 4, m4 // 4) * s[:, None, :]).reshape(n, m4)
+    def rmul_matrix(S: QArray) -> np.ndarray:
+        """The real matrix rho(S) with X S = X @ rho(S) for big X."""
+        return right_representation(S)
 
     @staticmethod
     def vertex_energy(R) -> np.ndarray:

@@ -219,7 +219,8 @@ class _SparseComponents:
         The K x K system (2 W W* + ρ I), or (2 W W* + 2ρ I) with the Laplacian, is factorized
         once (a quaternion Cholesky for QSPLOCS) and its inverse applied in every U-step; the
         constant part 2 Y W* (...)^-1 of the U-step is formed once.  ``V + U - D`` is kept as
-        ``(U + V) - D`` so each dual update reuses the proximal operator's argument.
+        ``(U + V) - D`` so each dual update reuses the proximal operator's argument.  The large
+        matrices live in preallocated buffers: every step is a GEMM or an in-place pass.
         """
         A = self._algebra
         rho = float(self.rho)
@@ -228,34 +229,45 @@ class _SparseComponents:
         system = W @ A.adj(W) * 2.0 + A.eye(K) * (2.0 * rho if lap is not None else rho)
         inv = A.inv_spd(system)
         fixed = A.rmul(state["ywt"] * 2.0, inv)
-        step = inv * rho
+        step = A.rmul_matrix(inv * rho)
         threshold = state["strength"] / rho
-        D, VD = U, U * 0.0
-        E, VE = U, U * 0.0
+        T, X = np.empty_like(U), np.empty_like(U)
+        D, VD = U.copy(), np.zeros_like(U)
+        U = np.empty_like(U)
+        if lap is None:
+            for _ in range(int(self.n_admm_iter)):
+                np.subtract(D, VD, out=T)
+                np.matmul(T, step, out=U)
+                U += fixed  # (5.10)
+                np.add(U, VD, out=X)
+                norms = self._prox(X, threshold, out=D)  # (5.11), or the l1/l2 group prox for SPLOCS
+                np.subtract(X, D, out=VD)
+                self._record("admm", D, W, state, norms)
+            return D
+        E, VE, XE = D.copy(), np.zeros_like(U), np.empty_like(U)
         for _ in range(int(self.n_admm_iter)):
-            if lap is None:
-                U = fixed + A.rmul(D - VD, step)  # (5.10)
-                XD = U + VD
-                D, norms = self._prox(XD, threshold)  # (5.11), or the l1/l2 group prox for SPLOCS
-                VD = XD - D
-                sparse = D
-            else:
-                U = fixed + A.rmul(D - VD + E - VE, step)  # (5.16) / (5.22)
-                XD, XE = U + VD, U + VE
-                D = A.from_columns(lap.solve(A.columns(XD)), K)  # (5.18)
-                E, norms = self._prox(XE, threshold)  # (5.19) / (5.23)
-                VD, VE = XD - D, XE - E
-                sparse = E
-            self._record("admm", sparse, W, state, norms)
-        return sparse
+            np.subtract(D, VD, out=T)
+            T += E
+            T -= VE
+            np.matmul(T, step, out=U)
+            U += fixed  # (5.16) / (5.22)
+            np.add(U, VD, out=X)
+            np.add(U, VE, out=XE)
+            lap.solve(A.columns(X), out=A.columns(D))  # (5.18)
+            norms = self._prox(XE, threshold, out=E)  # (5.19) / (5.23)
+            np.subtract(X, D, out=VD)
+            np.subtract(XE, E, out=VE)
+            self._record("admm", E, W, state, norms)
+        return E
 
-    def _prox(self, X, threshold):
-        """Group soft-threshold (1 - t / |x|)_+ x of (5.11)/(5.19)/(5.23); returns it and its group norms."""
+    def _prox(self, X, threshold, out):
+        """Group soft-threshold (1 - t / |x|)_+ x of (5.11)/(5.19)/(5.23) into ``out``; returns out's group norms."""
         A = self._algebra
         norms = A.norms(X)
         with np.errstate(divide="ignore", invalid="ignore"):
             s = np.where(norms > 0, np.clip(1.0 - threshold / norms, 0.0, None), 0.0)
-        return A.scale_groups(X, s), s * norms
+        np.multiply(A.groups(X), s[:, None, :], out=A.groups(out))
+        return s * norms
 
     # ------------------------------------------------------------------ fit
     def fit(self, vertices, faces, progress=None):
