@@ -1,0 +1,99 @@
+"""The quaternion Hermitian eigendecomposition (4.3, 4.7) against independent computations."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from qcore.qlinalg import qeigh, qeigvalsh
+from qcore.qsvd import qsvd
+from qcore.quaternion import QArray, real_representation
+
+
+def random_q(rng, shape):
+    return QArray.from_array(rng.standard_normal(shape + (4,)))
+
+
+def hermitian_with_spectrum(rng, values):
+    """V diag(values) V* with V a random quaternion unitary."""
+    n = len(values)
+    _, V = qeigh((lambda Y: Y.H @ Y)(random_q(rng, (n + 2, n))))
+    return (V * np.asarray(values, dtype=float)) @ V.H
+
+
+def orthonormality_error(U):
+    G = U.H @ U
+    return max(np.abs(G.z1 - np.eye(G.shape[0])).max(), np.abs(G.z2).max())
+
+
+def residual(H, w, U):
+    R = H @ U - U * w
+    return max(np.abs(R.z1).max(), np.abs(R.z2).max())
+
+
+@pytest.mark.parametrize("n", [1, 2, 7, 40])
+def test_random_hermitian(rng, n):
+    Y = random_q(rng, (n + 3, n))
+    H = Y.H @ Y
+    w, U = qeigh(H)
+    assert np.all(np.diff(w) <= 1e-12)
+    assert orthonormality_error(U) < 1e-12
+    assert residual(H, w, U) < 1e-10 * max(1.0, w[0])
+    # the 4x4 real representation has the same eigenvalues, each four times
+    real = np.sort(np.linalg.eigvalsh(real_representation(H)))[::-1]
+    np.testing.assert_allclose(real[::4], w, rtol=1e-10, atol=1e-10)
+    np.testing.assert_allclose(qeigvalsh(H), w, rtol=1e-10, atol=1e-10)
+
+
+def test_eigenvalues_are_squared_singular_values(rng):
+    Y = random_q(rng, (12, 9))
+    w, _ = qeigh(Y.H @ Y)
+    _, s, _ = qsvd(Y)
+    np.testing.assert_allclose(w, s**2, rtol=1e-10)
+
+
+@pytest.mark.parametrize("values", [
+    [5, 5, 5, 3, 3, 1, 1, 1, 1, 0.5, 0, 0],
+    [2.0] * 8,
+    [4, 4, 0, 0, 0, 0],
+])
+def test_repeated_eigenvalues_give_an_orthonormal_basis(rng, values):
+    H = hermitian_with_spectrum(rng, values)
+    w, U = qeigh(H)
+    np.testing.assert_allclose(w, sorted(values, reverse=True), atol=1e-10)
+    assert orthonormality_error(U) < 1e-12
+    assert residual(H, w, U) < 1e-10
+    # the projector on a repeated eigenvalue's eigenspace is the one H defines
+    top = np.isclose(w, max(values))
+    P = U[:, np.flatnonzero(top)] @ U[:, np.flatnonzero(top)].H
+    assert (P @ P).allclose(P, atol=1e-10)
+
+
+def test_top_k_matches_the_full_decomposition(rng):
+    H = hermitian_with_spectrum(rng, np.linspace(10, 1, 30))
+    w, U = qeigh(H)
+    wk, Uk = qeigh(H, k=5)
+    np.testing.assert_allclose(wk, w[:5], rtol=1e-12)
+    Pa, Pb = U[:, :5] @ U[:, :5].H, Uk @ Uk.H
+    assert Pa.allclose(Pb, atol=1e-10)
+
+
+def test_top_k_with_a_cluster_across_the_cut(rng):
+    """k = 3 cuts a triple eigenvalue: the returned vectors still lie in its eigenspace."""
+    values = [9, 7, 7, 7, 2, 1, 1, 0.5] + [0.1] * 12
+    H = hermitian_with_spectrum(rng, values)
+    w, U = qeigh(H, k=3)
+    np.testing.assert_allclose(w, [9, 7, 7], atol=1e-10)
+    assert orthonormality_error(U) < 1e-12
+    assert residual(H, w, U) < 1e-10
+
+
+def test_rejects_non_hermitian_and_bad_k(rng):
+    A = random_q(rng, (4, 4))
+    with pytest.raises(ValueError, match="Hermitian"):
+        qeigh(A)
+    H = A.H @ A
+    with pytest.raises(ValueError, match="k must be"):
+        qeigh(H, k=5)
+    with pytest.raises(ValueError, match="square"):
+        qeigh(random_q(rng, (3, 4)))
