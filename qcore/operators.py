@@ -333,12 +333,14 @@ class HeatGeodesics:
             u = 0.5 * (u + ud)
 
         # 2. normalized negative gradient per face (stable norm: divide by the max entry first)
-        g = (self._G @ u).reshape(3, m, K)
-        ma = np.abs(g).max(axis=0)
-        safe = np.where(ma > 0, ma, 1.0)
-        norm = ma * np.sqrt(((g / safe) ** 2).sum(axis=0))
-        ok = (ma > 0) & (norm > 0) & np.isfinite(norm)
-        X = np.where(ok, -g / np.where(ok, norm, 1.0), 0.0)
+        X = np.asarray(self._G @ u).reshape(3, m, K)
+        ma = np.abs(X).max(axis=0)
+        flat = ma == 0
+        ma[flat] = 1.0
+        X /= ma  # scaled into [-1, 1] first, so that squaring cannot underflow or overflow
+        norm = np.sqrt(np.einsum("cmk,cmk->mk", X, X))
+        norm[flat] = 1.0
+        X /= -norm  # X = -grad u / |grad u|, zero where the gradient vanishes
 
         # 3. Poisson, all sources at once
         rhs = self._GtA @ X.reshape(3 * m, K)

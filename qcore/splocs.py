@@ -44,6 +44,25 @@ def _support_strengths(distances: np.ndarray, d_min: float, d_max: float, lam: f
     return lam * np.clip((distances.T - d_min) / (d_max - d_min), 0.0, 1.0)
 
 
+class _DistanceFields:
+    """Geodesic distance fields from centre vertices (5.5), each solved once per fit.
+
+    Centres rarely move between outer iterations, so a field is kept per centre vertex and
+    only new centres are solved, all of them together against the precomputed factorizations.
+    """
+
+    def __init__(self, geodesics: HeatGeodesics):
+        self._geodesics = geodesics
+        self._rows: dict[int, np.ndarray] = {}
+
+    def __call__(self, centres) -> np.ndarray:
+        centres = [int(c) for c in np.atleast_1d(centres)]
+        missing = [c for c in dict.fromkeys(centres) if c not in self._rows]
+        if missing:
+            self._rows.update(zip(missing, self._geodesics.distances(np.array(missing))))
+        return np.stack([self._rows[c] for c in centres])
+
+
 class _SparseComponents:
     """The alternating optimization shared by :class:`SPLOCS` and :class:`QSPLOCS`."""
 
@@ -177,7 +196,7 @@ class _SparseComponents:
             if peak <= 0:
                 break  # nothing left to explain
             w = w / peak  # the constraint (5.2)
-            support = 1.0 - _support_strengths(geo.distances([j]), self.d_min, self.d_max, lam) / lam
+            support = 1.0 - _support_strengths(geo([j]), self.d_min, self.d_max, lam) / lam
             col = A.scale_groups(A.cross(R, w) / float(np.sum(A.modulus(w) ** 2)), support)  # line 6
             R = R - A.rmul(col, w)  # line 7
             A.set_column(U, i, col)
@@ -210,7 +229,7 @@ class _SparseComponents:
         norms = self._algebra.norms(U)
         alive = norms.max(axis=0) > 0
         centres = np.where(alive, norms.argmax(axis=0), centres)
-        state["strength"] = _support_strengths(geo.distances(centres), self.d_min, self.d_max, float(self.sparsity))
+        state["strength"] = _support_strengths(geo(centres), self.d_min, self.d_max, float(self.sparsity))
         return centres
 
     def _admm(self, U, W, state):
@@ -264,10 +283,13 @@ class _SparseComponents:
         """Group soft-threshold (1 - t / |x|)_+ x of (5.11)/(5.19)/(5.23) into ``out``; returns out's group norms."""
         A = self._algebra
         norms = A.norms(X)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            s = np.where(norms > 0, np.clip(1.0 - threshold / norms, 0.0, None), 0.0)
+        s = np.maximum(norms, np.finfo(float).tiny)
+        np.divide(threshold, s, out=s)
+        np.subtract(1.0, s, out=s)
+        np.maximum(s, 0.0, out=s)  # (1 - t / |x|)_+, and 0 where x = 0
         np.multiply(A.groups(X), s[:, None, :], out=A.groups(out))
-        return s * norms
+        s *= norms
+        return s
 
     # ------------------------------------------------------------------ fit
     def fit(self, vertices, faces, progress=None):
@@ -296,7 +318,7 @@ class _SparseComponents:
         rest_scaled = (rest - offset) * box
 
         Y = A.data(disp)
-        geo = HeatGeodesics(rest_scaled, faces)
+        geo = _DistanceFields(HeatGeodesics(rest_scaled, faces))
         lap_weight = 0.0
         if self.laplacian is not None:
             lap_weight = n / 250.0 if self.laplacian == "auto" else float(self.laplacian)
