@@ -283,7 +283,7 @@ class _SparseComponents:
         """Group soft-threshold (1 - t / |x|)_+ x of (5.11)/(5.19)/(5.23) into ``out``; returns out's group norms."""
         A = self._algebra
         norms = A.norms(X)
-        s = np.maximum(norms, np.finfo(float).tiny)
+        s = np.maximum(norms, 1e-300)  # a floor far below any group norm, far above overflow of t / s
         np.divide(threshold, s, out=s)
         np.subtract(1.0, s, out=s)
         np.maximum(s, 0.0, out=s)  # (1 - t / |x|)_+, and 0 where x = 0
