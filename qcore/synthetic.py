@@ -24,6 +24,9 @@ import math
 
 import numpy as np
 
+from .quaternion import QArray
+from .rigid import rotation_matrices
+
 __all__ = [
     "grid",
     "tube",
@@ -155,15 +158,8 @@ def tube(n_around: int = 16, n_along: int = 20, radius: float = 0.5, length: flo
 
 
 def _quat_to_matrix(q: np.ndarray) -> np.ndarray:
-    w, x, y, z = np.moveaxis(q, -1, 0)
-    return np.stack(
-        [
-            np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
-            np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
-            np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1),
-        ],
-        -2,
-    )
+    """Rotation matrices of unit quaternions given as a (..., 4) array (w, x, y, z)."""
+    return rotation_matrices(QArray.from_array(q))
 
 
 def random_rotations(count: int, seed=None) -> np.ndarray:
