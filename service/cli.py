@@ -2,6 +2,11 @@
 
 ``qshape decompose INPUT --method METHOD (-k K | --energy F) --out DIR`` runs exactly what a job
 runs, without a server (DESIGN.md, "The local CLI").
+
+``qshape serve [--host H] [--port P] [--data-dir DIR]`` runs the HTTP API; with no configuration
+it also runs the worker in-process (embedded mode), with ``QSHAPE_BROKER_URL`` set it only
+enqueues and ``qshape worker`` processes compute.  ``qshape keys create|list|revoke`` manages the
+API keys, ``qshape schema`` writes the OpenAPI document.  Configuration: :mod:`service.settings`.
 """
 
 from __future__ import annotations
@@ -45,6 +50,30 @@ def _positive_int(text: str) -> int:
     return value
 
 
+def _laplacian_value(text: str):
+    if text == "auto":
+        return text
+    try:
+        return float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--laplacian takes 'auto' or a positive number, got {text!r}") from None
+
+
+def _rest_shape_value(text: str):
+    if text in ("first", "mean"):
+        return text
+    try:
+        return int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--rest-shape takes 'first', 'mean' or a frame index, got {text!r}") from None
+
+
+_SPARSE_FLAGS = ("sparsity", "laplacian", "d_min", "d_max", "rho", "n_iter", "n_admm_iter", "rest_shape", "init", "scale_to_box",
+                 "normalize")
+_FLAG_NAMES = {"n_iter": "--iterations", "n_admm_iter": "--admm-iterations", "scale_to_box": "--no-scale-to-box",
+               "normalize": "--no-normalize"}
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="qshape", description="Quaternion shape spaces for mesh sequences.")
     sub = parser.add_subparsers(dest="command", required=True)
@@ -62,15 +91,181 @@ def build_parser() -> argparse.ArgumentParser:
     dec.add_argument("--center", choices=["centroid", "mass", "none"], default="centroid", help="per-frame centring (4.21-4.23)")
     dec.add_argument("--solver", choices=["auto", "snapshots", "covariance"], default="auto", help="pca/qpca eigen solver")
     dec.add_argument("--subtract-mean", action="store_true", help="also subtract the mean frame (default: the first component carries it)")
+    sp = dec.add_argument_group("sparse methods (splocs, qsplocs and their _lap/_combined variants); unset: qcore's defaults")
+    sp.add_argument("--sparsity", type=float, help="λ of (5.4)/(5.7), λ2 of (5.12)/(5.20)")
+    sp.add_argument("--laplacian", type=_laplacian_value, help="λ1 of the *_lap/*_combined methods: a positive number or 'auto'")
+    sp.add_argument("--d-min", type=float, dest="d_min", help="support maps (5.5): distance below which a vertex is free")
+    sp.add_argument("--d-max", type=float, dest="d_max", help="support maps (5.5): distance beyond which the full penalty applies")
+    sp.add_argument("--rho", type=float, help="ADMM penalty parameter")
+    sp.add_argument("--iterations", type=int, dest="n_iter", help="outer iterations (n_iter)")
+    sp.add_argument("--admm-iterations", type=int, dest="n_admm_iter", help="ADMM iterations per outer iteration (n_admm_iter)")
+    sp.add_argument("--rest-shape", type=_rest_shape_value, dest="rest_shape", help="'first', 'mean' or a frame index")
+    sp.add_argument("--init", choices=["greedy", "random"], help="initialization (5.3.1)")
+    sp.add_argument("--no-scale-to-box", action="store_false", dest="scale_to_box", default=None, help="do not scale into the unit box")
+    sp.add_argument("--no-normalize", action="store_false", dest="normalize", default=None, help="do not normalize the displacements")
     dec.add_argument("--out", required=True, help="output folder")
     dec.add_argument("--quiet", action="store_true", help="print nothing but errors")
+
+    srv = sub.add_parser("serve", help="run the HTTP API (and, without QSHAPE_BROKER_URL, its worker in-process)")
+    srv.add_argument("--host", help="address to bind (default 127.0.0.1; beyond loopback only with API keys)")
+    srv.add_argument("--port", type=int, help="port (default 8000)")
+    _data_dir_option(srv)
+
+    wrk = sub.add_parser("worker", help="run a Celery worker for the jobs (needs QSHAPE_BROKER_URL)")
+    wrk.add_argument("-c", "--concurrency", type=_positive_int, help="jobs run at once (default QSHAPE_WORKER_CONCURRENCY or 1)")
+    wrk.add_argument("-P", "--pool", choices=["prefork", "solo", "threads"], default="prefork", help="Celery pool (default prefork)")
+    _data_dir_option(wrk)
+
+    keys = sub.add_parser("keys", help="create, list and revoke API keys")
+    ksub = keys.add_subparsers(dest="keys_command", required=True)
+    kc = ksub.add_parser("create", help="create a key for a tenant and print it (shown only once)")
+    kc.add_argument("--tenant", required=True, help="tenant the key belongs to (created if new)")
+    kc.add_argument("--name", default="", help="a label for the key")
+    _data_dir_option(kc)
+    kl = ksub.add_parser("list", help="list keys (ids, tenants, revocation)")
+    kl.add_argument("--json", action="store_true", help="print JSON")
+    _data_dir_option(kl)
+    kr = ksub.add_parser("revoke", help="revoke a key by its id")
+    kr.add_argument("key_id", help="the key id (the part after 'qsk_', as in `qshape keys list`)")
+    _data_dir_option(kr)
+
+    sch = sub.add_parser("schema", help="write the OpenAPI document of the HTTP API")
+    sch.add_argument("--out", help="file to write (default: stdout)")
+    sch.add_argument("--check", action="store_true", help="exit 1 if --out differs from the generated document")
     return parser
+
+
+def _data_dir_option(p) -> None:
+    p.add_argument("--data-dir", help="where the embedded database, broker and artifacts live (default QSHAPE_DATA_DIR)")
+
+
+def _settings(args, **extra):
+    from service.settings import Settings
+
+    return Settings.from_env(data_dir=getattr(args, "data_dir", None), **extra)
+
+
+def _serve(args) -> int:
+    import uvicorn
+
+    from service import logs
+    from service.app import create_app
+    from service.auth import any_active_keys
+    from service.db import Database
+
+    settings = _settings(args, host=args.host, port=args.port)
+    logs.configure(settings.log_level, settings.log_format)
+    db = Database(settings.resolved_database_url)
+    db.create_all()
+    has_keys = any_active_keys(db)
+    db.dispose()
+    where = f"http://{settings.host}:{settings.port}"
+    if not has_keys and not settings.loopback_only:
+        print(f"qshape: error: refusing to listen on {settings.host}: no API keys are configured. Create one with "
+              f"`qshape keys create --tenant NAME`, or bind to 127.0.0.1.", file=sys.stderr)
+        return 2
+    mode = "embedded (in-process worker)" if settings.embedded else "distributed (jobs go to QSHAPE_BROKER_URL)"
+    print(f"qshape: serving {where} in {mode} mode; data in {settings.data_dir.absolute()}", file=sys.stderr)
+    if not has_keys:
+        print("qshape: no API keys configured: serving without authentication, on loopback only. "
+              "Create keys with `qshape keys create --tenant NAME`.", file=sys.stderr)
+    uvicorn.run(create_app(settings), host=settings.host, port=settings.port, log_config=None, access_log=False,
+                timeout_graceful_shutdown=20)
+    return 0
+
+
+def _worker(args) -> int:
+    import os
+
+    from service import logs
+    from service.db import Database
+    from worker.celery_app import make_celery
+
+    settings = _settings(args, worker_concurrency=args.concurrency)
+    if settings.embedded:
+        print("qshape: error: `qshape worker` needs QSHAPE_BROKER_URL (e.g. redis://localhost:6379/0); "
+              "without it `qshape serve` runs its own worker", file=sys.stderr)
+        return 2
+    logs.configure(settings.log_level, settings.log_format)
+    Database(settings.resolved_database_url).create_all()
+    app = make_celery(settings)
+    app.worker_main([
+        "worker", "--queues", settings.queue, "--concurrency", str(settings.worker_concurrency), "--pool", args.pool,
+        "--hostname", f"qshape-{os.getpid()}@%h", "--loglevel", settings.log_level, "--without-gossip", "--without-mingle",
+    ])
+    return 0
+
+
+def _keys(args) -> int:
+    from service.auth import create_key, list_keys, revoke_key
+    from service.db import Database
+
+    settings = _settings(args)
+    db = Database(settings.resolved_database_url)
+    db.create_all()
+    if args.keys_command == "create":
+        key_id, key = create_key(db, args.tenant, args.name)
+        print(f"qshape: created key {key_id} for tenant {args.tenant!r}; it is shown only now:", file=sys.stderr)
+        print(key)
+    elif args.keys_command == "list":
+        rows = list_keys(db)
+        if args.json:
+            print(json.dumps(rows, indent=2))
+        else:
+            print(f"{'id':<14}{'tenant':<24}{'name':<20}{'created':<30}revoked")
+            for r in rows:
+                print(f"{r['id']:<14}{r['tenant']:<24}{r['name']:<20}{r['created_at']:<30}{r['revoked_at'] or '-'}")
+    else:
+        revoke_key(db, args.key_id)
+        print(f"qshape: revoked key {args.key_id}", file=sys.stderr)
+    db.dispose()
+    return 0
+
+
+def openapi_document() -> str:
+    """The OpenAPI document of the app, as committed in api-schema/openapi.json."""
+    from service.app import create_app
+    from service.settings import Settings
+
+    app = create_app(Settings(data_dir="/nonexistent-qshape-schema", log_format="text"))
+    return json.dumps(app.openapi(), indent=2, sort_keys=True) + "\n"
+
+
+def _schema(args) -> int:
+    from pathlib import Path
+
+    text = openapi_document()
+    if args.out is None:
+        sys.stdout.write(text)
+        return 0
+    out = Path(args.out)
+    if args.check:
+        if not out.exists() or out.read_text() != text:
+            print(f"qshape: {out} is out of date; run `qshape schema --out {out}`", file=sys.stderr)
+            return 1
+        return 0
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(text)
+    return 0
 
 
 def _decompose(args) -> int:
     from worker.pipeline import DecompositionSpec, decompose
 
-    params = {"solver": args.solver, "mass": args.mass, "center": args.center, "subtract_mean": args.subtract_mean}
+    from qcore.methods import SPARSE_METHODS
+
+    sparse = {k: getattr(args, k) for k in _SPARSE_FLAGS if getattr(args, k) is not None}
+    if args.method in SPARSE_METHODS:
+        dense = [f for f, given in (("--solver", args.solver != "auto"), ("--mass", args.mass is not None),
+                                    ("--center", args.center != "centroid"), ("--subtract-mean", args.subtract_mean)) if given]
+        if dense:
+            raise ValueError(f"{', '.join(dense)}: not parameters of {args.method}")
+        params = sparse
+    else:
+        if sparse:
+            flags = ", ".join(_FLAG_NAMES.get(k, "--" + k.replace("_", "-")) for k in sparse)
+            raise ValueError(f"{flags}: parameters of the sparse methods, not of {args.method}")
+        params = {"solver": args.solver, "mass": args.mass, "center": args.center, "subtract_mean": args.subtract_mean}
     spec = DecompositionSpec(args.method, n_components=args.n_components, energy=args.energy, folds=args.folds, seed=args.seed, params=params)
     spec.estimator()  # validate parameters before reading the input
     sequence = load_sequence(args.input)
@@ -97,8 +292,23 @@ def main(argv=None) -> int:
     try:
         if args.command == "decompose":
             return _decompose(args)
+        if args.command == "serve":
+            return _serve(args)
+        if args.command == "worker":
+            return _worker(args)
+        if args.command == "keys":
+            return _keys(args)
+        if args.command == "schema":
+            return _schema(args)
     except (MeshSequenceError, ValueError) as exc:
         print(f"qshape: error: {exc}", file=sys.stderr)
+        return 2
+    except Exception as exc:
+        from sqlalchemy.exc import SQLAlchemyError
+
+        if not isinstance(exc, SQLAlchemyError):
+            raise
+        print(f"qshape: error: cannot use the database: {str(exc).splitlines()[0]}", file=sys.stderr)
         return 2
     parser.error(f"unknown command {args.command}")
     return 2

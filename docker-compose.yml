@@ -1,0 +1,86 @@
+# qshape as a service: the API, any number of workers, Redis as the broker, PostgreSQL for the
+# records, and one volume that the API and every worker share for datasets and artifacts.
+#
+#   docker compose build
+#   docker compose run --rm api qshape keys create --tenant me   # prints the API key once
+#   docker compose up -d --scale worker=4
+#
+# The API refuses to listen beyond loopback until a key exists. Set QSHAPE_DB_PASSWORD to
+# something other than the default before exposing the database.
+
+x-qshape-env: &qshape-env
+  QSHAPE_DATA_DIR: /data
+  QSHAPE_BROKER_URL: redis://redis:6379/0
+  QSHAPE_DATABASE_URL: postgresql+psycopg2://qshape:${QSHAPE_DB_PASSWORD:-qshape}@postgres:5432/qshape
+  QSHAPE_LOG_FORMAT: json
+  QSHAPE_LEASE_SECONDS: "30"
+  QSHAPE_VISIBILITY_TIMEOUT: "60"
+
+x-qshape-depends: &qshape-depends
+  redis:
+    condition: service_healthy
+  postgres:
+    condition: service_healthy
+
+services:
+  api:
+    build: .
+    image: qshape:latest
+    command: ["qshape", "serve", "--host", "0.0.0.0", "--port", "8000"]
+    environment: *qshape-env
+    ports:
+      - "8000:8000"
+    volumes:
+      - artifacts:/data
+    depends_on: *qshape-depends
+    healthcheck:
+      test: ["CMD", "python", "-c", "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8000/readyz', timeout=3)"]
+      interval: 10s
+      timeout: 5s
+      retries: 3
+    restart: unless-stopped
+
+  worker:
+    build: .
+    image: qshape:latest
+    command: ["qshape", "worker", "--concurrency", "1"]
+    environment: *qshape-env
+    volumes:
+      - artifacts:/data
+    depends_on: *qshape-depends
+    deploy:
+      replicas: 2
+    stop_grace_period: 2m
+    restart: unless-stopped
+
+  redis:
+    image: redis:7-alpine
+    command: ["redis-server", "--appendonly", "yes"]
+    volumes:
+      - redisdata:/data
+    healthcheck:
+      test: ["CMD", "redis-cli", "ping"]
+      interval: 5s
+      timeout: 3s
+      retries: 10
+    restart: unless-stopped
+
+  postgres:
+    image: postgres:16-alpine
+    environment:
+      POSTGRES_USER: qshape
+      POSTGRES_PASSWORD: ${QSHAPE_DB_PASSWORD:-qshape}
+      POSTGRES_DB: qshape
+    volumes:
+      - pgdata:/var/lib/postgresql/data
+    healthcheck:
+      test: ["CMD-SHELL", "pg_isready -U qshape -d qshape"]
+      interval: 5s
+      timeout: 3s
+      retries: 10
+    restart: unless-stopped
+
+volumes:
+  artifacts: {}
+  pgdata: {}
+  redisdata: {}

@@ -1,0 +1,124 @@
+"""The FastAPI app: ``create_app(settings)``.
+
+Creating the app touches nothing (the OpenAPI schema is generated from it); starting it (the
+lifespan) creates the tables and the store folders and, in embedded mode, starts the in-process
+worker, which stops again -- handing its running job back to the queue -- when the app stops.
+"""
+
+from __future__ import annotations
+
+import logging
+import re
+import secrets
+import time
+from contextlib import asynccontextmanager
+
+from fastapi import FastAPI
+from starlette.concurrency import run_in_threadpool
+
+import qcore
+from worker.celery_app import make_celery
+
+from .deps import Services
+from .errors import install_handlers
+from .logs import bind, log_event
+from .metrics import Metrics
+from .routes import datasets, health, jobs
+from .settings import Settings
+
+__all__ = ["create_app"]
+
+log = logging.getLogger("qshape.api")
+
+DESCRIPTION = """Quaternion shape spaces for mesh sequences, over HTTP.
+
+Upload a mesh sequence (`POST /v1/datasets`), start a decomposition (`POST /v1/jobs`), poll it
+(`GET /v1/jobs/{id}`) and download its artifacts (`GET /v1/jobs/{id}/artifacts/{name}`): the
+same `result.json` and `weights.npy` that `qshape decompose` writes. Authenticate with
+`Authorization: Bearer <API key>` (keys come from `qshape keys create`). Every error answers
+`{"detail": ..., "errors": [{"field", "message", "type"}]}`.
+"""
+
+_JOB_IN_PATH = re.compile(r"/v1/jobs/(job_[0-9a-f]+)")
+
+
+class _RequestContext:
+    """Pure ASGI middleware: a request id, the job id in logs, one access log line and the HTTP metrics."""
+
+    def __init__(self, app, services: Services):
+        self.app, self.svc = app, services
+
+    async def __call__(self, scope, receive, send):
+        if scope["type"] != "http":
+            return await self.app(scope, receive, send)
+        headers = dict(scope.get("headers") or [])
+        rid = headers.get(b"x-request-id", b"").decode("latin-1")[:64] or secrets.token_hex(8)
+        m = _JOB_IN_PATH.match(scope.get("path", ""))
+        status = {"code": 500}
+
+        async def send_wrapper(message):
+            if message["type"] == "http.response.start":
+                status["code"] = message["status"]
+                message.setdefault("headers", [])
+                message["headers"] = list(message["headers"]) + [(b"x-request-id", rid.encode("latin-1"))]
+            await send(message)
+
+        t0 = time.perf_counter()
+        with bind(request_id=rid, job_id=m.group(1) if m else None):
+            try:
+                await self.app(scope, receive, send_wrapper)
+            finally:
+                seconds = time.perf_counter() - t0
+                route = getattr(scope.get("route"), "path", None) or "unmatched"
+                self.svc.metrics.observe(scope.get("method", ""), route, status["code"], seconds)
+                if route not in ("/healthz", "/metrics"):
+                    log_event(log, "request", logging.INFO, method=scope.get("method"), path=scope.get("path"),
+                              status=status["code"], duration_ms=round(seconds * 1000, 2))
+
+
+def _start(svc: Services) -> None:
+    svc.db.create_all()
+    svc.store.ensure()
+    svc.store.clean_tmp()
+    if svc.settings.embedded:
+        from worker.embedded import EmbeddedWorker
+
+        svc.embedded_worker = EmbeddedWorker(svc.celery, svc.settings.queue)
+        svc.embedded_worker.start()
+    log_event(log, "api_started", mode="embedded" if svc.settings.embedded else "distributed",
+              database=_redact(svc.settings.resolved_database_url), store=str(svc.store.root))
+
+
+def _stop(svc: Services) -> None:
+    if svc.embedded_worker is not None:
+        svc.embedded_worker.stop()
+        svc.embedded_worker = None
+    svc.db.dispose()
+
+
+def _redact(url: str) -> str:
+    return re.sub(r"//([^:/@]+):[^@]+@", r"//\1:***@", url)
+
+
+def create_app(settings: Settings | None = None) -> FastAPI:
+    settings = settings or Settings.from_env()
+    celery = make_celery(settings)
+    runtime = celery.qshape_runtime
+    svc = Services(settings=settings, db=runtime.db, store=runtime.store, runtime=runtime, celery=celery, metrics=Metrics(runtime.db))
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI):
+        await run_in_threadpool(_start, svc)
+        try:
+            yield
+        finally:
+            await run_in_threadpool(_stop, svc)
+
+    app = FastAPI(title="qshape", version=qcore.__version__, description=DESCRIPTION, lifespan=lifespan)
+    app.state.services = svc
+    install_handlers(app)
+    app.include_router(datasets.router)
+    app.include_router(jobs.router)
+    app.include_router(health.router)
+    app.add_middleware(_RequestContext, services=svc)
+    return app

@@ -1,0 +1,40 @@
+"""Helpers shared by the routes: error documentation, timestamps, paging."""
+
+from __future__ import annotations
+
+from datetime import datetime, timezone
+
+from ..schemas import ErrorResponse
+
+__all__ = ["ERRORS", "aware", "page"]
+
+
+def _doc(description: str) -> dict:
+    return {"model": ErrorResponse, "description": description}
+
+
+ERRORS = {
+    401: _doc("missing, unknown or revoked API key"),
+    404: _doc("no such resource for this tenant"),
+    409: _doc("the resource is in a state that does not allow this"),
+    413: _doc("the input is larger than a limit"),
+    415: _doc("the body is not multipart/form-data"),
+    422: _doc("a field is invalid; `errors` names it"),
+    507: _doc("the artifact store could not write"),
+}
+
+
+def errors(*codes: int) -> dict:
+    return {c: ERRORS[c] for c in codes}
+
+
+def aware(dt: datetime | None) -> datetime | None:
+    """Stored timestamps are naive UTC; answers carry the zone."""
+    return None if dt is None else dt.replace(tzinfo=timezone.utc)
+
+
+def page(items: list, limit: int, offset: int) -> tuple[list, int | None]:
+    """``items`` fetched with ``limit + 1``: the page and the next offset (None at the end)."""
+    if len(items) > limit:
+        return items[:limit], offset + limit
+    return items, None

@@ -1,0 +1,122 @@
+"""``/v1/datasets``: upload (streamed), list, get, delete."""
+
+from __future__ import annotations
+
+import logging
+
+from fastapi import APIRouter, Depends, Query, Request, Response
+from sqlalchemy import select
+from starlette.concurrency import run_in_threadpool
+
+from worker.pipeline import sequence_digest
+
+from ..auth import Principal
+from ..db import ACTIVE_STATES, Dataset, Job, new_id
+from ..deps import Services, principal, services
+from ..errors import ApiError
+from ..logs import log_event
+from ..schemas import DatasetList, DatasetOut
+from ..uploads import UPLOAD_OPENAPI, read_sequence, receive_upload
+from .common import aware, errors, page
+
+router = APIRouter(prefix="/v1/datasets", tags=["datasets"], responses=errors(401, 422))
+
+log = logging.getLogger("qshape.api")
+
+
+def dataset_out(d: Dataset) -> DatasetOut:
+    return DatasetOut(
+        id=d.id, filename=d.filename, format=d.format, size_bytes=d.size_bytes, sha256=d.sha256, sequence_sha256=d.sequence_sha256,
+        n_frames=d.n_frames, n_vertices=d.n_vertices, n_faces=d.n_faces, created_at=aware(d.created_at),
+    )
+
+
+def get_dataset(svc: Services, who: Principal, dataset_id: str) -> Dataset | None:
+    with svc.db.session() as s:
+        return s.execute(select(Dataset).where(Dataset.id == dataset_id, Dataset.tenant_id == who.tenant_id)).scalar_one_or_none()
+
+
+def _not_found(dataset_id: str) -> ApiError:
+    return ApiError(404, f"dataset {dataset_id} not found")
+
+
+@router.post("", status_code=201, response_model=DatasetOut, responses=errors(401, 413, 415, 422, 507),
+             openapi_extra=UPLOAD_OPENAPI, summary="Upload a mesh sequence")
+async def create_dataset(request: Request, response: Response, who: Principal = Depends(principal),
+                         svc: Services = Depends(services)):
+    """Multipart field ``file``: ``.npz``, a ``.zip`` of OBJ/PLY/OFF frames, or glTF/GLB with morph targets.
+
+    The body is streamed to disk; limits answer 413, unreadable or inconsistent input 422, and
+    nothing is kept in either case.
+    """
+    upload = await receive_upload(request, svc.store, svc.settings.max_upload_bytes)
+    try:
+        sequence = await read_sequence(upload, svc.settings.limits(), run=svc.heavy)
+        dataset_id = new_id("ds")
+        digest = await svc.heavy(sequence_digest, sequence)
+        try:
+            path = await svc.heavy(svc.store.put_dataset, dataset_id, sequence)
+        except OSError as exc:
+            log.error("the store could not write dataset %s", dataset_id, exc_info=True)
+            raise ApiError(507, f"the store could not write the dataset ({exc.strerror or exc})") from None
+        row = Dataset(
+            id=dataset_id, tenant_id=who.tenant_id, filename=upload.filename, format=upload.suffix.lstrip("."),
+            size_bytes=upload.size, sha256=upload.sha256, sequence_sha256=digest, n_frames=int(sequence.n_frames),
+            n_vertices=int(sequence.n_vertices), n_faces=int(sequence.n_faces), path=path,
+        )
+        del sequence
+
+        def insert():
+            with svc.db.session() as s:
+                s.add(row)
+                s.commit()
+
+        try:
+            await run_in_threadpool(insert)
+        except BaseException:
+            svc.store.delete_dataset(dataset_id)
+            raise
+    finally:
+        upload.remove()
+    svc.metrics.upload_bytes.inc(upload.size)
+    log_event(log, "dataset_created", dataset_id=dataset_id, tenant_id=who.tenant_id, size_bytes=upload.size,
+              n_frames=row.n_frames, n_vertices=row.n_vertices)
+    response.headers["Location"] = f"/v1/datasets/{dataset_id}"
+    return dataset_out(row)
+
+
+@router.get("", response_model=DatasetList, responses=errors(401, 422), summary="List datasets")
+def list_datasets(limit: int = Query(100, ge=1, le=1000), offset: int = Query(0, ge=0),
+                  who: Principal = Depends(principal), svc: Services = Depends(services)):
+    with svc.db.session() as s:
+        rows = s.execute(
+            select(Dataset).where(Dataset.tenant_id == who.tenant_id).order_by(Dataset.created_at.desc(), Dataset.id)
+            .limit(limit + 1).offset(offset)
+        ).scalars().all()
+    items, nxt = page(list(rows), limit, offset)
+    return DatasetList(items=[dataset_out(d) for d in items], next_offset=nxt)
+
+
+@router.get("/{dataset_id}", response_model=DatasetOut, responses=errors(401, 404), summary="Get a dataset")
+def read_dataset(dataset_id: str, who: Principal = Depends(principal), svc: Services = Depends(services)):
+    d = get_dataset(svc, who, dataset_id)
+    if d is None:
+        raise _not_found(dataset_id)
+    return dataset_out(d)
+
+
+@router.delete("/{dataset_id}", status_code=204, responses=errors(401, 404, 409), summary="Delete a dataset")
+def delete_dataset(dataset_id: str, who: Principal = Depends(principal), svc: Services = Depends(services)):
+    """Refused (409) while a job on it is queued or running; finished jobs keep their artifacts."""
+    with svc.db.session() as s:
+        d = s.execute(select(Dataset).where(Dataset.id == dataset_id, Dataset.tenant_id == who.tenant_id)).scalar_one_or_none()
+        if d is None:
+            raise _not_found(dataset_id)
+        active = s.execute(select(Job.id).where(Job.dataset_id == dataset_id, Job.state.in_(tuple(ACTIVE_STATES))).limit(5)).scalars().all()
+        if active:
+            raise ApiError(409, f"dataset {dataset_id} has queued or running jobs ({', '.join(active)}); cancel them first")
+        s.delete(d)
+        s.commit()
+    svc.store.delete_dataset(dataset_id)
+    log_event(log, "dataset_deleted", dataset_id=dataset_id, tenant_id=who.tenant_id)
+    return Response(status_code=204)

@@ -1,0 +1,229 @@
+"""Request and response models of the HTTP API, and the table of per-method parameter models.
+
+Adding a method to the API is one line in :data:`METHOD_PARAMS`: its name and the pydantic
+model of its own parameters (those of :func:`qcore.methods.method_parameters`
+except ``mass`` and ``center``, which are top-level fields of every job request, as in
+``qshape decompose``).  ``tests/test_api.py`` fails while the table and ``qcore.methods``
+disagree.
+"""
+
+from __future__ import annotations
+
+import inspect
+from datetime import datetime
+from typing import Annotated, Any, Literal, Optional, Union
+
+from pydantic import BaseModel, ConfigDict, Field, PlainValidator, StrictInt, create_model
+
+from qcore.pca import PCA
+from qcore.splocs import SPLOCS
+
+__all__ = [
+    "PCAParams", "SparseParams", "SparseLaplacianParams", "METHOD_PARAMS", "TOP_LEVEL_PARAMS", "JobCreate", "JobCreateBase", "JobOut", "JobList",
+    "Progress", "Timings", "DatasetOut", "DatasetList", "ArtifactOut", "ArtifactList", "ErrorResponse", "FieldError",
+    "Health", "Readiness", "EncodeOut",
+]
+
+#: estimator parameters that are top-level fields of a job request (flags of `qshape decompose`)
+TOP_LEVEL_PARAMS = ("mass", "center")
+
+
+class Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+# ----------------------------------------------------------------------------------------------
+# per-method parameters
+# ----------------------------------------------------------------------------------------------
+
+
+def _default(cls, name: str):
+    """The estimator's own default: qcore stays the one place that defines it."""
+    return inspect.signature(cls.__init__).parameters[name].default
+
+
+class PCAParams(Strict):
+    """Parameters of ``pca`` and ``qpca`` (qcore.PCA / qcore.QPCA) besides ``mass`` and ``center``."""
+
+    solver: Literal["auto", "snapshots", "covariance"] = Field(
+        _default(PCA, "solver"), description="eigen solver: the f x f Gram matrix (snapshots), the covariance, or the smaller (auto)")
+    subtract_mean: bool = Field(_default(PCA, "subtract_mean"),
+                                description="also subtract the mean frame (default: the first component carries it)")
+
+
+class SparseParams(Strict):
+    """Parameters of ``splocs`` and ``qsplocs`` (qcore.SPLOCS / qcore.QSPLOCS, thesis chapter 5)."""
+
+    sparsity: float = Field(_default(SPLOCS, "sparsity"), ge=0, description="λ of (5.4)/(5.7); λ2 of (5.12)/(5.20) with a Laplacian")
+    d_min: float = Field(_default(SPLOCS, "d_min"), ge=0, description="support maps (5.5): geodesic distance below which a vertex is free")
+    d_max: float = Field(_default(SPLOCS, "d_max"), gt=0, description="support maps (5.5): distance beyond which the full penalty applies")
+    rho: float = Field(_default(SPLOCS, "rho"), gt=0, description="ADMM penalty parameter")
+    n_iter: int = Field(_default(SPLOCS, "n_iter"), ge=0, description="outer iterations")
+    n_admm_iter: int = Field(_default(SPLOCS, "n_admm_iter"), ge=1, description="ADMM iterations per outer iteration")
+    rest_shape: Union[Literal["first", "mean"], StrictInt] = Field(_default(SPLOCS, "rest_shape"),
+                                                                   description="rest shape subtracted (5.3): 'first', 'mean' or a frame index")
+    init: Literal["greedy", "random"] = Field(_default(SPLOCS, "init"), description="initialization (5.3.1)")
+    random_state: Optional[StrictInt] = Field(None, description="seed of random choices (default: the request's seed)")
+    scale_to_box: bool = Field(_default(SPLOCS, "scale_to_box"), description="scale the frames into the unit box first (7.1)")
+    normalize: bool = Field(_default(SPLOCS, "normalize"), description="divide the displacements by their standard deviation")
+
+
+class SparseLaplacianParams(SparseParams):
+    """Parameters of the ``*_lap`` and ``*_combined`` variants: those of ``splocs`` plus λ1."""
+
+    laplacian: Union[Literal["auto"], Annotated[float, Field(gt=0)]] = Field(
+        "auto", description="λ1 of the Laplacian term (5.12)/(5.20): a positive number, or 'auto' (n/250)")
+
+
+#: method name -> model of its own parameters; one entry per method of qcore.methods.METHODS.
+#: A field left null means "the estimator's default" (it is not passed on).
+METHOD_PARAMS: dict[str, type[BaseModel]] = {
+    "pca": PCAParams,
+    "qpca": PCAParams,
+    "splocs": SparseParams,
+    "qsplocs": SparseParams,
+    "splocs_lap": SparseLaplacianParams,
+    "qsplocs_lap": SparseLaplacianParams,
+    "splocs_combined": SparseLaplacianParams,
+    "qsplocs_combined": SparseLaplacianParams,
+}
+
+
+# ----------------------------------------------------------------------------------------------
+# jobs
+# ----------------------------------------------------------------------------------------------
+
+def _mass_sample(value):
+    if value is None or isinstance(value, bool) or value in ("first", "median"):
+        return value
+    if isinstance(value, int) and value >= 0:
+        return value
+    raise ValueError("must be true, false, null, 'first', 'median' or a frame index >= 0")
+
+
+MassSample = Annotated[
+    Optional[Union[bool, Literal["first", "median"], int]],
+    PlainValidator(_mass_sample, json_schema_input_type=Optional[Union[bool, Literal["first", "median"], Annotated[int, Field(ge=0)]]]),
+]
+
+
+class JobCreateBase(Strict):
+    dataset_id: str = Field(..., max_length=40, description="id of an uploaded dataset")
+    n_components: Optional[int] = Field(None, ge=1, le=1_000_000, description="number of components K (or give energy)")
+    energy: Optional[float] = Field(None, gt=0, le=1, description="keep the fewest components explaining this variance fraction (4.6)")
+    folds: Optional[int] = Field(None, ge=2, le=1_000_000, description="k-fold cross-validation for the test error curve (2..frames)")
+    seed: int = Field(0, ge=0, le=2**63 - 1, description="seed of the fold shuffling and of random initializations")
+    mass: MassSample = Field(
+        None, description="mass weighting (4.10): true or 'median' (frame of median area), 'first', a frame index; null/false: none")
+    center: Literal["centroid", "mass", "none"] = Field("centroid", description="per-frame centring (4.21-4.23)")
+
+
+def _job_model(method: str, params: type[BaseModel]) -> type[BaseModel]:
+    return create_model(
+        f"{''.join(p.capitalize() for p in method.split('_'))}JobCreate",
+        __base__=JobCreateBase,
+        method=(Literal[method], Field(..., description="decomposition method")),
+        params=(params, Field(default_factory=params, description=f"parameters of {method}")),
+    )
+
+
+JOB_MODELS = {m: _job_model(m, p) for m, p in METHOD_PARAMS.items()}
+JobCreate = Annotated[Union[tuple(JOB_MODELS.values())], Field(discriminator="method")]
+
+
+class Progress(BaseModel):
+    fraction: float = Field(..., ge=0, le=1)
+    stage: Optional[str] = None
+    iteration: Optional[int] = None
+
+
+class Timings(BaseModel):
+    created_at: datetime
+    started_at: Optional[datetime] = None
+    finished_at: Optional[datetime] = None
+    queue_seconds: Optional[float] = Field(None, description="from creation to the first start")
+    run_seconds: Optional[float] = Field(None, description="from the start of the final attempt to its end")
+
+
+class JobOut(BaseModel):
+    id: str
+    dataset_id: str
+    method: str
+    state: Literal["queued", "running", "succeeded", "failed", "cancelled"]
+    progress: Progress
+    error: Optional[str] = None
+    timings: Timings
+    attempts: int = Field(..., description="how many times a worker started this job")
+    spec: dict[str, Any] = Field(..., description="what runs: method, n_components or energy, folds, seed, params")
+    n_components: Optional[int] = Field(None, description="components kept (known once succeeded)")
+    artifacts: list[str] = Field(default_factory=list, description="artifact names, once succeeded")
+
+
+class JobList(BaseModel):
+    items: list[JobOut]
+    next_offset: Optional[int] = None
+
+
+class ArtifactOut(BaseModel):
+    name: str
+    size_bytes: int
+    media_type: str
+    url: str
+
+
+class ArtifactList(BaseModel):
+    items: list[ArtifactOut]
+
+
+class EncodeOut(BaseModel):
+    n_frames: int
+    n_components: int
+    quaternion: bool
+    weights: list = Field(..., description="(frames, K) real or (frames, K, 4) quaternion (w, x, y, z) weights")
+    e_rms: list[float] = Field(..., description="E_RMS (6.1) of each frame's reconstruction with all K components")
+    e_rms_all: float = Field(..., description="E_RMS of all frames together")
+
+
+# ----------------------------------------------------------------------------------------------
+# datasets, health, errors
+# ----------------------------------------------------------------------------------------------
+
+
+class DatasetOut(BaseModel):
+    id: str
+    filename: str
+    format: str
+    size_bytes: int
+    sha256: str = Field(..., description="sha256 of the uploaded file")
+    sequence_sha256: str = Field(..., description="sha256 of the arrays (result.json's input_sha256)")
+    n_frames: int
+    n_vertices: int
+    n_faces: int
+    created_at: datetime
+
+
+class DatasetList(BaseModel):
+    items: list[DatasetOut]
+    next_offset: Optional[int] = None
+
+
+class FieldError(BaseModel):
+    field: str = Field(..., description="dotted path of the field, e.g. params.solver, or file")
+    message: str
+    type: str
+
+
+class ErrorResponse(BaseModel):
+    detail: str = Field(..., description="what is wrong and where")
+    errors: list[FieldError] = Field(default_factory=list)
+
+
+class Health(BaseModel):
+    status: Literal["ok"]
+    version: str
+
+
+class Readiness(BaseModel):
+    status: Literal["ready", "not ready"]
+    mode: Literal["embedded", "distributed"]
+    checks: dict[str, str]

@@ -1,0 +1,193 @@
+"""All configuration of the service and its workers, in one place.
+
+Every setting has a default, an environment variable and (for the few a user changes by hand) a
+``qshape serve`` / ``qshape worker`` flag; flags win over the environment, the environment over
+the defaults.  :data:`ENV_VARS` is the whole list (the compose file test checks against it).
+
+Modes follow from two variables:
+
+* ``QSHAPE_BROKER_URL`` unset: **embedded**.  The API runs an in-process Celery worker on a durable
+  broker kept in ``DATA_DIR/broker.sqlite`` (kombu's SQLAlchemy transport), so ``qshape serve``
+  alone is a working service.
+* ``QSHAPE_BROKER_URL=redis://...``: the API only enqueues; ``qshape worker`` processes compute.
+
+Records live in ``QSHAPE_DATABASE_URL`` (default SQLite in ``DATA_DIR/qshape.db``), artifacts
+and datasets in ``QSHAPE_STORE_DIR`` (default ``DATA_DIR/store``), a folder every API and worker
+process must share.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import ipaddress
+import os
+from pathlib import Path
+from typing import Literal, Mapping, Optional
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+
+__all__ = ["Settings", "SettingsError", "ENV_VARS", "default_data_dir", "is_loopback"]
+
+MiB = 1024 * 1024
+
+
+def default_data_dir() -> Path:
+    """``$XDG_DATA_HOME/qshape``, else ``~/.local/share/qshape``."""
+    base = os.environ.get("XDG_DATA_HOME") or Path.home() / ".local" / "share"
+    return Path(base) / "qshape"
+
+
+def is_loopback(host: str) -> bool:
+    """True for ``localhost`` and loopback addresses (127.0.0.0/8, ::1); false for 0.0.0.0 and others."""
+    if host.lower() == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host.strip("[]")).is_loopback
+    except ValueError:
+        return False
+
+
+class SettingsError(ValueError):
+    """A configuration value is invalid; the message names the variable."""
+
+
+class Settings(BaseModel):
+    """The configuration of one API or worker process (immutable)."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    data_dir: Path = Field(default_factory=default_data_dir, description="embedded database, broker and default store")
+    database_url: Optional[str] = Field(None, description="SQLAlchemy URL; default sqlite:///DATA_DIR/qshape.db")
+    broker_url: Optional[str] = Field(None, description="Celery broker (redis://...); unset: embedded worker")
+    store_dir: Optional[Path] = Field(None, description="artifact and dataset folder; default DATA_DIR/store")
+    host: str = "127.0.0.1"
+    port: int = Field(8000, ge=0, le=65535)
+    queue: str = Field("qshape", pattern=r"^[A-Za-z0-9._-]+$", description="Celery queue name")
+    broker_key_prefix: str = Field("", max_length=100, description="Redis: prefix of every broker key (to share one Redis)")
+
+    auth_cache_seconds: float = Field(2.0, ge=0, description="how long an API key check is remembered")
+
+    # limits on inputs
+    max_upload_bytes: int = Field(1024 * MiB, ge=1, description="largest upload body (413 beyond, counted while streaming)")
+    read_limits: dict = Field(default_factory=dict, description="overrides of qcore.io.ReadLimits fields")
+    upload_concurrency: int = Field(2, ge=1, description="uploads read and validated at once (each holds its arrays in memory)")
+
+    # delivery and leases
+    lease_seconds: float = Field(30.0, gt=0, description="a running job whose heartbeat is older is taken over")
+    visibility_timeout: float = Field(60.0, gt=0, description="Redis: unacknowledged messages are redelivered after this")
+    max_attempts: int = Field(3, ge=1, description="a job whose worker is lost this many times fails")
+    redispatch_seconds: float = Field(600.0, gt=0, description="a queued job is published again after this long")
+    progress_interval: float = Field(0.25, ge=0, description="least seconds between two progress writes of a job")
+    worker_concurrency: int = Field(1, ge=1, description="jobs one `qshape worker` runs at once")
+
+    # logs
+    log_level: Literal["DEBUG", "INFO", "WARNING", "ERROR"] = "INFO"
+    log_format: Literal["json", "text"] = "json"
+
+    # ------------------------------------------------------------------ derived values
+    @property
+    def embedded(self) -> bool:
+        """No external broker: the API runs the worker in-process."""
+        return not self.broker_url
+
+    @property
+    def resolved_database_url(self) -> str:
+        return self.database_url or f"sqlite:///{(self.data_dir / 'qshape.db').absolute()}"
+
+    @property
+    def resolved_broker_url(self) -> str:
+        return self.broker_url or f"qshape-sqla+sqlite:///{(self.data_dir / 'broker.sqlite').absolute()}"
+
+    @property
+    def resolved_store_dir(self) -> Path:
+        return (self.store_dir or self.data_dir / "store").absolute()
+
+    @property
+    def loopback_only(self) -> bool:
+        return is_loopback(self.host)
+
+    def limits(self):
+        """The :class:`qcore.io.ReadLimits` of uploads: qcore's defaults with :attr:`read_limits` applied."""
+        from qcore.io import ReadLimits
+
+        return ReadLimits(**self.read_limits)
+
+    # ------------------------------------------------------------------ construction
+    @classmethod
+    def from_env(cls, environ: Mapping[str, str] | None = None, **overrides) -> "Settings":
+        """Settings from ``environ`` (default ``os.environ``), then ``overrides`` (None values ignored)."""
+        env = os.environ if environ is None else environ
+        values: dict = {}
+        for var, name in ENV_VARS.items():
+            if var in env and env[var] != "":
+                values[name] = env[var]
+        limits = {}
+        for name in _read_limit_fields():
+            var = f"QSHAPE_{name.upper()}"
+            if env.get(var, "") != "":
+                limits[name] = _number(var, env[var])
+        if limits:
+            values["read_limits"] = limits
+        values.update({k: v for k, v in overrides.items() if v is not None})
+        try:
+            return cls(**values)
+        except ValidationError as exc:
+            names = {name: var for var, name in ENV_VARS.items()}
+            messages = []
+            for err in exc.errors():
+                field = str(err["loc"][0]) if err["loc"] else "settings"
+                messages.append(f"{names.get(field, field)}: {err['msg']}")
+            raise SettingsError("invalid configuration: " + "; ".join(messages)) from None
+
+    @field_validator("read_limits")
+    @classmethod
+    def _known_read_limits(cls, value: dict) -> dict:
+        unknown = sorted(set(value) - set(_read_limit_fields()))
+        if unknown:
+            raise ValueError(f"unknown read limit(s) {', '.join(unknown)}; known: {', '.join(_read_limit_fields())}")
+        return value
+
+
+#: environment variable -> Settings field
+ENV_VARS: dict[str, str] = {
+    "QSHAPE_DATA_DIR": "data_dir",
+    "QSHAPE_DATABASE_URL": "database_url",
+    "QSHAPE_BROKER_URL": "broker_url",
+    "QSHAPE_STORE_DIR": "store_dir",
+    "QSHAPE_HOST": "host",
+    "QSHAPE_PORT": "port",
+    "QSHAPE_QUEUE": "queue",
+    "QSHAPE_BROKER_KEY_PREFIX": "broker_key_prefix",
+    "QSHAPE_AUTH_CACHE_SECONDS": "auth_cache_seconds",
+    "QSHAPE_MAX_UPLOAD_BYTES": "max_upload_bytes",
+    "QSHAPE_UPLOAD_CONCURRENCY": "upload_concurrency",
+    "QSHAPE_LEASE_SECONDS": "lease_seconds",
+    "QSHAPE_VISIBILITY_TIMEOUT": "visibility_timeout",
+    "QSHAPE_MAX_ATTEMPTS": "max_attempts",
+    "QSHAPE_REDISPATCH_SECONDS": "redispatch_seconds",
+    "QSHAPE_PROGRESS_INTERVAL": "progress_interval",
+    "QSHAPE_WORKER_CONCURRENCY": "worker_concurrency",
+    "QSHAPE_LOG_LEVEL": "log_level",
+    "QSHAPE_LOG_FORMAT": "log_format",
+}
+
+
+def _read_limit_fields() -> tuple:
+    """Field names of :class:`qcore.io.ReadLimits` (each also read from ``QSHAPE_<NAME>``)."""
+    from qcore.io import ReadLimits
+
+    return tuple(f.name for f in dataclasses.fields(ReadLimits))
+
+
+def read_limit_env_vars() -> tuple:
+    return tuple(f"QSHAPE_{name.upper()}" for name in _read_limit_fields())
+
+
+def _number(var: str, text: str):
+    try:
+        return int(text)
+    except ValueError:
+        try:
+            return float(text)
+        except ValueError:
+            raise SettingsError(f"invalid configuration: {var}: expected a number, got {text!r}") from None

@@ -1,0 +1,153 @@
+"""The artifact store: a local folder shared by the API and every worker.
+
+Layout under the root (paths kept in the database are relative to it)::
+
+    tmp/                       uploads being received, datasets and job outputs being written
+    datasets/<id>/sequence.npz the validated mesh sequence of a dataset
+    jobs/<id>/a<attempt>/      the artifacts of the attempt that succeeded
+
+Nothing is ever visible half-written: a dataset is written under ``tmp/`` and renamed into place;
+a job writes all its artifacts into a folder under ``tmp/`` that is renamed to
+``jobs/<id>/a<attempt>`` as a whole, and the job record points at it only once it has succeeded.
+"""
+
+from __future__ import annotations
+
+import os
+import secrets
+import shutil
+import time
+from pathlib import Path
+
+__all__ = ["Store", "MEDIA_TYPES"]
+
+MEDIA_TYPES = {
+    ".json": "application/json",
+    ".npy": "application/octet-stream",
+    ".glb": "model/gltf-binary",
+    ".gltf": "model/gltf+json",
+    ".npz": "application/octet-stream",
+}
+
+
+def _fsync_dir(path: Path) -> None:
+    try:
+        fd = os.open(path, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
+
+class Store:
+    def __init__(self, root):
+        self.root = Path(root).absolute()
+        self.tmp = self.root / "tmp"
+
+    def ensure(self) -> None:
+        for sub in ("tmp", "datasets", "jobs"):
+            (self.root / sub).mkdir(parents=True, exist_ok=True)
+
+    def check(self) -> None:
+        """Raise OSError unless the store is writable."""
+        self.ensure()
+        probe = self.tmp / f".probe-{secrets.token_hex(4)}"
+        probe.write_bytes(b"ok")
+        probe.unlink()
+
+    def path(self, relative: str) -> Path:
+        p = (self.root / relative).resolve()
+        if self.root.resolve() not in p.parents and p != self.root.resolve():
+            raise ValueError(f"{relative!r} is outside the store")
+        return p
+
+    # ------------------------------------------------------------------ temporary files
+    def temp_path(self, prefix: str, suffix: str = "") -> Path:
+        self.tmp.mkdir(parents=True, exist_ok=True)
+        return self.tmp / f"{prefix}-{secrets.token_hex(8)}{suffix}"
+
+    def clean_tmp(self, older_than: float = 24 * 3600) -> int:
+        """Remove leftovers of processes that died while writing (older than ``older_than`` seconds)."""
+        if not self.tmp.exists():
+            return 0
+        count, limit = 0, time.time() - older_than
+        for entry in self.tmp.iterdir():
+            try:
+                if entry.lstat().st_mtime < limit:
+                    _remove(entry)
+                    count += 1
+            except FileNotFoundError:
+                pass
+        return count
+
+    # ------------------------------------------------------------------ datasets
+    def put_dataset(self, dataset_id: str, sequence) -> str:
+        """Write a validated sequence as ``datasets/<id>/sequence.npz``; returns the relative path."""
+        from qcore.io import save_npz
+
+        tmp = self.temp_path(f"dataset-{dataset_id}", ".npz")
+        try:
+            save_npz(tmp, sequence)
+            with open(tmp, "rb+") as fh:
+                os.fsync(fh.fileno())
+            final_dir = self.root / "datasets" / dataset_id
+            final_dir.mkdir(parents=True, exist_ok=True)
+            os.replace(tmp, final_dir / "sequence.npz")
+            _fsync_dir(final_dir)
+        except BaseException:
+            _remove(tmp)
+            raise
+        return f"datasets/{dataset_id}/sequence.npz"
+
+    def delete_dataset(self, dataset_id: str) -> None:
+        _remove(self.root / "datasets" / dataset_id)
+
+    # ------------------------------------------------------------------ job artifacts
+    def staging_dir(self, job_id: str, attempt: int) -> Path:
+        """A fresh folder name under ``tmp/`` for one attempt's artifacts (created by the writer)."""
+        return self.temp_path(f"job-{job_id}-a{attempt}")
+
+    def publish(self, staging: Path, job_id: str, attempt: int) -> str:
+        """Rename a complete staging folder to ``jobs/<id>/a<attempt>``; returns the relative path."""
+        parent = self.root / "jobs" / job_id
+        parent.mkdir(parents=True, exist_ok=True)
+        final = parent / f"a{attempt}"
+        if final.exists():  # left by a publish whose record update never happened
+            _remove(final)
+        os.rename(staging, final)
+        _fsync_dir(parent)
+        return f"jobs/{job_id}/a{attempt}"
+
+    def discard(self, path) -> None:
+        _remove(self.root / path if not Path(path).is_absolute() else Path(path))
+
+    def delete_job(self, job_id: str) -> None:
+        _remove(self.root / "jobs" / job_id)
+
+    def artifact_names(self, relative: str) -> list[str]:
+        """Names of the files of an artifact folder (``relative`` comes from a job record)."""
+        try:
+            with os.scandir(self.root / relative) as entries:
+                return sorted(e.name for e in entries if e.is_file() and not e.name.startswith("."))
+        except (FileNotFoundError, NotADirectoryError):
+            return []
+
+    def artifact_file(self, relative: str, name: str) -> Path | None:
+        """The file ``name`` of an artifact folder, or None (names are matched against the listing)."""
+        if name not in self.artifact_names(relative):
+            return None
+        return self.root / relative / name
+
+
+def _remove(path: Path) -> None:
+    try:
+        if path.is_dir() and not path.is_symlink():
+            shutil.rmtree(path, ignore_errors=True)
+        else:
+            path.unlink()
+    except FileNotFoundError:
+        pass

@@ -1,0 +1,237 @@
+"""Receiving a mesh-sequence upload: stream it to disk, count and hash it, then read and validate it.
+
+The multipart body is parsed as it arrives (python-multipart's streaming parser); the part named
+``file`` is written in chunks to a temporary file in the store, hashed on the way, and the upload
+is refused with 413 as soon as it passes the limit (or at once, when Content-Length already says
+so).  The file is then read by :func:`qcore.io.load_sequence` with the configured
+:class:`~qcore.io.ReadLimits` in a worker thread, never on the event loop.  Whatever fails, the
+temporary file is removed: nothing is kept.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import logging
+import re
+import shutil
+from dataclasses import dataclass
+from pathlib import Path
+
+from fastapi import Request
+from python_multipart.exceptions import FormParserError
+from python_multipart.multipart import MultipartParser, parse_options_header
+from starlette.concurrency import run_in_threadpool
+from starlette.requests import ClientDisconnect
+
+from qcore.io import LimitExceeded, MeshSequenceError, load_sequence
+
+from .errors import ApiError, field
+from .store import Store
+
+__all__ = ["Upload", "receive_upload", "read_sequence", "UPLOAD_OPENAPI"]
+
+log = logging.getLogger("qshape.api")
+
+_FLUSH_BYTES = 1 << 20
+_MAX_FIELD_BYTES = 4096
+_OVERHEAD_BYTES = 64 * 1024  # multipart headers and small fields around the file
+
+UPLOAD_OPENAPI = {
+    "requestBody": {
+        "required": True,
+        "content": {
+            "multipart/form-data": {
+                "schema": {
+                    "type": "object",
+                    "required": ["file"],
+                    "properties": {
+                        "file": {
+                            "type": "string",
+                            "format": "binary",
+                            "description": "a mesh sequence: .npz with vertices (frames, n, 3) and faces (m, 3); a .zip of "
+                            "OBJ/PLY/OFF frames (natural sort order); a .glb/.gltf with morph targets",
+                        }
+                    },
+                }
+            }
+        },
+    }
+}
+
+
+@dataclass
+class Upload:
+    path: Path
+    filename: str
+    suffix: str
+    size: int
+    sha256: str
+
+    def remove(self) -> None:
+        shutil.rmtree(self.path.parent, ignore_errors=True)
+
+
+def _safe_filename(raw: str) -> str:
+    name = raw.replace("\\", "/").rsplit("/", 1)[-1].strip()
+    name = re.sub(r"[^A-Za-z0-9._ -]", "_", name)[:200]
+    return "" if name.strip(". ") == "" else name
+
+
+def _too_large(limit: int) -> ApiError:
+    return ApiError(413, f"file: the upload is larger than the limit of {limit} bytes", [field("file", f"larger than {limit} bytes", "too_large")])
+
+
+class _Receiver:
+    """Callbacks of the streaming multipart parser: the ``file`` part goes to disk, nothing else is kept."""
+
+    def __init__(self, store: Store, limit: int):
+        self.store, self.limit = store, limit
+        self.headers: dict[bytes, bytes] = {}
+        self._hname, self._hvalue = b"", b""
+        self.part = None  # "file", "other" or None
+        self.file_seen = False
+        self.fh = None
+        self.path: Path | None = None
+        self.filename = ""
+        self.size = 0
+        self.sha = hashlib.sha256()
+        self.pending: list[bytes] = []
+        self.pending_bytes = 0
+        self.other_bytes = 0
+        self.error: ApiError | None = None
+
+    # parser callbacks (synchronous, cheap: data is only queued here)
+    def on_part_begin(self):
+        self.headers, self.part = {}, None
+
+    def on_header_field(self, data, start, end):
+        self._hname += data[start:end]
+
+    def on_header_value(self, data, start, end):
+        self._hvalue += data[start:end]
+
+    def on_header_end(self):
+        self.headers[self._hname.strip().lower()] = self._hvalue.strip()
+        self._hname, self._hvalue = b"", b""
+
+    def on_headers_finished(self):
+        _, options = parse_options_header(self.headers.get(b"content-disposition", b""))
+        name = options.get(b"name", b"").decode("utf-8", "replace")
+        if name != "file":
+            self.part = "other"
+            return
+        if self.file_seen:
+            raise _Stop(ApiError(422, "file: send exactly one file", [field("file", "send exactly one file part named 'file'")]))
+        self.file_seen, self.part = True, "file"
+        # the reader recognises formats by content, so a missing name is fine
+        self.filename = _safe_filename(options.get(b"filename", b"").decode("utf-8", "replace")) or "upload"
+        folder = self.store.temp_path("upload")  # the file keeps its name, so readers' messages name it
+        folder.mkdir(parents=True)
+        self.path = folder / self.filename
+        self.fh = open(self.path, "wb")
+
+    def on_part_data(self, data, start, end):
+        n = end - start
+        if self.part == "file":
+            self.size += n
+            if self.size > self.limit:
+                raise _Stop(_too_large(self.limit))
+            self.pending.append(data[start:end])
+            self.pending_bytes += n
+        else:
+            self.other_bytes += n
+            if self.other_bytes > _MAX_FIELD_BYTES:
+                raise _Stop(ApiError(422, "body: form fields other than 'file' are too large"))
+
+    def on_part_end(self):
+        self.part = None
+
+    # disk work, off the event loop
+    def flush(self):
+        if not self.pending:
+            return
+        chunk = b"".join(self.pending)
+        self.pending, self.pending_bytes = [], 0
+        self.sha.update(chunk)
+        self.fh.write(chunk)
+
+    def close(self):
+        if self.fh is not None:
+            self.fh.close()
+            self.fh = None
+
+    def discard(self):
+        self.close()
+        if self.path is not None:
+            shutil.rmtree(self.path.parent, ignore_errors=True)
+
+
+class _Stop(Exception):
+    def __init__(self, error: ApiError):
+        super().__init__(error.detail)
+        self.error = error
+
+
+async def receive_upload(request: Request, store: Store, limit: int) -> Upload:
+    """Stream the multipart ``file`` field of ``request`` to a temporary file (413 past ``limit``)."""
+    ctype = request.headers.get("content-type", "")
+    kind, params = parse_options_header(ctype)
+    if kind != b"multipart/form-data" or b"boundary" not in params:
+        raise ApiError(415, "body: send multipart/form-data with the mesh sequence in the field 'file'",
+                       [field("body", "expected multipart/form-data", "unsupported_media_type")])
+    length = request.headers.get("content-length")
+    if length is not None and length.isdigit() and int(length) > limit + _OVERHEAD_BYTES:
+        raise _too_large(limit)
+
+    rx = _Receiver(store, limit)
+    callbacks = {name: getattr(rx, name) for name in (
+        "on_part_begin", "on_header_field", "on_header_value", "on_header_end", "on_headers_finished", "on_part_data", "on_part_end")}
+    parser = MultipartParser(params[b"boundary"], callbacks)
+    try:
+        try:
+            async for chunk in request.stream():
+                parser.write(chunk)
+                if rx.pending_bytes >= _FLUSH_BYTES:
+                    await run_in_threadpool(rx.flush)
+            parser.finalize()
+            await run_in_threadpool(rx.flush)
+        except _Stop as stop:
+            raise stop.error from None
+        except FormParserError as exc:
+            raise ApiError(400, f"body: malformed multipart data ({exc})") from None
+        except ClientDisconnect:
+            raise ApiError(400, "body: the client disconnected during the upload") from None
+        except OSError as exc:
+            log.error("upload: the store could not write", exc_info=True)
+            raise ApiError(507, f"the store could not write the upload ({exc.strerror or exc})") from None
+        if not rx.file_seen:
+            raise ApiError(422, "file: field required (a multipart part named 'file')", [field("file", "field required", "missing")])
+        rx.close()
+        return Upload(rx.path, rx.filename, Path(rx.filename).suffix.lower(), rx.size, rx.sha.hexdigest())
+    except BaseException:
+        rx.discard()
+        raise
+
+
+def _describe(exc: BaseException) -> str:
+    return str(exc) or type(exc).__name__
+
+
+async def read_sequence(upload: Upload, limits, run=None):
+    """Read and validate an upload in a thread (``run(fn)``, default the threadpool): 413 for a
+    limit, 422 for anything unreadable."""
+    def read():
+        return load_sequence(upload.path, limits)
+
+    try:
+        return await (run or run_in_threadpool)(read)
+    except LimitExceeded as exc:
+        raise ApiError(413, f"file: {_describe(exc)}", [field("file", _describe(exc), "limit_exceeded")]) from None
+    except MeshSequenceError as exc:
+        raise ApiError(422, f"file: {_describe(exc)}", [field("file", _describe(exc), "invalid_mesh_sequence")]) from None
+    except MemoryError:
+        raise ApiError(413, "file: too large to read into memory", [field("file", "too large to read", "limit_exceeded")]) from None
+    except Exception as exc:  # third-party readers raise anything on garbage; it is still the input's fault
+        log.warning("reader failed on %s", upload.filename, exc_info=True)
+        msg = f"{upload.filename}: could not be read as a mesh sequence ({type(exc).__name__}: {_describe(exc)})"
+        raise ApiError(422, f"file: {msg}", [field("file", msg, "invalid_mesh_sequence")]) from None

@@ -1,0 +1,147 @@
+"""Helpers shared by the service tests (test_api, test_integration, test_embedded)."""
+
+from __future__ import annotations
+
+import io
+import json
+import os
+import socket
+import sys
+import time
+import zipfile
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+TERMINAL = ("succeeded", "failed", "cancelled")
+
+
+def small_sequence(seed: int = 0, frames: int = 16, n: int = 30):
+    rng = np.random.default_rng(seed)
+    base = rng.standard_normal((n, 3))
+    vertices = (base + 0.2 * rng.standard_normal((frames, n, 3))).astype(np.float32)
+    faces = np.array([[i, i + 1, i + 2] for i in range(n - 2)], dtype=np.int64)
+    return vertices, faces
+
+
+def npz_bytes(vertices, faces, **extra) -> bytes:
+    buf = io.BytesIO()
+    np.savez(buf, vertices=vertices, faces=faces, **extra)
+    return buf.getvalue()
+
+
+def heavy_sequence(n: int, frames: int, seed: int = 1):
+    """A larger articulated sequence (float32) whose cross-validated QPCA takes seconds."""
+    from qcore.synthetic import articulated_tube_with_n_vertices
+
+    v, f = articulated_tube_with_n_vertices(n, frames, seed=seed)
+    return v.astype(np.float32), f
+
+
+def zip_bytes(members: dict, compression=zipfile.ZIP_DEFLATED) -> bytes:
+    buf = io.BytesIO()
+    with zipfile.ZipFile(buf, "w", compression=compression) as z:
+        for name, data in members.items():
+            z.writestr(name, data)
+    return buf.getvalue()
+
+
+def obj_text(vertices, faces) -> bytes:
+    lines = [f"v {x:.9g} {y:.9g} {z:.9g}" for x, y, z in np.asarray(vertices, dtype=float)]
+    lines += [f"f {a + 1} {b + 1} {c + 1}" for a, b, c in np.asarray(faces)]
+    return ("\n".join(lines) + "\n").encode()
+
+
+def glb_bytes(vertices, faces) -> bytes:
+    """A GLB whose base POSITION is frame 0 and whose morph targets are the other frames' displacements."""
+    import pygltflib
+
+    v = np.asarray(vertices, dtype="<f4")
+    blob = bytearray()
+    views, accessors = [], []
+
+    def add(array, kind, ctype, minmax=False):
+        while len(blob) % 4:
+            blob.append(0)
+        views.append(pygltflib.BufferView(buffer=0, byteOffset=len(blob), byteLength=array.nbytes))
+        blob.extend(array.tobytes())
+        acc = pygltflib.Accessor(bufferView=len(views) - 1, componentType=ctype, count=len(array) if kind != "SCALAR" else array.size,
+                                 type=kind)
+        if minmax:
+            acc.min, acc.max = array.min(axis=0).tolist(), array.max(axis=0).tolist()
+        accessors.append(acc)
+        return len(accessors) - 1
+
+    position = add(v[0], "VEC3", pygltflib.FLOAT, minmax=True)
+    targets = [pygltflib.Attributes(POSITION=add((v[k] - v[0]).astype("<f4"), "VEC3", pygltflib.FLOAT, minmax=True))
+               for k in range(1, len(v))]
+    indices = add(np.asarray(faces, dtype="<u4").ravel(), "SCALAR", pygltflib.UNSIGNED_INT)
+    prim = pygltflib.Primitive(attributes=pygltflib.Attributes(POSITION=position), indices=indices, targets=targets)
+    mesh = pygltflib.Mesh(primitives=[prim], weights=[0.0] * len(targets))
+    gltf = pygltflib.GLTF2(scene=0, scenes=[pygltflib.Scene(nodes=[0])], nodes=[pygltflib.Node(mesh=0)], meshes=[mesh],
+                           accessors=accessors, bufferViews=views, buffers=[pygltflib.Buffer(byteLength=len(blob))])
+    gltf.set_binary_blob(bytes(blob))
+    return b"".join(gltf.save_to_bytes())
+
+
+def without_timings(result: dict) -> dict:
+    return {k: v for k, v in result.items() if k != "timings"}
+
+
+def decompose_locally(tmp: Path, data: bytes, filename: str, args: list[str]) -> tuple[dict, bytes]:
+    """Run `qshape decompose` on ``data`` and return (result.json, weights.npy bytes)."""
+    from service.cli import main
+
+    src = tmp / filename
+    src.write_bytes(data)
+    out = tmp / f"decompose-{time.monotonic_ns()}"
+    assert main(["decompose", str(src), *args, "--out", str(out), "--quiet"]) == 0
+    return json.loads((out / "result.json").read_text()), (out / "weights.npy").read_bytes()
+
+
+def wait_for_job(get, job_id: str, states=TERMINAL, timeout: float = 60.0, interval: float = 0.05, where=None) -> dict:
+    """Poll ``get(url) -> response`` until the job is in ``states`` (or ``where(job)`` holds)."""
+    deadline = time.monotonic() + timeout
+    job = None
+    while time.monotonic() < deadline:
+        job = get(f"/v1/jobs/{job_id}").json()
+        if (where(job) if where else job["state"] in states):
+            return job
+        time.sleep(interval)
+    raise AssertionError(f"job {job_id} not in {states} after {timeout}s: {job}")
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def clean_env(**extra) -> dict:
+    """The environment without any QSHAPE_* variable (a fresh machine), plus ``extra``."""
+    env = {k: v for k, v in os.environ.items() if not k.startswith("QSHAPE_")}
+    env["PYTHONPATH"] = str(REPO)
+    env.setdefault("OPENBLAS_NUM_THREADS", "1")  # steadier job times on a small, shared machine
+    env.update({k: str(v) for k, v in extra.items()})
+    return env
+
+
+def qshape_command(*args) -> list[str]:
+    return [sys.executable, "-m", "service.cli", *args]
+
+
+def wait_http(url: str, timeout: float = 30.0, proc=None) -> None:
+    import httpx
+
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if proc is not None and proc.poll() is not None:
+            raise AssertionError(f"server exited with {proc.returncode}")
+        try:
+            if httpx.get(url, timeout=1).status_code == 200:
+                return
+        except httpx.HTTPError:
+            pass
+        time.sleep(0.1)
+    raise AssertionError(f"{url} did not answer in {timeout}s")

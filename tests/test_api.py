@@ -1,0 +1,599 @@
+"""The HTTP API through the real ASGI app (embedded mode: in-process worker, SQLite, local store).
+
+Every route and every bad input of the issue: uploads in every format and every way to get them
+wrong (413 / 415 / 422, nothing kept), job validation naming the field, the job life cycle
+(progress, cancellation, failure, artifacts equal to `qshape decompose`'s), authentication and
+tenant isolation, probes and metrics.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import json
+import zipfile
+
+import numpy as np
+import pytest
+from fastapi.testclient import TestClient
+from sqlalchemy import func, select
+
+from qcore.io import encode_frame
+from qcore.methods import METHODS, method_parameters
+from service.app import create_app
+from service.auth import create_key, revoke_key
+from service.db import Dataset, Job
+from service.schemas import METHOD_PARAMS, TOP_LEVEL_PARAMS
+from service.settings import Settings
+from service_helpers import (
+    glb_bytes, heavy_sequence, npz_bytes, obj_text, small_sequence, wait_for_job, without_timings, zip_bytes, decompose_locally,
+)
+from worker.pipeline import MeshSequence, sequence_digest
+
+MiB = 1 << 20
+LIMITS = {"max_frames": 200, "max_vertices": 20_000, "max_members": 40, "max_total_bytes": 16 * MiB, "max_member_ratio": 50.0}
+
+
+def _settings(tmp, **kw) -> Settings:
+    base = dict(data_dir=tmp, max_upload_bytes=4 * MiB, read_limits=LIMITS, lease_seconds=5, progress_interval=0.0,
+                auth_cache_seconds=0.0)
+    base.update(kw)
+    return Settings(**base)
+
+
+@pytest.fixture(scope="module")
+def app_and_client(tmp_path_factory):
+    app = create_app(_settings(tmp_path_factory.mktemp("api")))
+    with TestClient(app) as client:
+        yield app, client
+
+
+@pytest.fixture
+def client(app_and_client):
+    return app_and_client[1]
+
+
+@pytest.fixture
+def svc(app_and_client):
+    return app_and_client[0].state.services
+
+
+@pytest.fixture(scope="module")
+def seq():
+    return small_sequence(0)
+
+
+@pytest.fixture(scope="module")
+def dataset(app_and_client, seq):
+    _, client = app_and_client
+    r = client.post("/v1/datasets", files={"file": ("seq.npz", npz_bytes(*seq))})
+    assert r.status_code == 201, r.text
+    return r.json()
+
+
+def upload(client, name, data, **kw):
+    return client.post("/v1/datasets", files={"file": (name, data)}, **kw)
+
+
+def counts(svc):
+    """(dataset rows, files under datasets/, entries under tmp/): all unchanged by a rejected upload."""
+    with svc.db.session() as s:
+        rows = s.execute(select(func.count()).select_from(Dataset)).scalar_one()
+    root = svc.store.root
+    return rows, len(list((root / "datasets").iterdir())), len(list((root / "tmp").iterdir()))
+
+
+def error_fields(r) -> list[str]:
+    return [e["field"] for e in r.json()["errors"]]
+
+
+# ------------------------------------------------------------------------------------------------
+# probes and metrics
+# ------------------------------------------------------------------------------------------------
+
+
+def test_health_readiness_and_metrics(client, dataset):
+    assert client.get("/healthz").json()["status"] == "ok"
+    r = client.get("/readyz")
+    assert r.status_code == 200
+    body = r.json()
+    assert body["status"] == "ready" and body["mode"] == "embedded"
+    assert body["checks"] == {"database": "ok", "broker": "ok", "store": "ok", "worker": "ok"}
+    text = client.get("/metrics").text
+    for name in ("qshape_jobs{state=\"queued\"}", "qshape_queue_depth", "qshape_http_requests_total", "qshape_upload_bytes_total",
+                 "qshape_http_request_duration_seconds_bucket"):
+        assert name in text
+    assert client.get("/healthz").headers["x-request-id"]
+
+
+def test_readiness_reports_a_broken_store(tmp_path):
+    app = create_app(_settings(tmp_path))
+    with TestClient(app) as c:
+        store = app.state.services.store
+        (store.root / "tmp").rename(store.root / "moved")
+        (store.root / "tmp").write_text("not a folder")  # the store can no longer write
+        r = c.get("/readyz")
+        assert r.status_code == 503 and r.json()["checks"]["store"].startswith("failed")
+
+
+# ------------------------------------------------------------------------------------------------
+# datasets
+# ------------------------------------------------------------------------------------------------
+
+
+def test_dataset_upload_get_list_delete(client, svc, seq):
+    data = npz_bytes(*seq)
+    r = upload(client, "walk.npz", data)
+    assert r.status_code == 201
+    d = r.json()
+    assert r.headers["location"] == f"/v1/datasets/{d['id']}"
+    assert (d["n_frames"], d["n_vertices"], d["n_faces"]) == (16, 30, 28)
+    assert d["sha256"] == hashlib.sha256(data).hexdigest() and d["size_bytes"] == len(data)
+    assert d["sequence_sha256"] == sequence_digest(MeshSequence(*seq))
+    assert d["filename"] == "walk.npz" and d["format"] == "npz"
+    assert client.get(f"/v1/datasets/{d['id']}").json() == d
+    assert d["id"] in [x["id"] for x in client.get("/v1/datasets").json()["items"]]
+    page = client.get("/v1/datasets", params={"limit": 1}).json()
+    assert len(page["items"]) == 1 and page["next_offset"] == 1
+    assert client.delete(f"/v1/datasets/{d['id']}").status_code == 204
+    assert client.get(f"/v1/datasets/{d['id']}").status_code == 404
+    assert client.delete(f"/v1/datasets/{d['id']}").status_code == 404
+    assert not (svc.store.root / "datasets" / d["id"]).exists()
+
+
+def test_upload_formats_zip_obj_ply_off_and_glb(client, seq):
+    v, f = seq
+    expected = sequence_digest(MeshSequence(v, f))
+    # natural sort order: f2 before f10, whatever the order in the archive
+    names = [f"f{k}" for k in range(len(v))]
+    order = sorted(range(len(v)), key=lambda k: -k)
+    for fmt in ("obj", "ply", "off"):
+        members = {f"{names[k]}.{fmt}": encode_frame(v[k], f, fmt) for k in order}
+        r = upload(client, f"frames-{fmt}.zip", zip_bytes(members))
+        assert r.status_code == 201, r.text
+        d = r.json()
+        assert (d["n_frames"], d["n_vertices"], d["n_faces"]) == (16, 30, 28)
+        if fmt != "obj":  # OBJ text stores 9 significant digits: the same float32 values
+            assert d["sequence_sha256"] == expected
+    r = upload(client, "anim.glb", glb_bytes(v, f))
+    assert r.status_code == 201, r.text
+    assert (r.json()["n_frames"], r.json()["n_vertices"], r.json()["format"]) == (16, 30, "glb")
+    # a file without a name is recognised by its content
+    r = upload(client, "", npz_bytes(v, f))
+    assert r.status_code == 201 and r.json()["filename"] == "upload"
+
+
+BAD_UPLOADS = {
+    "garbage": ("junk.npz", b"\x00\x01 definitely not a mesh", 422, "junk.npz"),
+    "empty": ("empty.obj", b"", 422, "empty.obj"),
+    "missing faces": ("nofaces.npz", npz_bytes(np.zeros((2, 3, 3), np.float32), np.zeros((0, 3))), 422, "faces"),
+    "nan": ("nan.npz", None, 422, "non-finite"),
+    "faces out of range": ("far.npz", npz_bytes(np.zeros((2, 3, 3), np.float32), np.array([[0, 1, 7]])), 422, "faces"),
+    "pickle": ("obj.npz", None, 422, "npz"),
+    "zip slip": ("evil.zip", zip_bytes({"../../evil.obj": obj_text(np.eye(3), [[0, 1, 2]])}), 422, "evil.obj"),
+    "absolute member": ("abs.zip", zip_bytes({"/etc/frame.obj": obj_text(np.eye(3), [[0, 1, 2]])}), 422, "frame.obj"),
+    "too many members": ("many.zip", zip_bytes({f"f{k}.obj": obj_text(np.eye(3), [[0, 1, 2]]) for k in range(41)}), 413, "max_members"),
+    "expansion ratio": ("bomb.zip", zip_bytes({"f0.obj": b"v 0 0 0\n" * 400_000}), 413, "ratio"),
+    "too many frames": ("frames.npz", npz_bytes(np.zeros((201, 3, 3), np.float32), np.array([[0, 1, 2]])), 413, "max_frames"),
+    "too many vertices": ("verts.npz", npz_bytes(np.zeros((1, 20_001, 3), np.float32), np.array([[0, 1, 2]])), 413, "max_vertices"),
+}
+
+
+@pytest.mark.parametrize("case", sorted(BAD_UPLOADS))
+def test_bad_uploads_answer_4xx_and_keep_nothing(client, svc, case):
+    name, data, status, needle = BAD_UPLOADS[case]
+    if case == "nan":
+        v = np.zeros((3, 3, 3), np.float32)
+        v[2, 1, 0] = np.nan
+        data = npz_bytes(v, np.array([[0, 1, 2]]))
+    if case == "pickle":
+        buf = io.BytesIO()
+        np.savez(buf, vertices=np.array([object()], dtype=object), faces=np.array([[0, 1, 2]]))
+        data = buf.getvalue()
+    before = counts(svc)
+    r = upload(client, name, data)
+    assert r.status_code == status, r.text
+    body = r.json()
+    assert needle in body["detail"], body
+    assert body["errors"][0]["field"] == "file"
+    if case == "nan":
+        assert "frame 2" in body["detail"]
+    assert counts(svc) == before
+
+
+def test_topology_that_differs_between_frames_names_the_frame(client, svc, seq):
+    v, f = seq
+    other = f.copy()
+    other[3] = [0, 2, 5]
+    members = {f"frame{k}.obj": obj_text(v[k], other if k == 7 else f) for k in range(len(v))}
+    before = counts(svc)
+    r = upload(client, "frames.zip", zip_bytes(members))
+    assert r.status_code == 422
+    assert "frame7.obj" in r.json()["detail"]
+    members = {f"frame{k}.obj": obj_text(v[k][: 29 if k == 4 else 30], f[:27]) for k in range(len(v))}
+    r = upload(client, "frames.zip", zip_bytes(members))
+    assert r.status_code == 422 and "frame4.obj" in r.json()["detail"]
+    assert counts(svc) == before
+
+
+def test_upload_size_limit_is_counted_while_streaming(client, svc):
+    before = counts(svc)
+    big = b"\0" * (4 * MiB + 1)
+    r = upload(client, "big.npz", big)  # Content-Length known: refused before reading
+    assert r.status_code == 413 and "4194304 bytes" in r.json()["detail"]
+
+    boundary = "qshapeboundary"
+
+    def chunked():  # no Content-Length: counted as the body streams in
+        yield f"--{boundary}\r\nContent-Disposition: form-data; name=\"file\"; filename=\"big.npz\"\r\n\r\n".encode()
+        for _ in range(5):
+            yield b"\1" * MiB
+        yield f"\r\n--{boundary}--\r\n".encode()
+
+    r = client.post("/v1/datasets", content=chunked(), headers={"content-type": f"multipart/form-data; boundary={boundary}"})
+    assert r.status_code == 413
+    assert counts(svc) == before
+
+
+def test_upload_request_shape_errors(client, svc):
+    before = counts(svc)
+    r = client.post("/v1/datasets", content=b"raw bytes", headers={"content-type": "application/octet-stream"})
+    assert r.status_code == 415 and r.json()["errors"][0]["field"] == "body"
+    r = client.post("/v1/datasets", data={"name": "x"}, files={"other": ("a.npz", b"x")})
+    assert r.status_code == 422 and error_fields(r) == ["file"]
+    r = client.post("/v1/datasets", files=[("file", ("a.npz", b"1")), ("file", ("b.npz", b"2"))])
+    assert r.status_code == 422 and "exactly one" in r.json()["detail"]
+    r = client.post("/v1/datasets", content=b"--b\r\nbroken", headers={"content-type": "multipart/form-data; boundary=b"})
+    assert r.status_code in (400, 422)
+    assert counts(svc) == before
+
+
+# ------------------------------------------------------------------------------------------------
+# jobs
+# ------------------------------------------------------------------------------------------------
+
+
+def test_method_table_matches_qcore():
+    """One entry per qcore method; its model plus the top-level fields are exactly the estimator's parameters."""
+    assert set(METHOD_PARAMS) == set(METHODS)
+    for method, model in METHOD_PARAMS.items():
+        accepted = set(method_parameters(method))
+        assert set(model.model_fields) | (set(TOP_LEVEL_PARAMS) & accepted) == accepted, method
+
+
+@pytest.mark.parametrize("method", ["pca", "qpca"])
+def test_job_end_to_end_matches_qshape_decompose(client, dataset, seq, tmp_path, method):
+    r = client.post("/v1/jobs", json={"dataset_id": dataset["id"], "method": method, "n_components": 4, "folds": 4,
+                                      "mass": True, "center": "mass", "params": {"solver": "snapshots"}})
+    assert r.status_code == 202, r.text
+    job = r.json()
+    assert r.headers["location"] == f"/v1/jobs/{job['id']}"
+    assert job["state"] in ("queued", "running") and job["progress"]["fraction"] <= 1
+    done = wait_for_job(client.get, job["id"])
+    assert done["state"] == "succeeded", done
+    assert done["progress"] == {"fraction": 1.0, "stage": "done", "iteration": None}
+    assert done["attempts"] == 1 and done["n_components"] == 4 and done["error"] is None
+    t = done["timings"]
+    assert t["queue_seconds"] >= 0 and t["run_seconds"] > 0 and t["finished_at"] >= t["started_at"] >= t["created_at"]
+    assert set(done["artifacts"]) >= {"result.json", "weights.npy"}
+    listing = client.get(f"/v1/jobs/{job['id']}/artifacts").json()["items"]
+    assert {a["name"] for a in listing} == set(done["artifacts"])
+    result = client.get(f"/v1/jobs/{job['id']}/artifacts/result.json")
+    assert result.headers["content-type"].startswith("application/json")
+    weights = client.get(f"/v1/jobs/{job['id']}/artifacts/weights.npy").content
+    local, local_weights = decompose_locally(tmp_path, npz_bytes(*seq), "seq.npz",
+                                             ["--method", method, "-k", "4", "--folds", "4", "--mass", "--center", "mass",
+                                              "--solver", "snapshots"])
+    assert without_timings(result.json()) == without_timings(local)
+    assert weights == local_weights
+
+
+@pytest.mark.parametrize("method, params, flags", [
+    ("qsplocs", {"n_iter": 2, "sparsity": 2.0}, ["--iterations", "2", "--sparsity", "2.0"]),
+    ("splocs_combined", {"n_iter": 1, "laplacian": 2.0, "init": "random"}, ["--iterations", "1", "--laplacian", "2.0", "--init", "random"]),
+])
+def test_sparse_job_matches_qshape_decompose(client, tmp_path, method, params, flags):
+    from qcore.synthetic import planted_deformations
+
+    v, f, _ = planted_deformations(12, regions=2, support_radius=0.3, seed=1)
+    data = npz_bytes(v.astype(np.float32), f)
+    d = upload(client, "planted.npz", data).json()
+    r = client.post("/v1/jobs", json={"dataset_id": d["id"], "method": method, "n_components": 2, "seed": 3, "params": params})
+    assert r.status_code == 202, r.text
+    done = wait_for_job(client.get, r.json()["id"], timeout=120)
+    assert done["state"] == "succeeded", done
+    result = client.get(f"/v1/jobs/{done['id']}/artifacts/result.json").json()
+    weights = client.get(f"/v1/jobs/{done['id']}/artifacts/weights.npy").content
+    local, local_weights = decompose_locally(tmp_path, data, "planted.npz", ["--method", method, "-k", "2", "--seed", "3", *flags])
+    assert without_timings(result) == without_timings(local) and weights == local_weights
+    assert result["history"] and "e_sparsity" in result and result["params"]["random_state"] == 3
+
+
+def test_energy_job_and_list_filters(client, dataset):
+    r = client.post("/v1/jobs", json={"dataset_id": dataset["id"], "method": "qpca", "energy": 0.9})
+    assert r.status_code == 202
+    done = wait_for_job(client.get, r.json()["id"])
+    assert done["state"] == "succeeded" and done["spec"]["energy"] == 0.9
+    ids = [j["id"] for j in client.get("/v1/jobs", params={"state": "succeeded", "method": "qpca"}).json()["items"]]
+    assert done["id"] in ids
+    assert done["id"] not in [j["id"] for j in client.get("/v1/jobs", params={"state": ["failed", "cancelled"]}).json()["items"]]
+    assert done["id"] not in [j["id"] for j in client.get("/v1/jobs", params={"method": "pca"}).json()["items"]]
+    assert done["id"] in [j["id"] for j in client.get("/v1/jobs", params={"dataset_id": dataset["id"]}).json()["items"]]
+    page = client.get("/v1/jobs", params={"limit": 1}).json()
+    assert len(page["items"]) == 1 and page["next_offset"] == 1
+    assert client.get("/v1/jobs", params={"state": "sleeping"}).status_code == 422
+    assert client.get("/v1/jobs", params={"limit": 0}).status_code == 422
+
+
+BAD_JOBS = [
+    ({"method": "nope"}, "method", "unknown method 'nope'"),
+    ({"method": "splocs", "n_components": None, "energy": 0.5}, "energy", "needs a number of components"),
+    ({"method": "splocs", "mass": True}, "mass", "does not take mass"),
+    ({"method": "splocs", "center": "none"}, "center", "does not take center"),
+    ({"method": "splocs", "params": {"laplacian": 1.0}}, "params.laplacian", "unknown parameter 'laplacian' for method splocs"),
+    ({"method": "splocs_lap", "params": {"laplacian": -1}}, "params.laplacian", ""),
+    ({"method": "qsplocs", "params": {"d_min": 0.7}}, "params.d_min", "d_min must be smaller than d_max"),
+    ({"method": "qsplocs_combined", "params": {"init": "zeros"}}, "params.init", "greedy"),
+    ({"method": "splocs", "params": {"n_iter": -1}}, "params.n_iter", "greater than or equal to 0"),
+    ({"method": "splocs", "params": {"solver": "auto"}}, "params.solver", "unknown parameter 'solver' for method splocs"),
+    ({"method": None}, "method", "choose one of"),
+    ({"method": "qpca", "n_components": None}, "n_components", "exactly one"),
+    ({"method": "qpca", "energy": 0.5}, "n_components", "exactly one"),
+    ({"method": "qpca", "n_components": 0}, "n_components", "greater than or equal to 1"),
+    ({"method": "qpca", "n_components": "four"}, "n_components", "integer"),
+    ({"method": "qpca", "n_components": None, "energy": 1.5}, "energy", "less than or equal to 1"),
+    ({"method": "qpca", "folds": 1}, "folds", "greater than or equal to 2"),
+    ({"method": "qpca", "folds": 17}, "folds", "number of frames (16)"),
+    ({"method": "qpca", "mass": 16}, "mass", "outside 0..15"),
+    ({"method": "qpca", "mass": "heaviest"}, "mass", ""),
+    ({"method": "qpca", "center": "middle"}, "center", "centroid"),
+    ({"method": "qpca", "params": {"solver": "magic"}}, "params.solver", "snapshots"),
+    ({"method": "qpca", "params": {"sparsity": 2}}, "params.sparsity", "unknown parameter 'sparsity' for method qpca; allowed: solver"),
+    ({"method": "qpca", "params": {"mass": "first"}}, "params.mass", "top-level field"),
+    ({"method": "qpca", "params": {"subtract_mean": "maybe"}}, "params.subtract_mean", "boolean"),
+    ({"method": "qpca", "colour": "red"}, "colour", "unknown field"),
+    ({"method": "qpca", "dataset_id": "ds_missing"}, "dataset_id", "no dataset ds_missing"),
+    ({"method": "qpca", "dataset_id": None}, "dataset_id", ""),
+]
+
+
+@pytest.mark.parametrize("patch, field, needle", BAD_JOBS)
+def test_bad_job_requests_name_the_field(client, svc, dataset, patch, field, needle):
+    body = {"dataset_id": dataset["id"], "method": "qpca", "n_components": 3}
+    body.update(patch)
+    body = {k: v for k, v in body.items() if v is not None}
+    with svc.db.session() as s:
+        before = s.execute(select(func.count()).select_from(Job)).scalar_one()
+    r = client.post("/v1/jobs", json=body)
+    assert r.status_code == 422, r.text
+    assert field in error_fields(r), r.json()
+    assert needle in r.json()["detail"]
+    with svc.db.session() as s:
+        assert s.execute(select(func.count()).select_from(Job)).scalar_one() == before
+
+
+@pytest.mark.parametrize("raw", [b"not json", b"[1, 2]", b"null", b"{\"method\": "])
+def test_malformed_job_bodies(client, raw):
+    r = client.post("/v1/jobs", content=raw, headers={"content-type": "application/json"})
+    assert r.status_code == 422 and r.json()["detail"]
+
+
+def test_failing_job_records_its_error(client, dataset):
+    r = client.post("/v1/jobs", json={"dataset_id": dataset["id"], "method": "qpca", "n_components": 99})
+    assert r.status_code == 202
+    done = wait_for_job(client.get, r.json()["id"])
+    assert done["state"] == "failed" and "n_components" in done["error"]
+    assert done["timings"]["finished_at"] and done["artifacts"] == []
+    r = client.get(f"/v1/jobs/{done['id']}/artifacts/result.json")
+    assert r.status_code == 409 and "n_components" in r.json()["detail"]
+
+
+def test_unknown_ids_and_artifact_names(client, dataset):
+    for method, url in [("get", "/v1/jobs/job_0"), ("post", "/v1/jobs/job_0/cancel"), ("get", "/v1/jobs/job_0/artifacts"),
+                        ("get", "/v1/jobs/job_0/artifacts/result.json"), ("delete", "/v1/jobs/job_0"),
+                        ("get", "/v1/datasets/ds_0"), ("delete", "/v1/datasets/ds_0")]:
+        r = getattr(client, method)(url)
+        assert r.status_code == 404 and "not found" in r.json()["detail"], (url, r.text)
+    r = client.post("/v1/jobs", json={"dataset_id": dataset["id"], "method": "pca", "n_components": 2})
+    job = wait_for_job(client.get, r.json()["id"])
+    for name in ("model.pkl", ".hidden", "%2e%2e%2f%2e%2e%2fqshape.db", "..%5cqshape.db"):  # (plain ../ is resolved by the client)
+        r = client.get(f"/v1/jobs/{job['id']}/artifacts/{name}")
+        assert r.status_code == 404, name
+    assert "available: result.json" in client.get(f"/v1/jobs/{job['id']}/artifacts/model.pkl").json()["detail"]
+    assert client.get("/v1/nothing").status_code == 404
+
+
+def test_cancel_queued_and_running_jobs(client, svc):
+    v, f = heavy_sequence(5000, 50)
+    heavy = client.post("/v1/datasets", files={"file": ("heavy.npz", npz_bytes(v, f))}).json()
+    spec = {"dataset_id": heavy["id"], "method": "qpca", "n_components": 8, "folds": 10}
+    running = client.post("/v1/jobs", json=spec).json()
+    queued = client.post("/v1/jobs", json=spec).json()  # one worker: waits behind the first
+    wait_for_job(client.get, running["id"], where=lambda j: j["progress"]["stage"] == "evaluation", timeout=30, interval=0.01)
+    r = client.post(f"/v1/jobs/{queued['id']}/cancel")
+    assert r.status_code == 200 and r.json()["state"] == "cancelled"
+    r = client.post(f"/v1/jobs/{running['id']}/cancel")
+    assert r.status_code == 200 and r.json()["state"] == "cancelled"
+    assert client.post(f"/v1/jobs/{running['id']}/cancel").status_code == 409
+    # the worker stops at the job's next progress report and goes on with the next job
+    after = client.post("/v1/jobs", json={**spec, "folds": None, "n_components": 2}).json()
+    assert wait_for_job(client.get, after["id"], timeout=60)["state"] == "succeeded"
+    for j in (running, queued):
+        final = client.get(f"/v1/jobs/{j['id']}").json()
+        assert final["state"] == "cancelled" and final["artifacts"] == []
+        assert not (svc.store.root / "jobs" / j["id"]).exists()
+        assert client.get(f"/v1/jobs/{j['id']}/artifacts").status_code == 409
+    assert client.get(f"/v1/jobs/{queued['id']}").json()["attempts"] == 0  # never started
+
+
+def test_delete_rules_for_jobs_and_datasets(client, svc, seq):
+    d = upload(client, "del.npz", npz_bytes(*seq)).json()
+    job = client.post("/v1/jobs", json={"dataset_id": d["id"], "method": "pca", "n_components": 2}).json()
+    r = client.delete(f"/v1/datasets/{d['id']}")
+    if r.status_code == 409:  # still queued or running
+        assert job["id"] in r.json()["detail"]
+        assert client.delete(f"/v1/jobs/{job['id']}").status_code == 409
+    done = wait_for_job(client.get, job["id"])
+    assert done["state"] == "succeeded"
+    assert client.delete(f"/v1/datasets/{d['id']}").status_code in (204, 404)
+    assert client.get(f"/v1/jobs/{job['id']}/artifacts/result.json").status_code == 200  # outlives its dataset
+    assert client.delete(f"/v1/jobs/{job['id']}").status_code == 204
+    assert client.get(f"/v1/jobs/{job['id']}").status_code == 404
+    assert not (svc.store.root / "jobs" / job["id"]).exists()
+
+
+def test_encode_new_frames(client, dataset, seq):
+    job = client.post("/v1/jobs", json={"dataset_id": dataset["id"], "method": "qpca", "n_components": 4}).json()
+    done = wait_for_job(client.get, job["id"])
+    assert done["state"] == "succeeded"
+    v, f = seq
+    r = client.post(f"/v1/jobs/{job['id']}/encode", files={"file": ("new.npz", npz_bytes(v[:3], f))})
+    assert r.status_code == 200, r.text
+    body = r.json()
+    assert body["quaternion"] and body["n_frames"] == 3 and np.asarray(body["weights"]).shape == (3, 4, 4)
+    result = client.get(f"/v1/jobs/{job['id']}/artifacts/result.json").json()
+    trained = np.load(io.BytesIO(client.get(f"/v1/jobs/{job['id']}/artifacts/weights.npy").content))
+    np.testing.assert_allclose(np.asarray(body["weights"]), trained[:3], atol=1e-4)
+    assert 0 <= body["e_rms_all"] < result["error_curves"]["train_erms"][0]
+    r = client.post(f"/v1/jobs/{job['id']}/encode", files={"file": ("other.npz", npz_bytes(*small_sequence(1, n=31)))})
+    assert r.status_code == 422 and "vertices" in r.json()["detail"]
+    g = f.copy()
+    g[0] = [0, 2, 4]
+    r = client.post(f"/v1/jobs/{job['id']}/encode", files={"file": ("topo.npz", npz_bytes(v[:2], g))})
+    assert r.status_code == 422 and "faces" in r.json()["detail"]
+
+
+# ------------------------------------------------------------------------------------------------
+# authentication and tenants
+# ------------------------------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def keyed(tmp_path_factory):
+    app = create_app(_settings(tmp_path_factory.mktemp("keys")))
+    with TestClient(app) as client:
+        db = app.state.services.db
+        keys = {name: create_key(db, name)[1] for name in ("alice", "bob")}
+        yield app, client, keys
+
+
+def bearer(key):
+    return {"Authorization": f"Bearer {key}"}
+
+
+def test_keys_are_required_once_they_exist(keyed, seq):
+    app, client, keys = keyed
+    assert client.get("/v1/datasets").status_code == 401
+    r = client.get("/v1/jobs", headers={"Authorization": "Basic YWxpY2U6eA=="})
+    assert r.status_code == 401 and r.headers["www-authenticate"] == "Bearer"
+    for bad in ("nope", "qsk_abc_def", keys["alice"] + "x", keys["alice"].replace("qsk_", "qsx_")):
+        assert client.get("/v1/datasets", headers=bearer(bad)).status_code == 401
+    assert client.get("/v1/datasets", headers=bearer(keys["alice"])).status_code == 200
+    assert upload(client, "x.npz", npz_bytes(*seq)).status_code == 401  # refused before the body is read
+    assert client.get("/healthz").status_code == 200 and client.get("/metrics").status_code == 200
+    db = app.state.services.db
+    key_id, key = create_key(db, "carol")
+    assert client.get("/v1/datasets", headers=bearer(key)).status_code == 200
+    revoke_key(db, key_id)
+    assert client.get("/v1/datasets", headers=bearer(key)).status_code == 401
+    with db.session() as s:
+        from service.db import ApiKey
+
+        stored = s.get(ApiKey, key_id).secret_sha256
+    assert key.split("_", 2)[2] not in stored and len(stored) == 64  # only the hash is kept
+
+
+def test_tenants_see_only_their_own(keyed, seq):
+    _, client, keys = keyed
+    a, b = bearer(keys["alice"]), bearer(keys["bob"])
+    d = upload(client, "a.npz", npz_bytes(*seq), headers=a).json()
+    job = client.post("/v1/jobs", json={"dataset_id": d["id"], "method": "pca", "n_components": 2}, headers=a).json()
+    wait_for_job(lambda url: client.get(url, headers=a), job["id"])
+    for method, url in [("get", f"/v1/datasets/{d['id']}"), ("delete", f"/v1/datasets/{d['id']}"), ("get", f"/v1/jobs/{job['id']}"),
+                        ("post", f"/v1/jobs/{job['id']}/cancel"), ("get", f"/v1/jobs/{job['id']}/artifacts"),
+                        ("get", f"/v1/jobs/{job['id']}/artifacts/result.json"), ("delete", f"/v1/jobs/{job['id']}")]:
+        assert getattr(client, method)(url, headers=b).status_code == 404, url
+    r = client.post("/v1/jobs", json={"dataset_id": d["id"], "method": "pca", "n_components": 2}, headers=b)
+    assert r.status_code == 422 and error_fields(r) == ["dataset_id"]
+    assert client.get("/v1/datasets", headers=b).json()["items"] == []
+    assert client.get("/v1/jobs", headers=b).json()["items"] == []
+    assert client.get(f"/v1/jobs/{job['id']}/artifacts/result.json", headers=a).status_code == 200
+
+
+def test_no_anonymous_access_beyond_loopback(tmp_path):
+    app = create_app(_settings(tmp_path, host="0.0.0.0"))
+    with TestClient(app) as client:
+        r = client.get("/v1/datasets")
+        assert r.status_code == 401 and "API key is required" in r.json()["detail"]
+
+
+def test_api_key_cli_prints_the_key_once(tmp_path, capsys):
+    from service.cli import main
+
+    assert main(["keys", "create", "--tenant", "acme", "--name", "ci", "--data-dir", str(tmp_path)]) == 0
+    out = capsys.readouterr()
+    key = out.out.strip()
+    assert key.startswith("qsk_") and "shown only now" in out.err
+    key_id = key.split("_")[1]
+    assert main(["keys", "list", "--json", "--data-dir", str(tmp_path)]) == 0
+    listed = json.loads(capsys.readouterr().out)
+    assert listed == [{"id": key_id, "tenant": "acme", "name": "ci", "created_at": listed[0]["created_at"], "revoked_at": None}]
+    assert key not in json.dumps(listed)
+    assert main(["keys", "revoke", key_id, "--data-dir", str(tmp_path)]) == 0
+    assert main(["keys", "revoke", "nosuchkey", "--data-dir", str(tmp_path)]) == 2
+    assert "no API key" in capsys.readouterr().err
+    assert main(["keys", "list", "--data-dir", str(tmp_path)]) == 0
+    assert key_id in capsys.readouterr().out
+
+
+def test_decompose_refuses_parameters_of_the_other_family(tmp_path, seq, capsys):
+    from service.cli import main
+
+    src = tmp_path / "seq.npz"
+    src.write_bytes(npz_bytes(*seq))
+    assert main(["decompose", str(src), "--method", "qpca", "-k", "2", "--iterations", "3", "--out", str(tmp_path / "a")]) == 2
+    assert "--iterations: parameters of the sparse methods, not of qpca" in capsys.readouterr().err
+    assert main(["decompose", str(src), "--method", "splocs", "-k", "2", "--mass", "--out", str(tmp_path / "b")]) == 2
+    assert "--mass: not parameters of splocs" in capsys.readouterr().err
+    assert not (tmp_path / "a").exists() and not (tmp_path / "b").exists()
+
+
+# ------------------------------------------------------------------------------------------------
+# settings
+# ------------------------------------------------------------------------------------------------
+
+
+def test_settings_from_environment_name_the_variable(tmp_path):
+    from service.settings import SettingsError
+
+    s = Settings.from_env({"QSHAPE_DATA_DIR": str(tmp_path), "QSHAPE_MAX_FRAMES": "12", "QSHAPE_LEASE_SECONDS": "2.5"})
+    assert s.limits().max_frames == 12 and s.lease_seconds == 2.5 and s.embedded
+    assert s.resolved_database_url == f"sqlite:///{tmp_path}/qshape.db"
+    assert Settings.from_env({"QSHAPE_BROKER_URL": "redis://h:6379/0"}, broker_url=None).broker_url == "redis://h:6379/0"
+    with pytest.raises(SettingsError, match="QSHAPE_LEASE_SECONDS"):
+        Settings.from_env({"QSHAPE_LEASE_SECONDS": "-1"})
+    with pytest.raises(SettingsError, match="QSHAPE_MAX_FRAMES"):
+        Settings.from_env({"QSHAPE_MAX_FRAMES": "many"})
+    with pytest.raises(SettingsError, match="QSHAPE_PORT"):
+        Settings.from_env({"QSHAPE_PORT": "http"})
+
+
+def test_no_input_gets_a_5xx(client, dataset):
+    """Garbage in every shape to every route: always a 4xx (or a success), never a 5xx."""
+    job = client.post("/v1/jobs", json={"dataset_id": dataset["id"], "method": "pca", "n_components": 2}).json()["id"]
+    routes = [("post", "/v1/datasets"), ("post", "/v1/jobs"), ("get", "/v1/jobs"), ("get", f"/v1/jobs/{job}"),
+              ("post", f"/v1/jobs/{job}/cancel"), ("post", f"/v1/jobs/{job}/encode"), ("get", f"/v1/jobs/{job}/artifacts/x"),
+              ("get", "/v1/datasets"), ("delete", "/v1/datasets/%00"), ("get", "/v1/jobs/" + "j" * 5000)]
+    bodies = [b"", b"\xff\xfe\x00", b"{" * 10000, json.dumps({"method": "qpca", "n_components": 10**40}).encode(),
+              json.dumps({"dataset_id": dataset["id"], "method": "qpca", "n_components": 2, "seed": -1}).encode(),
+              json.dumps({"dataset_id": dataset["id"], "method": "qpca", "energy": "nan"}).encode()]
+    types = ["application/json", "multipart/form-data; boundary=x", "multipart/form-data", "text/plain", "multipart/form-data; boundary="]
+    rng = np.random.default_rng(0)
+    for method, url in routes:
+        for body in bodies + [rng.bytes(300)]:
+            for ctype in types:
+                if method == "get" or method == "delete":
+                    r = getattr(client, method)(url, params={"limit": body[:20].decode("latin-1")})
+                else:
+                    r = client.request(method.upper(), url, content=body, headers={"content-type": ctype})
+                assert r.status_code < 500, (method, url, body[:40], ctype, r.status_code, r.text[:300])

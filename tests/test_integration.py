@@ -1,0 +1,225 @@
+"""Integration: the API with a real Redis broker and real `celery` worker subprocesses.
+
+The whole module runs twice, with the records in SQLite and in a throwaway PostgreSQL database.
+It covers upload -> job -> poll -> download for qpca (artifacts equal to `qshape decompose`'s),
+duplicate deliveries, a worker killed with SIGKILL in the middle of a job (the job is delivered
+again and finishes exactly once), a job accepted while the broker was down (published later by
+the reaper), a restart of the API with every record intact, and tenant isolation.
+
+Needs Redis (``$QSHAPE_TEST_REDIS_URL``, default redis://127.0.0.1:6379/13; keys under a random prefix) and
+PostgreSQL (``$QSHAPE_TEST_POSTGRES_URL``); skips without them, except under CI=true.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import secrets
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+from fastapi.testclient import TestClient
+
+from service.app import create_app
+from service.settings import Settings
+from service_helpers import (
+    REPO, clean_env, decompose_locally, heavy_sequence, npz_bytes, small_sequence, wait_for_job, without_timings,
+)
+
+LEASE = 2.0
+
+
+class Stack:
+    """Settings shared by the in-process API and the worker subprocesses, and those workers."""
+
+    def __init__(self, env: dict, data_dir: Path):
+        self.env, self.data_dir = env, data_dir
+        self.settings = Settings.from_env(env)
+        self.workers: list[subprocess.Popen] = []
+        self.logs: list[Path] = []
+
+    def start_worker(self, via: str = "qshape") -> subprocess.Popen:
+        log = self.data_dir / f"worker-{len(self.logs)}.log"
+        if via == "qshape":
+            cmd = [sys.executable, "-m", "service.cli", "worker", "--concurrency", "1"]
+        else:  # Celery's own command line on the module app
+            cmd = [sys.executable, "-m", "celery", "-A", "worker.celery_app", "worker", "--queues", self.settings.queue,
+                   "--concurrency", "1", "--without-gossip", "--without-mingle", "--hostname", f"celery-{len(self.logs)}@%h"]
+        fh = open(log, "wb")
+        proc = subprocess.Popen(cmd, env=self.env, stdout=fh, stderr=subprocess.STDOUT, cwd=REPO, start_new_session=True)
+        fh.close()
+        self.workers.append(proc)
+        self.logs.append(log)
+        deadline = time.monotonic() + 30
+        while b" ready." not in log.read_bytes():
+            if proc.poll() is not None or time.monotonic() > deadline:
+                raise AssertionError(f"worker did not start: {log.read_text()[-3000:]}")
+            time.sleep(0.1)
+        return proc
+
+    def kill(self, proc: subprocess.Popen, sig=signal.SIGKILL) -> None:
+        """Signal the worker's whole process group (the Celery parent and its pool children)."""
+        try:
+            os.killpg(proc.pid, sig)
+        except ProcessLookupError:
+            pass
+        proc.wait(timeout=30)
+
+    def stop_all(self) -> None:
+        for proc in self.workers:
+            if proc.poll() is None:
+                self.kill(proc, signal.SIGTERM)
+
+    def events(self, name: str, job_id: str) -> list[dict]:
+        out = []
+        for log in self.logs:
+            for line in log.read_text(errors="replace").splitlines():
+                if line.startswith("{"):
+                    try:
+                        rec = json.loads(line)
+                    except ValueError:
+                        continue
+                    if rec.get("message") == name and rec.get("job_id") == job_id:
+                        out.append(rec)
+        return out
+
+    def client(self, **overrides) -> TestClient:
+        settings = self.settings.model_copy(update=overrides) if overrides else self.settings
+        return TestClient(create_app(settings))
+
+
+@pytest.fixture(scope="module", params=["sqlite", "postgresql"])
+def stack(request, tmp_path_factory, redis_url):
+    import redis
+
+    data_dir = tmp_path_factory.mktemp(f"stack-{request.param}")
+    prefix = f"qshape-test-{secrets.token_hex(4)}:"  # every broker key of this run: other runs may share the Redis
+    env = clean_env(
+        QSHAPE_DATA_DIR=data_dir, QSHAPE_BROKER_URL=redis_url, QSHAPE_BROKER_KEY_PREFIX=prefix,
+        QSHAPE_LEASE_SECONDS=LEASE, QSHAPE_VISIBILITY_TIMEOUT=3, QSHAPE_PROGRESS_INTERVAL=0, QSHAPE_LOG_LEVEL="INFO",
+        QSHAPE_LOG_FORMAT="json",
+    )
+    if request.param == "postgresql":
+        env["QSHAPE_DATABASE_URL"] = request.getfixturevalue("throwaway_postgres")()
+    st = Stack(env, data_dir)
+    st.start_worker()
+    yield st
+    st.stop_all()
+    r = redis.Redis.from_url(redis_url)
+    for key in r.scan_iter(match=f"{prefix}*"):
+        r.delete(key)
+
+
+def test_upload_job_poll_download_qpca(stack, tmp_path):
+    seq = small_sequence(3)
+    data = npz_bytes(*seq)
+    with stack.client() as c:
+        assert c.get("/readyz").json() == {"status": "ready", "mode": "distributed",
+                                           "checks": {"database": "ok", "broker": "ok", "store": "ok"}}
+        d = c.post("/v1/datasets", files={"file": ("seq.npz", data)}).json()
+        r = c.post("/v1/jobs", json={"dataset_id": d["id"], "method": "qpca", "n_components": 5, "folds": 4})
+        assert r.status_code == 202
+        job = wait_for_job(c.get, r.json()["id"], timeout=60)
+        assert job["state"] == "succeeded", job
+        result = c.get(f"/v1/jobs/{job['id']}/artifacts/result.json").json()
+        weights = c.get(f"/v1/jobs/{job['id']}/artifacts/weights.npy").content
+    local, local_weights = decompose_locally(tmp_path, data, "seq.npz", ["--method", "qpca", "-k", "5", "--folds", "4"])
+    assert without_timings(result) == without_timings(local) and weights == local_weights
+    assert len(stack.events("job_finished", job["id"])) == 1
+
+
+def test_duplicate_deliveries_run_a_job_once(stack):
+    second = stack.start_worker()
+    try:
+        v, f = heavy_sequence(3000, 40)
+        with stack.client() as c:
+            d = c.post("/v1/datasets", files={"file": ("mid.npz", npz_bytes(v, f))}).json()
+            job = c.post("/v1/jobs", json={"dataset_id": d["id"], "method": "qpca", "n_components": 6, "folds": 8}).json()
+            runtime = c.app.state.services.runtime
+            assert runtime.dispatch(job["id"]) and runtime.dispatch(job["id"])  # as if redelivered twice
+            done = wait_for_job(c.get, job["id"], timeout=60)
+        assert done["state"] == "succeeded" and done["attempts"] == 1
+        time.sleep(0.5)
+        assert len(stack.events("job_started", job["id"])) == 1
+        assert len(stack.events("job_finished", job["id"])) == 1
+        # the two extra messages, and any redelivery of a message held past the visibility timeout
+        skipped = stack.events("job_skipped", job["id"])
+        assert len(skipped) >= 2 and all(s["reason"] in ("running elsewhere with a live lease", "already succeeded") for s in skipped)
+    finally:
+        stack.kill(second, signal.SIGTERM)
+
+
+def test_worker_killed_mid_job_is_redelivered_and_finishes_once(stack):
+    v, f = heavy_sequence(4000, 40)
+    with stack.client() as c:
+        d = c.post("/v1/datasets", files={"file": ("heavy.npz", npz_bytes(v, f))}).json()
+        job = c.post("/v1/jobs", json={"dataset_id": d["id"], "method": "qpca", "n_components": 8, "folds": 12}).json()
+        wait_for_job(c.get, job["id"], where=lambda j: j["progress"]["stage"] == "evaluation", timeout=60, interval=0.02)
+        victims = [w for w in stack.workers if w.poll() is None]
+        for w in victims:
+            stack.kill(w)  # SIGKILL: no warm shutdown, no ack, no chance to clean up
+        mid = c.get(f"/v1/jobs/{job['id']}").json()
+        assert mid["state"] == "running" and mid["attempts"] == 1
+        stack.start_worker(via="celery")  # a fresh worker, started with Celery's own command line
+        done = wait_for_job(c.get, job["id"], timeout=90, interval=0.2)
+    assert done["state"] == "succeeded", done
+    assert done["attempts"] == 2
+    started = stack.events("job_started", job["id"])
+    assert [s["attempt"] for s in started] == [1, 2]
+    assert len(stack.events("job_finished", job["id"])) == 1
+    published = sorted(p.name for p in (stack.settings.resolved_store_dir / "jobs" / job["id"]).iterdir())
+    assert published == ["a2"]
+    assert not [p for p in (stack.settings.resolved_store_dir / "tmp").iterdir() if job["id"] in p.name and "a2" in p.name]
+
+
+def test_job_accepted_while_the_broker_is_down_runs_later(stack):
+    seq = small_sequence(4)
+    with stack.client(broker_url="redis://127.0.0.1:1/0") as down:
+        assert down.get("/readyz").status_code == 503
+        d = down.post("/v1/datasets", files={"file": ("seq.npz", npz_bytes(*seq))}).json()
+        r = down.post("/v1/jobs", json={"dataset_id": d["id"], "method": "pca", "n_components": 3})
+        assert r.status_code == 202 and r.json()["state"] == "queued"
+    with stack.client() as c:  # nothing was published: the workers' reaper publishes it
+        done = wait_for_job(c.get, r.json()["id"], timeout=60, interval=0.2)
+    assert done["state"] == "succeeded"
+    assert len(stack.events("job_redispatched", done["id"])) == 1
+
+
+def test_api_restart_keeps_every_record(stack):
+    seq = small_sequence(5)
+    with stack.client() as c:
+        d = c.post("/v1/datasets", files={"file": ("keep.npz", npz_bytes(*seq))}).json()
+        ok = c.post("/v1/jobs", json={"dataset_id": d["id"], "method": "qpca", "n_components": 3}).json()
+        bad = c.post("/v1/jobs", json={"dataset_id": d["id"], "method": "qpca", "n_components": 50}).json()
+        wait_for_job(c.get, ok["id"]), wait_for_job(c.get, bad["id"])
+        before = {"datasets": c.get("/v1/datasets").json(), "jobs": c.get("/v1/jobs").json(),
+                  "result": c.get(f"/v1/jobs/{ok['id']}/artifacts/result.json").content}
+    with stack.client() as c:
+        after = {"datasets": c.get("/v1/datasets").json(), "jobs": c.get("/v1/jobs").json(),
+                 "result": c.get(f"/v1/jobs/{ok['id']}/artifacts/result.json").content}
+        assert c.get(f"/v1/jobs/{bad['id']}").json()["state"] == "failed"
+    assert after == before
+
+
+def test_tenant_isolation(stack):
+    keys = {}
+    for tenant in ("alice", "bob"):
+        proc = subprocess.run([sys.executable, "-m", "service.cli", "keys", "create", "--tenant", tenant], env=stack.env,
+                              capture_output=True, text=True, check=True, cwd=REPO)
+        keys[tenant] = {"Authorization": f"Bearer {proc.stdout.strip()}"}
+    with stack.client() as c:
+        a, b = keys["alice"], keys["bob"]
+        assert c.get("/v1/datasets").status_code == 401
+        d = c.post("/v1/datasets", files={"file": ("a.npz", npz_bytes(*small_sequence(6)))}, headers=a).json()
+        job = c.post("/v1/jobs", json={"dataset_id": d["id"], "method": "qpca", "n_components": 2}, headers=a).json()
+        assert wait_for_job(lambda url: c.get(url, headers=a), job["id"])["state"] == "succeeded"
+        for url in (f"/v1/datasets/{d['id']}", f"/v1/jobs/{job['id']}", f"/v1/jobs/{job['id']}/artifacts/result.json"):
+            assert c.get(url, headers=b).status_code == 404
+            assert c.get(url, headers=a).status_code == 200
+        assert c.post(f"/v1/jobs/{job['id']}/cancel", headers=b).status_code == 404
+        assert c.get("/v1/jobs", headers=b).json()["items"] == [] and c.get("/v1/datasets", headers=b).json()["items"] == []
+        assert [j["id"] for j in c.get("/v1/jobs", headers=a).json()["items"]] == [job["id"]]

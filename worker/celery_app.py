@@ -1,0 +1,113 @@
+"""The Celery app: one per :class:`~service.settings.Settings`, the same for API, workers and embedded mode.
+
+``make_celery(settings)`` configures delivery for retry-safe tasks (Celery's guidance for
+idempotent tasks): messages are acknowledged after the task ran (``acks_late``), requeued when
+the worker process dies (``reject_on_worker_lost``), prefetched one at a time, and on Redis
+redelivered after a short, configurable visibility timeout.  The job lease in the database
+(:mod:`service.lifecycle`) makes the resulting duplicates harmless.  A worker bootstep runs the
+reaper (:func:`service.lifecycle.reap`) every half lease.
+
+``celery -A worker.celery_app worker`` works too: the module attribute ``app`` is built lazily
+from the environment (``QSHAPE_*``), as ``qshape worker`` does.
+"""
+
+from __future__ import annotations
+
+import os
+import socket
+
+from celery import Celery, bootsteps
+from celery.signals import setup_logging
+
+from service.settings import Settings
+
+from .tasks import TASK_NAME, Runtime
+
+__all__ = ["make_celery", "worker_name"]
+
+
+@setup_logging.connect(weak=False)
+def _keep_our_logging(**_kwargs):
+    """Connected so that Celery leaves logging alone: ``service.logs.configure`` set it up."""
+
+
+class Reaper(bootsteps.StartStopStep):
+    """Re-publishes jobs whose message was lost and fails jobs that keep killing their worker."""
+
+    requires = {"celery.worker.components:Timer"}
+
+    def __init__(self, worker, **kwargs):
+        super().__init__(worker, **kwargs)
+        self.tref = None
+
+    def start(self, worker):
+        runtime: Runtime = worker.app.qshape_runtime
+        runtime.reap_once()
+        self.tref = worker.timer.call_repeatedly(max(runtime.settings.lease_seconds / 2, 0.5), runtime.reap_once)
+
+    def stop(self, worker):
+        if self.tref is not None:
+            self.tref.cancel()
+            self.tref = None
+
+
+def worker_name(hostname: str | None) -> str:
+    return f"{hostname or socket.gethostname()}/{os.getpid()}"
+
+
+def make_celery(settings: Settings) -> Celery:
+    app = Celery("qshape", broker=settings.resolved_broker_url, set_as_current=False)
+    conf = {
+        "task_acks_late": True,
+        "task_reject_on_worker_lost": True,
+        "task_acks_on_failure_or_timeout": True,
+        "worker_prefetch_multiplier": 1,
+        "task_ignore_result": True,
+        "task_default_queue": settings.queue,
+        "task_serializer": "json",
+        "accept_content": ["json"],
+        "broker_connection_retry_on_startup": True,
+        "broker_connection_timeout": 5,
+        "worker_hijack_root_logger": False,
+        "worker_redirect_stdouts": False,
+        "worker_send_task_events": False,
+        "worker_cancel_long_running_tasks_on_connection_loss": False,
+        "worker_enable_remote_control": not settings.embedded,
+    }
+    if settings.embedded:
+        from . import embedded  # noqa: F401  (registers the broker URL scheme)
+    else:
+        vt = settings.visibility_timeout
+        conf["broker_transport_options"] = {
+            "visibility_timeout": vt,
+            "unacked_restore_interval": max(1, int(min(10.0, vt / 2))),
+            "unacked_restore_throttle": 1,
+        }
+        if settings.broker_key_prefix:
+            conf["broker_transport_options"]["global_keyprefix"] = settings.broker_key_prefix
+    app.conf.update(conf)
+    runtime = Runtime(settings, app)
+    app.qshape_runtime = runtime
+
+    @app.task(name=TASK_NAME, bind=True, acks_late=True, reject_on_worker_lost=True, shared=False)
+    def run_job(self, job_id: str) -> str:
+        return runtime.execute(job_id, worker=worker_name(self.request.hostname))
+
+    app.steps["worker"].add(Reaper)
+    return app
+
+
+_lazy = None
+
+
+def __getattr__(name):  # PEP 562: `celery -A worker.celery_app` looks up `app`
+    global _lazy
+    if name in ("app", "celery"):
+        if _lazy is None:
+            from service import logs
+
+            settings = Settings.from_env()
+            logs.configure(settings.log_level, settings.log_format)
+            _lazy = make_celery(settings)
+        return _lazy
+    raise AttributeError(name)

@@ -1,0 +1,215 @@
+"""What a job runs: claim it, load its dataset, run the pipeline, publish artifacts, finish it.
+
+The task body is :meth:`Runtime.execute`; ``worker.celery_app`` registers it as the Celery task
+``qshape.run_job``.  It is idempotent and safe to redeliver (see :mod:`service.lifecycle`): a
+delivery that cannot claim the job drops its message; an attempt that learns it was cancelled,
+taken over or is being shut down stops at its next progress call; the final state is a
+compare-and-set on the attempt, so a job ends exactly once.
+
+``decompose`` (the same function ``qshape decompose`` runs) writes into a staging folder that is
+renamed into place only when complete, and the job record points at it only when it succeeded.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from contextlib import contextmanager
+from typing import Optional
+
+from qcore.io import load_sequence
+from service import lifecycle
+from service.db import Database, Dataset
+from service.logs import bind, log_event
+from service.settings import Settings
+from service.store import Store
+
+from .pipeline import DecompositionSpec, decompose
+
+__all__ = ["Runtime", "TASK_NAME", "JobStopped", "JobCancelled", "LeaseLost", "WorkerShutdown", "Reporter"]
+
+TASK_NAME = "qshape.run_job"
+
+log = logging.getLogger("qshape.worker")
+
+
+class JobStopped(Exception):
+    """The attempt must stop without finishing the job."""
+
+
+class JobCancelled(JobStopped):
+    pass
+
+
+class LeaseLost(JobStopped):
+    pass
+
+
+class WorkerShutdown(JobStopped):
+    pass
+
+
+class Reporter:
+    """The ``progress(stage, fraction, iteration)`` callback of one attempt.
+
+    Writes progress (at most every ``interval`` seconds, and at every change of stage) and renews
+    the lease; raises :class:`JobStopped` when the job was cancelled or taken over, or when the
+    worker is shutting down.  :meth:`heartbeating` renews the lease from a thread during long
+    stages that report nothing.
+    """
+
+    def __init__(self, db: Database, claim: lifecycle.Claim, interval: float, shutdown: threading.Event | None = None):
+        self.db, self.claim, self.interval, self.shutdown = db, claim, interval, shutdown
+        self._stopped: Optional[type[JobStopped]] = None
+        self._why = ""
+        self._last = float("-inf")
+        self._stage: Optional[str] = None
+        self._fraction = 0.0
+
+    def __call__(self, stage: str, fraction: float, iteration: Optional[int] = None) -> None:
+        self.check()
+        now = time.monotonic()
+        if stage != self._stage or now - self._last >= self.interval:
+            fraction = max(float(fraction), self._fraction)
+            if not lifecycle.report_progress(self.db, self.claim, fraction, stage, iteration):
+                self._lost()
+            self._last, self._stage, self._fraction = now, stage, fraction
+
+    def check(self) -> None:
+        if self._stopped is not None:
+            raise self._stopped(self._why)
+        if self.shutdown is not None and self.shutdown.is_set():
+            raise WorkerShutdown("worker shutting down")
+
+    def _lost(self) -> None:
+        self._mark_lost()
+        raise self._stopped(self._why)
+
+    def _mark_lost(self) -> None:
+        state = lifecycle.state_of(self.db, self.claim.job_id)
+        if state == "cancelled":
+            self._stopped, self._why = JobCancelled, "cancelled"
+        else:
+            self._stopped, self._why = LeaseLost, f"attempt {self.claim.attempt} superseded (job is {state})"
+
+    @contextmanager
+    def heartbeating(self, period: float):
+        done = threading.Event()
+
+        def beat():
+            while not done.wait(period):
+                try:
+                    if not lifecycle.heartbeat(self.db, self.claim):
+                        self._mark_lost()
+                        return
+                except Exception:  # a database hiccup: the lease is renewed at the next beat
+                    log.warning("heartbeat failed", exc_info=True)
+
+        thread = threading.Thread(target=beat, name=f"heartbeat-{self.claim.job_id}", daemon=True)
+        thread.start()
+        try:
+            yield self
+        finally:
+            done.set()
+            thread.join(timeout=5)
+
+
+def describe_error(exc: BaseException) -> str:
+    """The error message a user sees: qcore's ValueErrors as they are, anything else with its type."""
+    if isinstance(exc, ValueError):
+        return str(exc)
+    if isinstance(exc, MemoryError):
+        return "out of memory while computing this job"
+    return f"internal error: {type(exc).__name__}: {exc}"
+
+
+class Runtime:
+    """The database, store and settings a worker process runs jobs with."""
+
+    def __init__(self, settings: Settings, celery_app=None):
+        self.settings = settings
+        self.celery = celery_app
+        self.db = Database(settings.resolved_database_url)
+        self.store = Store(settings.resolved_store_dir)
+        self.shutdown = threading.Event()  # set by the embedded worker before it stops
+
+    # ------------------------------------------------------------------ publishing
+    def dispatch(self, job_id: str) -> bool:
+        """Publish a message for ``job_id``; False (and logged) when the broker is unreachable."""
+        try:
+            self.celery.send_task(
+                TASK_NAME,
+                args=[job_id],
+                queue=self.settings.queue,
+                retry=True,
+                retry_policy={"max_retries": 2, "interval_start": 0.2, "interval_step": 0.5, "interval_max": 1.0},
+            )
+        except Exception as exc:
+            log_event(log, "dispatch_failed", logging.WARNING, job_id=job_id, error=str(exc))
+            return False
+        lifecycle.mark_dispatched(self.db, job_id)
+        return True
+
+    def reap_once(self) -> None:
+        s = self.settings
+        try:
+            for job_id in lifecycle.reap(self.db, s.lease_seconds, s.max_attempts, s.redispatch_seconds):
+                log_event(log, "job_redispatched", job_id=job_id)
+                self.dispatch(job_id)
+        except Exception:
+            log.warning("reaper pass failed", exc_info=True)
+
+    # ------------------------------------------------------------------ the task body
+    def execute(self, job_id: str, worker: str) -> str:
+        with bind(job_id=job_id):
+            return self._execute(job_id, worker)
+
+    def _execute(self, job_id: str, worker: str) -> str:
+        s = self.settings
+        claim, why = lifecycle.claim(self.db, job_id, worker, s.lease_seconds, s.max_attempts)
+        if claim is None:
+            log_event(log, "job_skipped", reason=why, worker=worker)
+            return "skipped"
+        with bind(attempt=claim.attempt, tenant_id=claim.tenant_id):
+            log_event(log, "job_started", worker=worker, method=claim.spec.get("method"))
+            reporter = Reporter(self.db, claim, s.progress_interval, self.shutdown)
+            staging = self.store.staging_dir(job_id, claim.attempt)
+            try:
+                with reporter.heartbeating(period=max(s.lease_seconds / 4, 0.05)):
+                    sequence = self._load(claim)
+                    reporter("loaded", 0.0, None)
+                    result = decompose(sequence, DecompositionSpec(**claim.spec), staging, reporter)
+                    reporter.check()
+                    published = self.store.publish(staging, job_id, claim.attempt)
+            except JobStopped as stop:
+                self.store.discard(staging)
+                if isinstance(stop, WorkerShutdown) and lifecycle.release(self.db, claim):
+                    self.dispatch(job_id)
+                    log_event(log, "job_requeued", reason=str(stop))
+                    return "requeued"
+                log_event(log, "job_stopped", reason=str(stop))
+                return "stopped"
+            except Exception as exc:
+                self.store.discard(staging)
+                message = describe_error(exc)
+                level = logging.INFO if isinstance(exc, ValueError) else logging.ERROR
+                log.log(level, "job_failed", exc_info=not isinstance(exc, ValueError), extra={"fields": {"error": message}})
+                if lifecycle.finish(self.db, claim, "failed", error=message):
+                    log_event(log, "job_finished", state="failed")
+                    return "failed"
+                return "superseded"
+            if lifecycle.finish(self.db, claim, "succeeded", artifacts_path=published, n_components=int(result["n_components"])):
+                log_event(log, "job_finished", state="succeeded", fit_seconds=result["timings"].get("fit_seconds"))
+                return "succeeded"
+            self.store.discard(published)
+            log_event(log, "job_superseded")
+            return "superseded"
+
+    def _load(self, claim: lifecycle.Claim):
+        with self.db.session() as session:
+            dataset = session.get(Dataset, claim.dataset_id)
+            path = None if dataset is None else dataset.path
+        if path is None:
+            raise ValueError(f"dataset {claim.dataset_id} was deleted before the job ran")
+        return load_sequence(self.store.path(path), self.settings.limits())
