@@ -1,0 +1,505 @@
+"""A persisted, framework-free shape space: what a job stores and the service encodes and decodes with.
+
+A :class:`ShapeSpace` holds exactly what the fitted estimator needs to project and reconstruct
+frames of the same mesh, for all eight methods of DESIGN.md, and nothing of the fit itself:
+
+* ``pca`` / ``qpca`` (thesis chapter 4): the components U (real ``(K, n, 3)`` or quaternion
+  ``(K, n, 4)`` as (w, x, y, z)), the centring rule of (4.21) -- the mean (4.22), the centre of
+  mass (4.23) or none --, the vertex masses of (4.10) and the mean frame when it was subtracted.
+  Encoding centres every frame and projects orthogonally, ``W = U* M Y`` (4.17, 4.19); decoding is
+  ``Y = U W`` (4.18) plus the mean and the centroids, real parts dropped for quaternions (4.3).
+* the SPLOCS family (chapter 5): the components in input units and the rest shape.  Encoding is
+  the least-squares projection ``W = (U* U)^+ U* (Y - rest)`` of (5.24-5.26); decoding is
+  ``rest + U W`` (5.27, 5.28), real parts dropped for quaternions (5.5).
+
+``encode`` and ``decode`` repeat the estimators' own arithmetic (``transform`` and
+``inverse_transform``), so they agree with them to rounding.  :meth:`ShapeSpace.save` writes an
+``.npz`` of float64/int64/bool/unicode arrays that :meth:`ShapeSpace.load` reads back with
+``allow_pickle=False``.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import numbers
+import zipfile
+from dataclasses import dataclass
+
+import numpy as np
+
+from . import preprocessing as pre
+from .atomic import write_bytes_atomic
+from .methods import METHODS, QUATERNION_METHODS, SPARSE_METHODS
+from .metrics import e_rms
+from .quaternion import QArray
+from .sparse_algebra import QuaternionAlgebra, RealAlgebra
+
+__all__ = ["ShapeSpace", "Encoding", "FORMAT", "FORMAT_VERSION"]
+
+FORMAT = "qshape.shape_space"
+FORMAT_VERSION = 1
+_FLOAT32_BYTES = 4
+
+# keys of the .npz: always present / optional (absent means None)
+_REQUIRED = ("format", "version", "method", "quaternion", "components", "n_vertices", "params_json")
+_OPTIONAL = ("faces", "center", "masses", "mean", "rest_shape", "scale", "offset", "std",
+             "eigenvalues", "explained_variance_ratio", "e_sparsity")
+
+
+@dataclass(frozen=True)
+class Encoding:
+    """Frames expressed in a shape space.
+
+    ``weights``: real ``(frames, K)`` or quaternion ``(frames, K, 4)`` as (w, x, y, z);
+    ``centroids``: ``(frames, 3)`` for pca/qpca (the centring rule applied to the input), else None;
+    ``e_rms``: E_RMS of (6.1) of the input against ``decode(weights, centroids)``, mass-weighted
+    when the space is (as the error curves of ``result.json`` are).
+    """
+
+    weights: np.ndarray
+    centroids: np.ndarray | None
+    e_rms: float
+
+
+def _jsonable(value):
+    """Numpy scalars and arrays as plain JSON values (the estimators' parameters)."""
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, (np.integer, np.floating, np.bool_)):
+        return value.item()
+    if isinstance(value, (list, tuple)):
+        return [_jsonable(v) for v in value]
+    if isinstance(value, dict):
+        return {str(k): _jsonable(v) for k, v in value.items()}
+    return value
+
+
+def _float_array(value, name: str, shape: tuple) -> np.ndarray:
+    """A finite float64 array of exactly ``shape`` (None entries match any length)."""
+    a = np.asarray(value)
+    if not (np.issubdtype(a.dtype, np.floating) or np.issubdtype(a.dtype, np.integer)) or a.dtype == bool:
+        raise ValueError(f"{name} must be real numbers, got dtype {a.dtype}")
+    a = a.astype(np.float64, copy=False)
+    if a.ndim != len(shape) or any(want is not None and got != want for got, want in zip(a.shape, shape)):
+        want = "(" + ", ".join("any" if s is None else str(s) for s in shape) + ")"
+        raise ValueError(f"{name} must have shape {want}, got {a.shape}")
+    if not np.isfinite(a).all():
+        raise ValueError(f"{name} contains non-finite values")
+    return a
+
+
+class ShapeSpace:
+    """The components and preprocessing of one fitted decomposition; see the module docstring.
+
+    Build one with :meth:`from_model` (from a fitted estimator) or :meth:`load` (from ``save``);
+    the constructor validates every field.
+
+    Parameters
+    ----------
+    method : str
+        One of the eight method names of DESIGN.md.
+    components : array (K, n, 3) or (K, n, 4)
+        Real, or quaternion (w, x, y, z), components in input units.
+    faces : array (m, 3) of int, optional
+        The mesh (for glTF export); not needed to encode or decode.
+    center : {"centroid", "mass", "none"}
+        pca/qpca: the per-frame centring rule (4.21-4.23).
+    masses : array (n,), optional
+        pca/qpca: the lumped vertex masses of (4.10) (None: no mass weighting).
+    mean : array (n, 3), optional
+        pca/qpca: the mean centred frame, when the model subtracted it.
+    rest_shape : array (n, 3)
+        Sparse methods: the rest shape of (5.3).
+    scale, offset, std : float, array (3,), float
+        Sparse methods: the preprocessing of section 5.6 (box scale and centre, standard
+        deviation), kept as metadata (the components are already in input units).
+    eigenvalues, explained_variance_ratio : array (K,), optional
+        pca/qpca: the kept eigenvalues and their share of the variance (4.6).
+    e_sparsity : float, optional
+        Sparse methods: E_sparsity of (7.1)/(7.2).
+    params : dict, optional
+        The estimator's parameters (JSON values).
+    """
+
+    def __init__(self, method, components, *, faces=None, center=None, masses=None, mean=None, rest_shape=None,
+                 scale=None, offset=None, std=None, eigenvalues=None, explained_variance_ratio=None,
+                 e_sparsity=None, params=None):
+        if method not in METHODS:
+            raise ValueError(f"unknown method {method!r}; choose one of {', '.join(METHODS)}")
+        self.method = str(method)
+        self.quaternion = method in QUATERNION_METHODS
+        self.sparse = method in SPARSE_METHODS
+        d = 4 if self.quaternion else 3
+        comps = _float_array(components, "components", (None, None, d))
+        if comps.shape[0] < 1 or comps.shape[1] < 1:
+            raise ValueError(f"components must hold at least one component of at least one vertex, got {comps.shape}")
+        self.components = comps
+        K, n = comps.shape[:2]
+        self.faces = None if faces is None else pre.check_faces(faces, n)
+        self.params = _jsonable(dict(params or {}))
+        try:
+            json.dumps(self.params, allow_nan=False)
+        except (TypeError, ValueError) as exc:
+            raise ValueError(f"params must be JSON values: {exc}") from None
+
+        self.center = self.masses = self.mean = None
+        self.rest_shape = self.scale = self.offset = self.std = None
+        self.eigenvalues = self.explained_variance_ratio = self.e_sparsity = None
+        if self.sparse:
+            for name, value in (("center", center), ("masses", masses), ("mean", mean), ("eigenvalues", eigenvalues),
+                                ("explained_variance_ratio", explained_variance_ratio)):
+                if value is not None:
+                    raise ValueError(f"{name} belongs to pca/qpca, not to the sparse method {method}")
+            if rest_shape is None:
+                raise ValueError(f"{method} needs its rest shape (n, 3)")
+            self.rest_shape = _float_array(rest_shape, "rest_shape", (n, 3))
+            self.scale = None if scale is None else float(_float_array(scale, "scale", ()))
+            self.offset = None if offset is None else _float_array(offset, "offset", (3,))
+            self.std = None if std is None else float(_float_array(std, "std", ()))
+            self.e_sparsity = None if e_sparsity is None else float(_float_array(e_sparsity, "e_sparsity", ()))
+        else:
+            for name, value in (("rest_shape", rest_shape), ("scale", scale), ("offset", offset), ("std", std),
+                                ("e_sparsity", e_sparsity)):
+                if value is not None:
+                    raise ValueError(f"{name} belongs to the sparse methods, not to {method}")
+            center = "centroid" if center is None else center
+            if center not in pre.CENTERS:
+                raise ValueError(f"center must be one of {pre.CENTERS}, got {center!r}")
+            self.center = str(center)
+            if masses is not None:
+                self.masses = _float_array(masses, "masses", (n,))
+                if (self.masses <= 0).any():
+                    raise ValueError("masses must be positive")
+            if self.center == "mass" and self.masses is None:
+                raise ValueError("center='mass' needs the vertex masses")
+            if mean is not None:
+                self.mean = _float_array(mean, "mean", (n, 3))
+            if eigenvalues is not None:
+                self.eigenvalues = _float_array(eigenvalues, "eigenvalues", (K,))
+            if explained_variance_ratio is not None:
+                self.explained_variance_ratio = _float_array(explained_variance_ratio, "explained_variance_ratio", (K,))
+        self._cache = {}
+
+    # ------------------------------------------------------------------ construction
+    @classmethod
+    def from_model(cls, method: str, model, faces=None) -> "ShapeSpace":
+        """The shape space of a fitted estimator of ``method`` (as made by :func:`qcore.methods.make_estimator`).
+
+        ``faces`` default to the sparse models' own; pca/qpca models do not keep them.
+        """
+        if method not in METHODS:
+            raise ValueError(f"unknown method {method!r}; choose one of {', '.join(METHODS)}")
+        est_cls, fixed = METHODS[method]
+        if type(model) is not est_cls:
+            raise ValueError(f"method {method} needs a fitted {est_cls.__name__}, got {type(model).__name__}")
+        if not hasattr(model, "n_components_"):
+            raise ValueError(f"the {est_cls.__name__} is not fitted yet")
+        params = {k: v for k, v in model.get_params().items() if k != "n_components"}
+        if method in SPARSE_METHODS:
+            if bool(model.support_maps) != fixed.get("support_maps", True) or \
+                    (model.laplacian is not None) != ("laplacian" in fixed):
+                raise ValueError(f"the model's support_maps={model.support_maps}, laplacian={model.laplacian!r} "
+                                 f"are not those of {method}")
+            return cls(method, model.components_, faces=model.faces_ if faces is None else faces,
+                       rest_shape=model.rest_shape_, scale=model.scale_, offset=model.offset_, std=model.std_,
+                       e_sparsity=model.e_sparsity(), params=params)
+        mean = model.mean_
+        if mean is not None and np.shape(mean)[-1] != 3:
+            raise ValueError("the model was fitted on general quaternion frames (a mean of 4 parts); "
+                             "a shape space holds positions")
+        return cls(method, model.components_, faces=faces, center=model.center, masses=model.masses_, mean=mean,
+                   eigenvalues=model.eigenvalues_, explained_variance_ratio=model.explained_variance_ratio_,
+                   params=params)
+
+    # ------------------------------------------------------------------ sizes
+    @property
+    def n_components(self) -> int:
+        return int(self.components.shape[0])
+
+    @property
+    def n_vertices(self) -> int:
+        return int(self.components.shape[1])
+
+    @property
+    def floats_per_vertex(self) -> int:
+        """Floats of one component per vertex: 3 real, 4 quaternion (section 6.2.1)."""
+        return 4 if self.quaternion else 3
+
+    def __repr__(self) -> str:
+        return f"ShapeSpace(method={self.method!r}, n_components={self.n_components}, n_vertices={self.n_vertices})"
+
+    # ------------------------------------------------------------------ validation
+    def check_frames(self, vertices) -> np.ndarray:
+        """Validate frames (frames, n, 3) of this mesh: finite, right vertex count."""
+        v = pre.check_vertices(vertices)
+        if v.shape[1] != self.n_vertices:
+            raise ValueError(f"vertex count mismatch: frames have {v.shape[1]} vertices but the shape space has "
+                             f"{self.n_vertices}")
+        return v
+
+    def check_weights(self, weights) -> np.ndarray:
+        """Validate weights: (frames, K) real or (frames, K, 4) quaternion, finite; float64."""
+        if isinstance(weights, QArray):
+            weights = weights.to_array()
+        w = np.asarray(weights)
+        K = self.n_components
+        want = (K, 4) if self.quaternion else (K,)
+        if w.ndim != 1 + len(want) or w.shape[1:] != want or w.shape[0] < 1:
+            shape = "(frames, " + ", ".join(map(str, want)) + ")"
+            raise ValueError(f"weight shape: {self.method} weights must have shape {shape}, got {w.shape}")
+        if not (np.issubdtype(w.dtype, np.floating) or np.issubdtype(w.dtype, np.integer)) or w.dtype == bool:
+            raise ValueError(f"weights must be real numbers, got dtype {w.dtype}")
+        w = w.astype(np.float64, copy=False)
+        if not np.isfinite(w).all():
+            frame = int(np.flatnonzero(~np.isfinite(w).reshape(len(w), -1).all(axis=1))[0])
+            raise ValueError(f"weights contain non-finite values (first in frame {frame})")
+        return w
+
+    def check_centroids(self, centroids, n_frames: int) -> np.ndarray | None:
+        """Validate per-frame centroids (frames, 3) for pca/qpca; the sparse methods have none."""
+        if centroids is None:
+            return None
+        if self.sparse:
+            raise ValueError(f"{self.method} reconstructs from its rest shape and takes no centroids")
+        c = np.asarray(centroids)
+        if c.shape != (n_frames, 3):
+            raise ValueError(f"centroids must have shape ({n_frames}, 3), one per frame of the weights, got {c.shape}")
+        return _float_array(c, "centroids", (n_frames, 3))
+
+    # ------------------------------------------------------------------ the projection
+    def _basis(self) -> QArray:
+        """qpca: the components as the (n, K) quaternion matrix U of the estimator."""
+        if "basis" not in self._cache:
+            self._cache["basis"] = QArray.from_array(self.components).T
+        return self._cache["basis"]
+
+    def _algebra(self):
+        return QuaternionAlgebra() if self.quaternion else RealAlgebra()
+
+    def _sparse_matrix(self) -> np.ndarray:
+        """Sparse methods: the components in the estimator's big-matrix layout (3n, K) or (n, 4K)."""
+        if "U" not in self._cache:
+            n, K = self.n_vertices, self.n_components
+            layout = self.components.transpose(1, 2, 0)  # (n, d, K)
+            # quaternion: X[v, p K + k] = part p of u_k[v] (parts side by side); real: X[3 v + c, k]
+            shape = (n, 4 * K) if self.quaternion else (3 * n, K)
+            self._cache["U"] = np.ascontiguousarray(layout.reshape(shape))
+        return self._cache["U"]
+
+    def _sparse_projector(self):
+        """(U* U)^+, the least-squares system of (5.26); made once."""
+        if "pinv" not in self._cache:
+            A = self._algebra()
+            self._cache["pinv"] = A.pinvh(A.gram(self._sparse_matrix()))
+        return self._cache["pinv"]
+
+    def centroids_of(self, vertices) -> np.ndarray:
+        """pca/qpca: centroids (frames, 3) of frames by the space's centring rule (4.22, 4.23)."""
+        if self.sparse:
+            raise ValueError(f"{self.method} has no centring rule (it subtracts its rest shape)")
+        return pre.centroids(self.check_frames(vertices), self.center, self.masses)
+
+    def encode(self, vertices) -> Encoding:
+        """Weights (and centroids) of frames (frames, n, 3) of this mesh, and their E_RMS (6.1).
+
+        pca: ``W = U^T M (Y - c)`` (4.19); qpca: ``W = U* M (Y - c)`` (4.17) with pure quaternion
+        frames; sparse methods: least squares (5.24-5.26).  Equal to the estimator's ``transform``.
+        """
+        v = self.check_frames(vertices)
+        f, n = v.shape[:2]
+        K = self.n_components
+        c = None
+        if self.sparse:
+            A = self._algebra()
+            U = self._sparse_matrix()
+            Y = A.data(v - self.rest_shape[None])
+            W = A.weights_array(self._sparse_projector() @ A.gram(U, Y))
+        else:
+            c = pre.centroids(v, self.center, self.masses)
+            Y = v - c[:, None, :]
+            if self.mean is not None:
+                Y -= self.mean
+            if self.masses is not None:
+                Y = Y * self.masses[None, :, None]
+            if self.quaternion:
+                Yt = Y.transpose(2, 1, 0)  # (3, n, f)
+                W = (self._basis().H @ QArray(1j * Yt[0], Yt[1] + 1j * Yt[2])).T.to_array()
+            else:
+                W = Y.reshape(f, -1) @ self.components.reshape(K, -1).T
+        rec = self.decode(W, c)
+        return Encoding(weights=W, centroids=c, e_rms=e_rms(v, rec, self.masses))
+
+    def decode(self, weights, centroids=None) -> np.ndarray:
+        """Frames (frames, n, 3) from weights: ``U W`` (+ mean) (+ centroids) for pca/qpca (4.18),
+        ``rest + U W`` for the sparse methods (5.27, 5.28); real parts dropped for quaternions.
+
+        Equal to the estimator's ``inverse_transform``.
+        """
+        w = self.check_weights(weights)
+        c = self.check_centroids(centroids, len(w))
+        n, K = self.n_vertices, self.n_components
+        if self.sparse:
+            A = self._algebra()
+            W = A.from_weights_array(w, K)
+            return A.frames(A.rmul(self._sparse_matrix(), W)) + self.rest_shape[None]
+        if self.quaternion:
+            Y = self._basis() @ QArray.from_array(w).T  # (n, frames)
+            frames = np.stack([Y.x.T, Y.y.T, Y.z.T], axis=-1)
+        else:
+            frames = (w @ self.components.reshape(K, -1)).reshape(len(w), n, 3)
+        if self.mean is not None:
+            frames = frames + self.mean
+        if c is not None:
+            frames = frames + c[:, None, :]
+        return frames
+
+    # ------------------------------------------------------------------ sizes and compression
+    def support_sizes(self) -> np.ndarray:
+        """Per component, the number of vertices it moves (nonzero entries), (K,)."""
+        return np.count_nonzero(np.any(self.components != 0, axis=-1), axis=1)
+
+    def compression(self, n_frames: int) -> dict:
+        """The compression ratio: bytes of basis plus weights against raw float32 frames.
+
+        Everything is counted as float32.  Two costs are reported (DESIGN.md, "glTF output"):
+
+        * ``basis``: the dense components as stored by the method -- 3n floats per real
+          component, 4n per quaternion component (section 6.2.1) --, the weights (K or 4K per
+          frame) and what decoding also needs: the centroids (3 per frame) and the mean frame for
+          pca/qpca, the rest shape (3n) for the sparse methods;
+        * ``gltf``: the same as morph targets, where a quaternion component costs four targets of
+          3n floats each (12n floats) and four weights per frame, plus the base POSITION (3n) and
+          the per-frame node translation (pca/qpca).  For the sparse methods ``gltf.sparse_bytes``
+          is the cost with sparse accessors (an index and the values per moved vertex).
+
+        ``ratio`` is raw bytes / compressed bytes (larger is better).
+        """
+        if isinstance(n_frames, bool) or not isinstance(n_frames, numbers.Integral) or n_frames < 1:
+            raise ValueError(f"n_frames must be a positive integer, got {n_frames!r}")
+        f, n, K = int(n_frames), self.n_vertices, self.n_components
+        q = 4 if self.quaternion else 1
+        raw = f * n * 3 * _FLOAT32_BYTES
+        if self.sparse:
+            other = 3 * n
+        else:
+            other = 3 * f + (3 * n if self.mean is not None else 0)
+        basis_floats = K * n * self.floats_per_vertex
+        weight_floats = f * K * q
+        basis_bytes = _FLOAT32_BYTES * (basis_floats + weight_floats + other)
+        target_floats = K * q * 3 * n
+        gltf_other = 3 * n + (0 if self.sparse else 3 * f)
+        gltf_bytes = _FLOAT32_BYTES * (target_floats + weight_floats + gltf_other)
+        out = {
+            "n_frames": f, "n_vertices": n, "n_components": K, "raw_bytes": raw,
+            "basis": {"floats_per_component": self.floats_per_vertex * n, "basis_floats": basis_floats,
+                      "weights_floats": weight_floats, "other_floats": other, "bytes": basis_bytes,
+                      "ratio": raw / basis_bytes},
+            "gltf": {"morph_targets": K * q, "floats_per_component": 3 * n * q, "target_floats": target_floats,
+                     "weights_floats": weight_floats, "other_floats": gltf_other, "bytes": gltf_bytes,
+                     "ratio": raw / gltf_bytes},
+        }
+        if self.sparse:
+            index_bytes = 2 if n <= 65536 else 4
+            nnz = self.support_sizes()
+            per_component = np.minimum(nnz * (index_bytes + q * 3 * _FLOAT32_BYTES), q * 3 * n * _FLOAT32_BYTES)
+            sparse_bytes = int(per_component.sum()) + _FLOAT32_BYTES * (weight_floats + gltf_other)
+            out["gltf"]["sparse_bytes"] = sparse_bytes
+            out["gltf"]["sparse_ratio"] = raw / sparse_bytes
+            out["gltf"]["moved_vertices"] = nnz.tolist()
+        return out
+
+    # ------------------------------------------------------------------ persistence
+    def to_arrays(self) -> dict:
+        """The arrays of the ``.npz`` (float64, int64, bool or unicode; optional fields left out)."""
+        arrays = {
+            "format": np.array(FORMAT), "version": np.array(FORMAT_VERSION, dtype=np.int64),
+            "method": np.array(self.method), "quaternion": np.array(self.quaternion),
+            "components": self.components, "n_vertices": np.array(self.n_vertices, dtype=np.int64),
+            "params_json": np.array(json.dumps(self.params, sort_keys=True, allow_nan=False)),
+        }
+        optional = {"faces": self.faces, "center": self.center, "masses": self.masses, "mean": self.mean,
+                    "rest_shape": self.rest_shape, "scale": self.scale, "offset": self.offset, "std": self.std,
+                    "eigenvalues": self.eigenvalues, "explained_variance_ratio": self.explained_variance_ratio,
+                    "e_sparsity": self.e_sparsity}
+        for key, value in optional.items():
+            if value is None:
+                continue
+            if key == "faces":
+                arrays[key] = np.asarray(value, dtype=np.int64)
+            elif key == "center":
+                arrays[key] = np.array(value)
+            else:
+                arrays[key] = np.asarray(value, dtype=np.float64)
+        return arrays
+
+    def save(self, path) -> None:
+        """Write the space to ``path`` as an uncompressed ``.npz`` (no pickles), atomically."""
+        buf = io.BytesIO()
+        np.savez(buf, **self.to_arrays())
+        write_bytes_atomic(path, buf.getvalue())
+
+    @classmethod
+    def load(cls, path) -> "ShapeSpace":
+        """Read a space written by :meth:`save`; ValueError says what is wrong with a bad file."""
+        try:
+            with np.load(path, allow_pickle=False) as data:
+                arrays = {k: data[k] for k in data.files}
+        except FileNotFoundError:
+            raise
+        except (OSError, ValueError, zipfile.BadZipFile, EOFError) as exc:
+            raise ValueError(f"{path}: not a shape space .npz ({type(exc).__name__}: {exc})") from None
+        return cls.from_arrays(arrays, source=str(path))
+
+    @classmethod
+    def from_arrays(cls, arrays: dict, source: str = "shape space") -> "ShapeSpace":
+        """Rebuild from the arrays of :meth:`to_arrays` (validated)."""
+        missing = [k for k in _REQUIRED if k not in arrays]
+        if missing:
+            raise ValueError(f"{source}: not a shape space (missing {', '.join(missing)})")
+        unknown = sorted(set(arrays) - set(_REQUIRED) - set(_OPTIONAL))
+        if unknown:
+            raise ValueError(f"{source}: unknown field(s) {', '.join(unknown)}")
+
+        def text(key):
+            a = arrays[key]
+            if a.ndim != 0 or a.dtype.kind != "U":
+                raise ValueError(f"{source}: {key} must be a string")
+            return str(a)
+
+        def scalar(key, kind):
+            a = arrays[key]
+            if a.ndim != 0 or a.dtype.kind not in kind:
+                raise ValueError(f"{source}: {key} must be a scalar of kind {kind!r}, got {a.dtype} {a.shape}")
+            return a.item()
+
+        if text("format") != FORMAT:
+            raise ValueError(f"{source}: format is {text('format')!r}, not {FORMAT!r}")
+        version = scalar("version", "iu")
+        if version != FORMAT_VERSION:
+            raise ValueError(f"{source}: format version {version} is not supported (this qshape reads {FORMAT_VERSION})")
+        method = text("method")
+        if method not in METHODS:
+            raise ValueError(f"{source}: unknown method {method!r}")
+        if bool(scalar("quaternion", "b")) != (method in QUATERNION_METHODS):
+            raise ValueError(f"{source}: quaternion flag contradicts the method {method}")
+        n = scalar("n_vertices", "iu")
+        components = arrays["components"]
+        if components.ndim != 3 or components.shape[1] != n:
+            raise ValueError(f"{source}: components of shape {components.shape} do not have n_vertices={n} vertices")
+        try:
+            params = json.loads(text("params_json"))
+        except json.JSONDecodeError as exc:
+            raise ValueError(f"{source}: params_json is not JSON ({exc})") from None
+        if not isinstance(params, dict):
+            raise ValueError(f"{source}: params_json must hold an object")
+        kwargs = {k: arrays[k] for k in _OPTIONAL if k in arrays}
+        if "center" in kwargs:
+            kwargs["center"] = text("center")
+        for key in ("faces",):
+            if key in kwargs and kwargs[key].dtype.kind not in "iu":
+                raise ValueError(f"{source}: faces must be integers, got {kwargs[key].dtype}")
+        try:
+            return cls(method, components, params=params, **kwargs)
+        except ValueError as exc:
+            raise ValueError(f"{source}: {exc}") from None
