@@ -1,16 +1,20 @@
-"""Atomic file writes for qcore's exporters: a temporary file in the target's folder, fsync, rename.
+"""Atomic file writes: a temporary file in the target's folder, fsync, then rename.
 
-A reader sees the old file, no file, or the whole new one, never half of one.  (The worker has
-the same helper in ``worker/artifacts.py``; qcore may not import the worker, hence this copy.)
+A reader sees the old file, no file, or the whole new one, never half of one.  Used by qcore's
+exporters (glTF, plots) and by the worker for every artifact.
 """
 
 from __future__ import annotations
 
+import io
+import json
 import os
 import tempfile
 from pathlib import Path
 
-__all__ = ["write_bytes_atomic"]
+import numpy as np
+
+__all__ = ["write_bytes_atomic", "write_json_atomic", "write_npy_atomic"]
 
 
 def write_bytes_atomic(path, data: bytes) -> Path:
@@ -19,6 +23,7 @@ def write_bytes_atomic(path, data: bytes) -> Path:
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
+        os.fchmod(fd, 0o666 & ~_UMASK)  # mkstemp makes 0600; give the file the usual permissions
         with os.fdopen(fd, "wb") as fh:
             fh.write(data)
             fh.flush()
@@ -31,3 +36,24 @@ def write_bytes_atomic(path, data: bytes) -> Path:
             pass
         raise
     return path
+
+
+def _read_umask() -> int:
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
+
+
+_UMASK = _read_umask()  # read once at import: os.umask is process-wide and not thread-safe
+
+
+def write_json_atomic(path, obj) -> Path:
+    """JSON (indented, no NaN) written atomically."""
+    return write_bytes_atomic(path, (json.dumps(obj, indent=2, allow_nan=False) + "\n").encode())
+
+
+def write_npy_atomic(path, array) -> Path:
+    """A ``.npy`` file (no pickles) written atomically."""
+    buf = io.BytesIO()
+    np.save(buf, np.asarray(array), allow_pickle=False)
+    return write_bytes_atomic(path, buf.getvalue())

@@ -399,7 +399,7 @@ def test_unknown_ids_and_artifact_names(client, dataset):
     for name in ("model.pkl", ".hidden", "%2e%2e%2f%2e%2e%2fqshape.db", "..%5cqshape.db"):  # (plain ../ is resolved by the client)
         r = client.get(f"/v1/jobs/{job['id']}/artifacts/{name}")
         assert r.status_code == 404, name
-    assert "available: result.json" in client.get(f"/v1/jobs/{job['id']}/artifacts/model.pkl").json()["detail"]
+    assert "result.json" in client.get(f"/v1/jobs/{job['id']}/artifacts/model.pkl").json()["detail"]
     assert client.get("/v1/nothing").status_code == 404
 
 

@@ -1,7 +1,10 @@
 """One decomposition, start to finish: what a job runs and what `qshape decompose` runs.
 
 ``decompose`` fits the method on every frame, measures the (cross-validated) error curves and
-writes the artifacts of DESIGN.md into a folder: ``result.json`` and ``weights.npy``.
+writes the artifacts of DESIGN.md into a folder: ``result.json``, ``weights.npy``, ``basis.glb``
+(and its quantized sibling ``basis.compact.glb``), ``model.npz`` (the shape space that encodes
+and decodes new frames) and the figures ``error_curves.png``, ``variance.png`` or
+``convergence.png``.
 """
 
 from __future__ import annotations
@@ -15,9 +18,12 @@ from typing import Callable, Optional
 import numpy as np
 
 import qcore
-from qcore.evaluation import error_curve, error_curves
+from qcore.evaluation import error_curve, error_curves, kfold_splits
+from qcore.gltf_write import write_basis_glb
 from qcore.io import MeshSequence
 from qcore.methods import QUATERNION_METHODS, SPARSE_METHODS, make_estimator
+from qcore.plots import write_plots
+from qcore.shape_space import ShapeSpace
 
 from .artifacts import write_json_atomic, write_npy_atomic
 
@@ -64,9 +70,26 @@ def _jsonable(value):
 def sequence_digest(sequence: MeshSequence) -> str:
     """sha256 of the vertex and face arrays (little-endian float32 / int64), a content hash."""
     h = hashlib.sha256()
-    h.update(np.ascontiguousarray(sequence.vertices, dtype="<f4").tobytes())
-    h.update(np.ascontiguousarray(sequence.faces, dtype="<i8").tobytes())
+    h.update(memoryview(np.ascontiguousarray(sequence.vertices, dtype="<f4")).cast("B"))
+    h.update(memoryview(np.ascontiguousarray(sequence.faces, dtype="<i8")).cast("B"))
     return h.hexdigest()
+
+
+def check_folds(spec: DecompositionSpec, n_frames: int) -> None:
+    """Reject, before any fitting, folds that the frames cannot support or a K no fold can fit."""
+    if spec.folds is None:
+        return
+    smallest_train = min(len(train) for train, _ in kfold_splits(n_frames, spec.folds, spec.seed))
+    if spec.n_components is not None and spec.method not in SPARSE_METHODS and spec.n_components > smallest_train:
+        raise ValueError(f"n_components = {spec.n_components} is more than the {smallest_train} training frames of a fold "
+                         f"with folds = {spec.folds}; use at most {smallest_train} components or fewer folds")
+
+
+def _cv_estimator(spec: DecompositionSpec, model):
+    """The estimator each fold fits: the request's energy fraction, else the K the full fit kept."""
+    if spec.energy is not None:
+        return make_estimator(spec.method, float(spec.energy), spec.estimator_params())
+    return make_estimator(spec.method, model.n_components_, spec.estimator_params())
 
 
 def decompose(sequence: MeshSequence, spec: DecompositionSpec, out_dir, progress: Progress | None = None) -> dict:
@@ -74,6 +97,7 @@ def decompose(sequence: MeshSequence, spec: DecompositionSpec, out_dir, progress
     report = progress or (lambda stage, fraction, iteration=None: None)
     estimator = spec.estimator()
     v, faces = sequence.vertices, sequence.faces
+    check_folds(spec, v.shape[0])
     timings = {}
 
     sparse = spec.method in SPARSE_METHODS
@@ -101,8 +125,7 @@ def decompose(sequence: MeshSequence, spec: DecompositionSpec, out_dir, progress
             "memory_floats": (ks * model.floats_per_vertex * v.shape[1]).tolist(),
         }
     else:
-        cv_estimator = make_estimator(spec.method, model.n_components_, spec.estimator_params())
-        curves = error_curves(cv_estimator, v, faces, folds=spec.folds, seed=spec.seed,
+        curves = error_curves(_cv_estimator(spec, model), v, faces, folds=spec.folds, seed=spec.seed,
                               progress=lambda stage, fraction, fold=None: report(stage, 0.5 + 0.45 * fraction, fold))
     timings["evaluation_seconds"] = time.perf_counter() - t0
 
@@ -125,6 +148,16 @@ def decompose(sequence: MeshSequence, spec: DecompositionSpec, out_dir, progress
         "input_sha256": sequence_digest(sequence),
         "qshape_version": qcore.__version__,
     }
+    space = ShapeSpace.from_model(spec.method, model, faces=faces)
+    space.save(out / "model.npz")
+    result["compression"] = space.compression(int(v.shape[0]))
+    centroids = None if sparse else model.centroids_
+    glbs = {}
+    for name, compact in (("basis.glb", None), ("basis.compact.glb", "quantized")):
+        info = write_basis_glb(out / name, space, model.weights_, centroids, compact=compact,
+                               extras={"input_sha256": result["input_sha256"]})
+        glbs[name] = {"bytes": info.bytes, "e_rms": info.e_rms, "compact": compact}
+    result["artifacts"] = glbs
     if sparse:
         result["e_sparsity"] = model.e_sparsity()
         result["laplacian_weight"] = model.laplacian_weight_
@@ -136,6 +169,7 @@ def decompose(sequence: MeshSequence, spec: DecompositionSpec, out_dir, progress
         result["explained_variance_ratio"] = (eigenvalues / total if total > 0 else np.zeros_like(eigenvalues)).tolist()
     timings["write_seconds"] = time.perf_counter() - t0
     result["timings"] = timings
+    write_plots(result, out)
     write_json_atomic(out / "result.json", result)
     report("done", 1.0, None)
     return result
