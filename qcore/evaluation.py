@@ -8,6 +8,8 @@ real component, 4n per quaternion component (section 6.2.1).
 
 from __future__ import annotations
 
+import numbers
+
 import numpy as np
 
 from .metrics import e_rms
@@ -22,6 +24,8 @@ def clone(estimator):
 
 def kfold_splits(n_frames: int, folds: int, seed=0):
     """Shuffled k-fold splits of frame indices: a list of (train, test) index arrays."""
+    if not isinstance(folds, numbers.Integral) or isinstance(folds, bool):
+        raise ValueError(f"folds must be a whole number, got {folds!r}")
     folds = int(folds)
     if not 2 <= folds <= n_frames:
         raise ValueError(f"folds must be between 2 and the number of frames ({n_frames}), got {folds}")

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import numbers
+
 from .pca import PCA, QPCA
 from .splocs import QSPLOCS, SPLOCS
 
@@ -56,7 +58,7 @@ def make_estimator(method: str, n_components=None, params: dict | None = None):
     if unknown:
         raise ValueError(f"unknown parameter(s) for {method}: {', '.join(unknown)}; allowed: {', '.join(allowed)}")
     cls, fixed = METHODS[method]
-    if method in SPARSE_METHODS and not (isinstance(n_components, int) and not isinstance(n_components, bool)):
+    if method in SPARSE_METHODS and not (isinstance(n_components, numbers.Integral) and not isinstance(n_components, bool)):
         raise ValueError(f"{method} needs a number of components K, not an energy fraction")
     if params.get("laplacian", "auto") is None:
         raise ValueError(f"laplacian (λ1) of {method} must be 'auto' or a positive number, not null")

@@ -24,6 +24,8 @@ def e_rms(vertices, reconstructed, masses=None) -> float:
     v = np.asarray(vertices)
     if v.shape != np.shape(reconstructed):
         raise ValueError(f"shapes differ: {v.shape} and {np.shape(reconstructed)}")
+    if masses is not None and np.shape(masses) != (v.shape[1],):
+        raise ValueError(f"masses must have shape ({v.shape[1]},), one per vertex, got {np.shape(masses)}")
     total_mass = v.shape[1] if masses is None else float(np.sum(masses))
     return float(np.sqrt(squared_errors(v, reconstructed, masses).sum() / (v.shape[0] * total_mass)))
 

@@ -25,6 +25,7 @@ import numpy as np
 import scipy.linalg
 
 from . import preprocessing as pre
+from .qfactor import qcholesky, qsolve_triangular
 from .qlinalg import qeigh, qeigvalsh
 from .quaternion import QArray
 
@@ -66,6 +67,8 @@ class _ShapePCA:
         return {k: getattr(self, k) for k in ("n_components", "solver", "mass", "center", "subtract_mean")}
 
     def _check_params(self):
+        if not isinstance(self.subtract_mean, (bool, np.bool_)):
+            raise ValueError(f"subtract_mean must be true or false, got {self.subtract_mean!r}")
         if self.solver not in SOLVERS:
             raise ValueError(f"solver must be one of {SOLVERS}, got {self.solver!r}")
         if self.center not in pre.CENTERS:
@@ -123,6 +126,7 @@ class _ShapePCA:
             k = max_rank if mode == "energy" else value
             lam, V = self._eig(G, k)
         else:
+            weights = None
             Gamma = self._covariance(blocks, sqrt_m)
             total = self._trace(Gamma)
             k = max_rank if mode == "energy" else value
@@ -133,18 +137,24 @@ class _ShapePCA:
             ratio = np.cumsum(lam) / total if total > 0 else np.ones_like(lam)
             k = int(min(len(lam), np.searchsorted(ratio, value - 1e-12) + 1))
         rank = int(np.count_nonzero(lam > self._rank_rtol * f * np.finfo(float).eps * max(lam[0], np.finfo(float).tiny)))
+        offsets = n * float(np.sum(c**2)) + (f * float(np.sum(mean**2)) if mean is not None else 0.0)
+        if rank == 0 or total <= 100 * np.finfo(float).eps * (total + offsets):
+            raise ValueError("the centred frames do not vary (zero up to rounding): there is nothing to decompose")
         if rank < k:
             warnings.warn(
                 f"the data have numerical rank {rank}; keeping {rank} of the {k} requested components",
                 RuntimeWarning,
                 stacklevel=2,
             )
-            k = max(rank, 1)
+            k = rank
         lam, V = lam[:k], V[:, :k]
 
         if solver == "snapshots":
             components = self._lift(blocks, n, V, np.sqrt(lam))
             weights = self._snapshot_weights(V, np.sqrt(lam))
+            # (4.9) loses orthonormality as eps * λ_1 / λ_k for small λ_k: restore it when visible
+            if self._orthonormality_error(components, masses) > 1e-11:
+                components, weights = self._reorthonormalize(components, masses), None
         else:
             components = self._unweight(V, sqrt_m)
         components, phase = self._canonical(components)
@@ -159,7 +169,7 @@ class _ShapePCA:
         self.total_variance_ = float(total)
         self.explained_variance_ratio_ = lam / total if total > 0 else np.zeros_like(lam)
         self._store_components(components)
-        if solver == "snapshots":
+        if weights is not None and solver == "snapshots":
             self.weights_ = self._apply_phase_to_weights(weights, phase)
         else:
             self.weights_ = self._project(blocks, f)
@@ -200,9 +210,12 @@ class _ShapePCA:
         self._check_fitted()
         frames = self._reconstruct(self._check_weights(weights))
         if self.mean_ is not None:
-            frames = frames + self.mean_[..., :3]
+            frames = frames + self.mean_[..., -3:]  # the vector part of (w, x, y, z) input
         if centroids is not None:
-            frames = frames + np.asarray(centroids, dtype=float)[:, None, :3]
+            c = np.asarray(centroids, dtype=float)
+            if c.ndim != 2 or c.shape[0] != len(frames) or c.shape[1] not in (3, 4):
+                raise ValueError(f"centroids must have shape ({len(frames)}, 3), got {c.shape}")
+            frames = frames + c[:, None, -3:]
         return frames
 
     def reconstruct(self, vertices, n_components: int | None = None) -> np.ndarray:
@@ -228,10 +241,10 @@ class _ShapePCA:
         w = self._check_weights(weights)
         acc = np.zeros((len(w), self.n_vertices_, 3))
         if self.mean_ is not None:
-            acc += self.mean_[..., :3]
+            acc += self.mean_[..., -3:]
         for j in range(self.n_components_):
             acc += self._component_term(j, w)
-            yield acc
+            yield acc.copy()
 
     def reconstructions_by_rank(self, vertices):
         """Yield frames (frames, n, 3) projected on the first 1, 2, ..., K components, with their centroids."""
@@ -240,7 +253,7 @@ class _ShapePCA:
         c = pre.centroids(v, self.center, self.masses_)
         weights = self._project(self._blocks(v, c, self.mean_), v.shape[0])
         for rec in self.partial_reconstructions(weights):
-            yield rec + c[:, None, :3]
+            yield rec + c[:, None, -3:]
 
     def spectrum(self, vertices, faces=None) -> np.ndarray:
         """All eigenvalues (descending) of the Gram or covariance matrix these parameters fit.
@@ -353,6 +366,21 @@ class PCA(_ShapePCA):
         self.components_ = U
 
     @staticmethod
+    def _orthonormality_error(U, masses) -> float:
+        """max |U^T M U - I| for components (K, n, 3)."""
+        flat = U.reshape(U.shape[0], -1)
+        weighted = flat if masses is None else flat * np.repeat(masses, 3)[None, :]
+        return float(np.abs(weighted @ flat.T - np.eye(len(flat))).max())
+
+    @staticmethod
+    def _reorthonormalize(U, masses):
+        """Cholesky QR in the M inner product: U <- U R^-1 with U^T M U = R^T R."""
+        flat = U.reshape(U.shape[0], -1)
+        weighted = flat if masses is None else flat * np.repeat(masses, 3)[None, :]
+        R = scipy.linalg.cholesky(weighted @ flat.T, lower=False)
+        return scipy.linalg.solve_triangular(R, flat, trans="T").reshape(U.shape)
+
+    @staticmethod
     def _canonical(U):
         """Sign convention: the largest-magnitude entry of every component is positive."""
         flat = U.reshape(U.shape[0], -1)
@@ -437,6 +465,18 @@ class QPCA(_ShapePCA):
 
     def _store_components(self, U: QArray):
         self.basis_ = U
+
+    @staticmethod
+    def _orthonormality_error(U: QArray, masses) -> float:
+        """max |U* M U - I| for the (n, K) quaternion basis."""
+        G = U.H @ (U if masses is None else U * masses[:, None])
+        return max(float(np.abs(G.z1 - np.eye(G.shape[0])).max()), float(np.abs(G.z2).max()))
+
+    @staticmethod
+    def _reorthonormalize(U: QArray, masses) -> QArray:
+        """Quaternion Cholesky QR in the M inner product: U <- U R^-1 with U* M U = R* R."""
+        R = qcholesky(U.H @ (U if masses is None else U * masses[:, None]), check_hermitian=False)
+        return qsolve_triangular(R, U.H, trans="C").H
 
     @staticmethod
     def _centred_block(v, c, mean, sl) -> np.ndarray:

@@ -55,7 +55,7 @@ def check_n_components(n_components, max_rank: int):
         if not 1 <= n_components <= max_rank:
             raise ValueError(f"n_components must be between 1 and {max_rank} (the largest possible rank), got {n_components}")
         return "count", int(n_components)
-    if isinstance(n_components, numbers.Real) and 0.0 < float(n_components) <= 1.0:
+    if isinstance(n_components, numbers.Real) and not isinstance(n_components, bool) and 0.0 < float(n_components) <= 1.0:
         return "energy", float(n_components)
     raise ValueError(f"n_components must be a count >= 1 or an energy fraction in (0, 1], got {n_components!r}")
 

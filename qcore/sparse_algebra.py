@@ -108,6 +108,11 @@ class RealAlgebra:
         return (w if w[np.argmax(np.abs(w))] >= 0 else -w)[None, :]
 
     @staticmethod
+    def scale_columns(X, s) -> np.ndarray:
+        """Column j of a big matrix times the real s_j."""
+        return X * s[None, :]
+
+    @staticmethod
     def set_column(X, j: int, col) -> None:
         """Write column j of a big matrix from a big (., 1) matrix, in place."""
         X[:, j] = col[:, 0]
@@ -278,6 +283,11 @@ class QuaternionAlgebra:
         """The residual of vertex j over frames, the quaternion weights of Algorithm 3 line 5 (1, f)."""
         p = R[j].reshape(4, -1)
         return QArray.from_components(p[0], p[1], p[2], p[3])[None, :]
+
+    @staticmethod
+    def scale_columns(X, s) -> np.ndarray:
+        """Quaternion column j of a big (n, 4m) matrix times the real s_j (all four parts)."""
+        return X * np.tile(s, 4)[None, :]
 
     @staticmethod
     def set_column(X, j: int, col) -> None:

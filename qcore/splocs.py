@@ -132,8 +132,12 @@ class _SparseComponents:
                 raise ValueError(f"laplacian must be None, 'auto' (n/250) or a positive number, got {lap!r}")
         if self.init not in INITS:
             raise ValueError(f"init must be one of {INITS}, got {self.init!r}")
-        if not isinstance(self.support_maps, (bool, np.bool_)):
-            raise ValueError(f"support_maps must be true or false, got {self.support_maps!r}")
+        for name in ("support_maps", "scale_to_box", "normalize"):
+            if not isinstance(getattr(self, name), (bool, np.bool_)):
+                raise ValueError(f"{name} must be true or false, got {getattr(self, name)!r}")
+        rs = self.random_state
+        if not (rs is None or isinstance(rs, np.random.Generator) or (isinstance(rs, numbers.Integral) and not isinstance(rs, bool) and rs >= 0)):
+            raise ValueError(f"random_state must be None, a non-negative integer or a numpy Generator, got {rs!r}")
         if not (self.rest_shape in ("first", "mean") or (isinstance(self.rest_shape, numbers.Integral) and not isinstance(self.rest_shape, bool))):
             raise ValueError(f"rest_shape must be 'first', 'mean' or a frame index, got {self.rest_shape!r}")
 
@@ -224,6 +228,15 @@ class _SparseComponents:
             W[k : k + 1] = w / peak if peak > 0 else w
         return W
 
+    def _final_weights(self, Y, U):
+        """Least-squares weights (5.26) for the final components, each row scaled to max|w_k| = 1
+        (5.2) with the scale moved into its component, so U W is the best fit U allows."""
+        A = self._algebra
+        W = A.pinvh(A.gram(U)) @ A.gram(U, Y)
+        peak = A.modulus(W).max(axis=1)
+        peak[peak <= 0] = 1.0
+        return A.scale_columns(U, peak), W * (1.0 / peak)[:, None]
+
     def _update_strengths(self, U, geo, state, centres):
         """Support maps (5.5) from the current centres, all geodesic fields in one solve."""
         norms = self._algebra.norms(U)
@@ -307,9 +320,10 @@ class _SparseComponents:
         rng = np.random.default_rng(self.random_state)
 
         rest = self._rest(v)
-        lo, hi = v.min(axis=(0, 1)).astype(float), v.max(axis=(0, 1)).astype(float)
+        # the box of section 5.6 holds every frame centred on itself: its extent, not its path, sets the scale
+        lo, hi = v.min(axis=1).astype(float), v.max(axis=1).astype(float)  # (frames, 3)
         extent = float((hi - lo).max())
-        offset = (lo + hi) / 2 if self.scale_to_box else np.zeros(3)
+        offset = (rest.min(axis=0) + rest.max(axis=0)) / 2 if self.scale_to_box else np.zeros(3)
         box = 1.0 / extent if (self.scale_to_box and extent > 0) else 1.0
         disp = (v - rest[None]) * box
         std = float(disp.std()) if self.normalize else 1.0
@@ -332,6 +346,8 @@ class _SparseComponents:
             state["lap_solver"] = LaplacianSolver(cotangent_laplacian(rest_scaled, faces), lap_weight, float(self.rho))
 
         self.history_ = []
+        if not A.vertex_energy(Y).max() > 0:
+            raise ValueError("the frames do not move away from the rest shape: there are no deformations to decompose")
         U, W, centres = self._initialize(Y, geo, n, K, rng)
         if self.support_maps:
             centres = self._update_strengths(U, geo, state, centres)
@@ -343,8 +359,8 @@ class _SparseComponents:
                 centres = self._update_strengths(U, geo, state, centres)
             self._record("weights", U, W, state)
             U = self._admm(U, W, state)
-        W = self._update_weights(Y, U, W)
-        self._record("weights", U, W, state)
+        U, W = self._final_weights(Y, U)
+        self._record("final", U, W, state)
 
         order = self._energy_order(U, W)
         U, W, centres = A.take_columns(U, order), W[order], centres[order]

@@ -79,3 +79,15 @@ def test_console_script_runs(tmp_path, sequence_file):
                            "--out", str(out)], capture_output=True, text=True, check=True)
     summary = json.loads(proc.stdout)
     assert summary["n_components"] == 2 and (out / "result.json").exists()
+
+
+def test_energy_with_folds_and_too_many_components_for_a_fold(tmp_path, sequence_file, capsys):
+    path, _ = sequence_file
+    out = tmp_path / "energy-folds"
+    assert main(["decompose", str(path), "--method", "qpca", "--energy", "0.999999", "--folds", "4",
+                 "--out", str(out), "--quiet"]) == 0
+    result = json.loads((out / "result.json").read_text())
+    assert len(result["error_curves"]["test_erms"]) == len(result["error_curves"]["components"])
+    assert main(["decompose", str(path), "--method", "pca", "-k", "16", "--folds", "4", "--out", str(tmp_path / "k")]) == 2
+    assert "training frames of a fold" in capsys.readouterr().err
+    assert not (tmp_path / "k").exists()

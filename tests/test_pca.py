@@ -192,3 +192,35 @@ def test_bad_parameters_are_rejected(rng):
         model.inverse_transform(np.zeros((3, 2)))
     with pytest.raises(RuntimeError, match="not fitted"):
         QPCA(2).transform(v)
+
+
+@pytest.mark.filterwarnings("ignore:the data have numerical rank")
+@pytest.mark.parametrize("subtract_mean", [False, True])
+def test_quaternion_input_reconstructs_its_vector_part(rng, subtract_mean):
+    """(frames, n, 4) input (e.g. right-multiplied frames): centroids and mean are put back on x, y, z."""
+    v = random_sequence(rng, frames=8, n=20)
+    moved = right_multiply(v, random_unit_quaternions(8, rng))
+    model = QPCA(subtract_mean=subtract_mean).fit(moved)
+    rec = model.inverse_transform(model.weights_, model.centroids_)
+    np.testing.assert_allclose(rec, moved[..., 1:], atol=1e-9)
+
+
+def test_frames_without_variation_are_rejected():
+    frame = np.random.default_rng(0).standard_normal((30, 3))
+    with pytest.raises(ValueError, match="do not vary"):
+        QPCA(2, subtract_mean=True).fit(np.repeat(frame[None], 5, axis=0))
+    with pytest.raises(ValueError, match="do not vary"):
+        PCA(2, subtract_mean=True).fit(np.repeat(frame[None], 5, axis=0).astype(np.float32))
+
+
+def test_partial_reconstructions_are_independent_arrays(rng):
+    v = random_sequence(rng)
+    model = QPCA(3).fit(v)
+    parts = list(model.partial_reconstructions(model.weights_))
+    assert not np.allclose(parts[0], parts[-1])
+
+
+@pytest.mark.parametrize("bad", [True, "0.5", -1, 0])
+def test_bad_component_counts_are_rejected(rng, bad):
+    with pytest.raises(ValueError, match="n_components"):
+        PCA(bad).fit(random_sequence(rng))

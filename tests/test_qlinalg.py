@@ -14,10 +14,15 @@ def random_q(rng, shape):
     return QArray.from_array(rng.standard_normal(shape + (4,)))
 
 
-def hermitian_with_spectrum(rng, values):
+def random_unitary(rng, n):
+    """A random quaternion unitary, from the QSVD (independent of qeigh)."""
+    V, _, _ = qsvd(random_q(rng, (n, n)))
+    return V
+
+
+def hermitian_with_spectrum(rng, values, V=None):
     """V diag(values) V* with V a random quaternion unitary."""
-    n = len(values)
-    _, V = qeigh((lambda Y: Y.H @ Y)(random_q(rng, (n + 2, n))))
+    V = random_unitary(rng, len(values)) if V is None else V
     return (V * np.asarray(values, dtype=float)) @ V.H
 
 
@@ -58,15 +63,28 @@ def test_eigenvalues_are_squared_singular_values(rng):
     [4, 4, 0, 0, 0, 0],
 ])
 def test_repeated_eigenvalues_give_an_orthonormal_basis(rng, values):
-    H = hermitian_with_spectrum(rng, values)
+    values = np.sort(values)[::-1]
+    V = random_unitary(rng, len(values))
+    H = hermitian_with_spectrum(rng, values, V)
     w, U = qeigh(H)
-    np.testing.assert_allclose(w, sorted(values, reverse=True), atol=1e-10)
+    np.testing.assert_allclose(w, values, atol=1e-10)
     assert orthonormality_error(U) < 1e-12
     assert residual(H, w, U) < 1e-10
-    # the projector on a repeated eigenvalue's eigenspace is the one H defines
-    top = np.isclose(w, max(values))
-    P = U[:, np.flatnonzero(top)] @ U[:, np.flatnonzero(top)].H
-    assert (P @ P).allclose(P, atol=1e-10)
+    # the eigenspace of the largest (repeated) eigenvalue is the one H was built with
+    top = np.flatnonzero(np.isclose(values, values[0]))
+    assert (U[:, top] @ U[:, top].H).allclose(V[:, top] @ V[:, top].H, atol=1e-10)
+
+
+@pytest.mark.parametrize("gap", [1e-14, 1e-12, 1e-10, 1e-8, 1e-6])
+def test_nearly_repeated_eigenvalues_keep_the_basis_orthonormal(rng, gap):
+    """Two eigenvalues closer than LAPACK can separate cleanly: still an orthonormal eigenbasis."""
+    values = np.sort(rng.uniform(1, 2, 10))[::-1]
+    values[4] = values[3] - gap
+    H = hermitian_with_spectrum(rng, values)
+    w, U = qeigh(H)
+    np.testing.assert_allclose(w, values, atol=1e-12)
+    assert orthonormality_error(U) < 1e-13
+    assert residual(H, w, U) < 1e-12
 
 
 def test_top_k_matches_the_full_decomposition(rng):

@@ -160,3 +160,24 @@ def test_inputs_are_validated(planted):
         make_estimator("splocs", 0.9)
     with pytest.raises(ValueError, match="unknown parameter"):
         make_estimator("splocs", 3, {"laplacian": 1.0})
+
+
+@pytest.mark.parametrize("name", METHODS)
+def test_training_weights_are_the_least_squares_fit(fitted, planted, name):
+    """weights_ reproduce the frames as well as least squares (5.26) does, under max|w| = 1 (5.2)."""
+    v, _, _ = planted
+    m = fitted[name]
+    fit = ((m.inverse_transform(m.weights_) - v) ** 2).sum()
+    best = ((m.inverse_transform(m.transform(v)) - v) ** 2).sum()
+    np.testing.assert_allclose(fit, best, rtol=1e-8, atol=1e-14)
+
+
+def test_static_frames_and_bad_seeds_are_rejected(planted):
+    v, faces, _ = planted
+    with pytest.raises(ValueError, match="do not move"):
+        SPLOCS(2).fit(np.repeat(v[:1], 4, axis=0), faces)
+    with pytest.raises(ValueError, match="random_state"):
+        SPLOCS(2, random_state="abc").fit(v, faces)
+    with pytest.raises(ValueError, match="normalize"):
+        SPLOCS(2, normalize="no").fit(v, faces)
+    assert make_estimator("splocs", np.int64(2)).n_components == 2
