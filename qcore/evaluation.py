@@ -44,6 +44,8 @@ def error_curve(model, vertices, masses="model") -> np.ndarray:
     """
     v = np.asarray(vertices, dtype=float)
     m = getattr(model, "masses_", None) if isinstance(masses, str) and masses == "model" else masses
+    if m is None and hasattr(model, "squared_errors_by_rank"):  # the sparse methods: from K x K matrices
+        return np.sqrt(model.squared_errors_by_rank(v) / (v.shape[0] * v.shape[1]))
     return np.array([e_rms(v, rec, m) for rec in model.reconstructions_by_rank(v)])
 
 

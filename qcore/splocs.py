@@ -423,6 +423,35 @@ class _SparseComponents:
             W, U = self._least_squares(v, k)
             yield A.frames(A.rmul(U, W)) + self.rest_shape_[None]
 
+    def squared_errors_by_rank(self, vertices) -> np.ndarray:
+        """Σ_i ||y_i - y_i^proj||^2 for the first 1..K components, from K x K matrices only.
+
+        With G = U* U and P = U* Y, the least-squares residual of the first k components is
+        ||Y||^2 - Re tr(P_k* G_k^+ P_k); for quaternions the dropped real part (section 5.5) is
+        subtracted too, ||Re(U_k W_k)||^2 = tr(W_k^T S C S W_k) with C the real cross-Gram of U's
+        parts and S = diag(1, -1, -1, -1).  O(K^2 f) per k instead of a reconstruction each.
+        """
+        self._check_fitted()
+        v = self._check_frames(vertices)
+        A = self._algebra
+        Y = A.data(v - self.rest_shape_[None])
+        G, P = A.gram(self._U), A.gram(self._U, Y)
+        yy = A.inner(Y, Y)
+        K = self.n_components_
+        out = np.empty(K)
+        if A.quaternion:
+            C = (self._U.T @ self._U).reshape(4, K, 4, K)  # C[p, k, q, l] = U_p[:, k] . U_q[:, l]
+            sign = np.array([1.0, -1.0, -1.0, -1.0])
+        for k in range(1, K + 1):
+            Gk, Pk = G[:k, :k], P[:k]
+            Wk = A.pinvh(Gk) @ Pk
+            err = yy - A.inner(Pk, Wk)
+            if A.quaternion:
+                Wr = sign[:, None, None] * Wk.to_array().transpose(2, 0, 1)  # (4, k, f): S W
+                err -= float(np.einsum("pkf,pkql,qlf->", Wr, C[:, :k, :, :k], Wr))
+            out[k - 1] = max(err, 0.0)
+        return out
+
     def e_sparsity(self, masses=None) -> float:
         """E_sparsity of (7.1)/(7.2) of the fitted components (mass matrix of the rest shape by default)."""
         self._check_fitted()

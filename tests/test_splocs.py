@@ -181,3 +181,13 @@ def test_static_frames_and_bad_seeds_are_rejected(planted):
     with pytest.raises(ValueError, match="normalize"):
         SPLOCS(2, normalize="no").fit(v, faces)
     assert make_estimator("splocs", np.int64(2)).n_components == 2
+
+
+@pytest.mark.parametrize("name", ["splocs", "qsplocs", "qsplocs_combined"])
+def test_error_curve_from_small_matrices_matches_reconstructions(fitted, planted, name):
+    from qcore.metrics import e_rms
+
+    v, _, _ = planted
+    m = fitted[name]
+    direct = np.array([e_rms(v, rec) for rec in m.reconstructions_by_rank(v)])
+    np.testing.assert_allclose(error_curve(m, v), direct, rtol=1e-8)
