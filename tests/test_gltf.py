@@ -114,15 +114,13 @@ def test_khronos_validator_reports_no_errors(case, glbs, node_report):
 # ------------------------------------------------------------------------------ (b) trimesh
 
 
-@pytest.mark.parametrize("case", CASES, ids=case_id)
+# trimesh has no EXT_meshopt_compression decoder: the meshopt files are checked by the validator,
+# three.js (with its bundled meshopt decoder) and read_basis_frames instead
+@pytest.mark.parametrize("case", [c for c in CASES if c[1] != "meshopt"], ids=case_id)
 def test_trimesh_loads_the_static_pose(case, glbs):
     import trimesh
 
     method, compact = case
-    need_meshopt(compact)
-    if compact == "meshopt":
-        pytest.skip("trimesh has no EXT_meshopt_compression decoder; the meshopt file is checked by the "
-                    "validator, three.js (with its bundled meshopt decoder) and read_basis_frames")
     path, _ = glbs[case]
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
