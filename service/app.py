@@ -34,7 +34,10 @@ DESCRIPTION = """Quaternion shape spaces for mesh sequences, over HTTP.
 
 Upload a mesh sequence (`POST /v1/datasets`), start a decomposition (`POST /v1/jobs`), poll it
 (`GET /v1/jobs/{id}`) and download its artifacts (`GET /v1/jobs/{id}/artifacts/{name}`): the
-same `result.json` and `weights.npy` that `qshape decompose` writes. Authenticate with
+same `result.json`, `weights.npy`, `model.npz` and `basis.glb` that `qshape decompose` writes.
+Compress new frames of the same mesh with the job's stored shape space: `POST /v1/jobs/{id}/encode`
+(frames -> weights, E_RMS and the compression ratio) and `POST /v1/jobs/{id}/decode` (weights as
+`.npy` -> frames as `.npz` or an animated `.glb`). Authenticate with
 `Authorization: Bearer <API key>` (keys come from `qshape keys create`). Every error answers
 `{"detail": ..., "errors": [{"field", "message", "type"}]}`.
 """

@@ -3,6 +3,16 @@
 ``qshape decompose INPUT --method METHOD (-k K | --energy F) --out DIR`` runs exactly what a job
 runs, without a server (DESIGN.md, "The local CLI").
 
+The client of a server (``--server URL --api-key KEY``, or ``QSHAPE_SERVER`` and
+``QSHAPE_API_KEY``; :mod:`service.cli_client`)::
+
+    qshape upload FILE                                   -> dataset id
+    qshape submit DATASET|FILE --method M (-k K | --energy F) [decompose's flags] [--wait]  -> job id
+    qshape status [JOB] [--wait] [--json]
+    qshape download JOB [NAME ...] [--out DIR]
+    qshape encode JOB FRAMES [--out weights.npy|.npz]    (or --model model.npz FRAMES: locally)
+    qshape decode JOB WEIGHTS --out frames.npz|.glb      (or --model model.npz WEIGHTS: locally)
+
 ``qshape serve [--host H] [--port P] [--data-dir DIR]`` runs the HTTP API; with no configuration
 it also runs the worker in-process (embedded mode), with ``QSHAPE_BROKER_URL`` set it only
 enqueues and ``qshape worker`` processes compute.  ``qshape keys create|list|revoke`` manages the
@@ -74,24 +84,20 @@ _FLAG_NAMES = {"n_iter": "--iterations", "n_admm_iter": "--admm-iterations", "sc
                "normalize": "--no-normalize"}
 
 
-def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="qshape", description="Quaternion shape spaces for mesh sequences.")
-    sub = parser.add_subparsers(dest="command", required=True)
-
-    dec = sub.add_parser("decompose", help="decompose a mesh sequence locally and write result.json, weights.npy")
-    dec.add_argument("input", help="mesh sequence (.npz with 'vertices' (frames, n, 3) and 'faces' (m, 3))")
-    dec.add_argument("--method", required=True, choices=sorted(METHODS), help="decomposition method")
-    size = dec.add_mutually_exclusive_group(required=True)
+def _method_options(p) -> None:
+    """The method flags of `qshape decompose`, shared with `qshape submit`."""
+    p.add_argument("--method", required=True, choices=sorted(METHODS), help="decomposition method")
+    size = p.add_mutually_exclusive_group(required=True)
     size.add_argument("-k", "--components", type=_positive_int, dest="n_components", help="number of components K")
     size.add_argument("--energy", type=_fraction, help="keep the fewest components explaining this variance fraction (4.6)")
-    dec.add_argument("--folds", type=_positive_int, help="k-fold cross-validation for the test error curve")
-    dec.add_argument("--seed", type=int, default=0, help="seed for the fold shuffling and random initializations")
-    dec.add_argument("--mass", nargs="?", const="median", type=_mass_value, default=None, metavar="SAMPLE",
-                     help="mass-weighted (4.10): mass matrix of the frame 'median' (default), 'first' or an index")
-    dec.add_argument("--center", choices=["centroid", "mass", "none"], default="centroid", help="per-frame centring (4.21-4.23)")
-    dec.add_argument("--solver", choices=["auto", "snapshots", "covariance"], default="auto", help="pca/qpca eigen solver")
-    dec.add_argument("--subtract-mean", action="store_true", help="also subtract the mean frame (default: the first component carries it)")
-    sp = dec.add_argument_group("sparse methods (splocs, qsplocs and their _lap/_combined variants); unset: qcore's defaults")
+    p.add_argument("--folds", type=_positive_int, help="k-fold cross-validation for the test error curve")
+    p.add_argument("--seed", type=int, default=0, help="seed for the fold shuffling and random initializations")
+    p.add_argument("--mass", nargs="?", const="median", type=_mass_value, default=None, metavar="SAMPLE",
+                   help="mass-weighted (4.10): mass matrix of the frame 'median' (default), 'first' or an index")
+    p.add_argument("--center", choices=["centroid", "mass", "none"], default="centroid", help="per-frame centring (4.21-4.23)")
+    p.add_argument("--solver", choices=["auto", "snapshots", "covariance"], default="auto", help="pca/qpca eigen solver")
+    p.add_argument("--subtract-mean", action="store_true", help="also subtract the mean frame (default: the first component carries it)")
+    sp = p.add_argument_group("sparse methods (splocs, qsplocs and their _lap/_combined variants); unset: qcore's defaults")
     sp.add_argument("--sparsity", type=float, help="λ of (5.4)/(5.7), λ2 of (5.12)/(5.20)")
     sp.add_argument("--laplacian", type=_laplacian_value, help="λ1 of the *_lap/*_combined methods: a positive number or 'auto'")
     sp.add_argument("--d-min", type=float, dest="d_min", help="support maps (5.5): distance below which a vertex is free")
@@ -103,8 +109,126 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--init", choices=["greedy", "random"], help="initialization (5.3.1)")
     sp.add_argument("--no-scale-to-box", action="store_false", dest="scale_to_box", default=None, help="do not scale into the unit box")
     sp.add_argument("--no-normalize", action="store_false", dest="normalize", default=None, help="do not normalize the displacements")
+
+
+def _method_params(args) -> tuple[dict, dict]:
+    """(the method's own parameters, the top-level ``mass``/``center``) of the method flags.
+
+    ValueError when a flag belongs to the other family.  `qshape decompose` passes both to the
+    estimator; `qshape submit` sends the first as the job's ``params`` and the second as fields.
+    """
+    from qcore.methods import SPARSE_METHODS
+
+    sparse = {k: getattr(args, k) for k in _SPARSE_FLAGS if getattr(args, k) is not None}
+    if args.method in SPARSE_METHODS:
+        dense = [f for f, given in (("--solver", args.solver != "auto"), ("--mass", args.mass is not None),
+                                    ("--center", args.center != "centroid"), ("--subtract-mean", args.subtract_mean)) if given]
+        if dense:
+            raise ValueError(f"{', '.join(dense)}: not parameters of {args.method}")
+        return sparse, {}
+    if sparse:
+        flags = ", ".join(_FLAG_NAMES.get(k, "--" + k.replace("_", "-")) for k in sparse)
+        raise ValueError(f"{flags}: parameters of the sparse methods, not of {args.method}")
+    return {"solver": args.solver, "subtract_mean": args.subtract_mean}, {"mass": args.mass, "center": args.center}
+
+
+def _nonnegative_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {text!r}") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {text!r}")
+    return value
+
+
+def _positive_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}") from None
+    if not value > 0 or value != value or value == float("inf"):
+        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}")
+    return value
+
+
+def _client_options() -> argparse.ArgumentParser:
+    """--server, --api-key, --retries, --timeout: the options of every command that talks to a server."""
+    p = argparse.ArgumentParser(add_help=False)
+    g = p.add_argument_group("server")
+    g.add_argument("--server", metavar="URL", help="the qshape server (default $QSHAPE_SERVER, else http://127.0.0.1:8000)")
+    g.add_argument("--api-key", metavar="KEY", help="API key from `qshape keys create` (default $QSHAPE_API_KEY)")
+    g.add_argument("--retries", type=_nonnegative_int, default=4,
+                   help="retries, with exponential backoff (0.5 s, 1 s, 2 s ...), when the server cannot be reached (default 4)")
+    g.add_argument("--timeout", type=_positive_float, default=60.0, metavar="SECONDS",
+                   help="seconds to wait for each answer (default 60)")
+    return p
+
+
+def _wait_options(p) -> None:
+    p.add_argument("--wait", action="store_true", help="wait for the job to finish, with a progress bar on stderr")
+    p.add_argument("--interval", type=_positive_float, default=0.5, metavar="SECONDS", help="--wait: first poll interval")
+    p.add_argument("--max-wait", type=_positive_float, metavar="SECONDS", help="--wait: give up (exit 1) after this long")
+    p.add_argument("--quiet", action="store_true", help="no progress bar or messages on stderr (errors still)")
+    p.add_argument("--json", action="store_true", help="print the job as JSON on stdout (else its id)")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="qshape", description="Quaternion shape spaces for mesh sequences.")
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    dec = sub.add_parser("decompose", help="decompose a mesh sequence locally and write result.json, weights.npy")
+    dec.add_argument("input", help="mesh sequence (.npz with 'vertices' (frames, n, 3) and 'faces' (m, 3))")
+    _method_options(dec)
     dec.add_argument("--out", required=True, help="output folder")
     dec.add_argument("--quiet", action="store_true", help="print nothing but errors")
+
+    client = _client_options()
+    up = sub.add_parser("upload", parents=[client], help="upload a mesh sequence to a server; prints the dataset id")
+    up.add_argument("file", help="mesh sequence in any supported format (.npz, .zip of frames, .glb/.gltf, one OBJ/PLY/OFF)")
+    up.add_argument("--json", action="store_true", help="print the dataset as JSON (else its id)")
+    up.add_argument("--quiet", action="store_true", help="no message on stderr")
+
+    sbm = sub.add_parser("submit", parents=[client], help="start a decomposition on a server; prints the job id",
+                         description="Start a job on a server: the same method flags as `qshape decompose`. DATASET is a "
+                                     "dataset id, or a mesh-sequence file to upload first.")
+    sbm.add_argument("dataset", metavar="DATASET", help="a dataset id (ds_...) or a file to upload")
+    _method_options(sbm)
+    _wait_options(sbm)
+
+    st = sub.add_parser("status", parents=[client], help="show a job (or the latest jobs)")
+    st.add_argument("job", nargs="?", metavar="JOB", help="job id (default: list the latest jobs)")
+    _wait_options(st)
+
+    dl = sub.add_parser("download", parents=[client], help="download a job's artifacts")
+    dl.add_argument("job", metavar="JOB", help="job id")
+    dl.add_argument("names", nargs="*", metavar="NAME", help="artifacts to fetch (default: all)")
+    dl.add_argument("--out", help="folder to write into (default: ./JOB)")
+    dl.add_argument("--quiet", action="store_true", help="no message on stderr")
+
+    enc = sub.add_parser("encode", parents=[client], usage="%(prog)s (JOB FRAMES | --model MODEL.npz FRAMES) [--out WEIGHTS] ...",
+                         help="weights, E_RMS and compression ratio of frames in a job's shape space",
+                         description="Project frames of a job's mesh onto its shape space: on the server (JOB FRAMES) or "
+                                     "locally with a downloaded model.npz (--model MODEL.npz FRAMES). Prints a JSON summary "
+                                     "with the E_RMS and the compression ratio.")
+    enc.add_argument("inputs", nargs="+", metavar="[JOB] FRAMES", help="job id (without --model) and a mesh-sequence file")
+    enc.add_argument("--model", metavar="MODEL.npz", help="encode locally with this shape space (a job's model.npz)")
+    enc.add_argument("--out", metavar="WEIGHTS", help="write the weights: .npy (weights; pca/qpca centroids beside it as "
+                                                      "NAME.centroids.npy) or .npz (arrays 'weights' and 'centroids'), float32")
+
+    dco = sub.add_parser("decode", parents=[client], usage="%(prog)s (JOB WEIGHTS | --model MODEL.npz WEIGHTS) --out FRAMES ...",
+                         help="frames from weights with a job's shape space (.npz or animated .glb)",
+                         description="Turn weights back into frames of a job's mesh: on the server (JOB WEIGHTS) or locally "
+                                     "(--model MODEL.npz WEIGHTS). The output's suffix picks the format: .npz (vertices, faces) "
+                                     "or .glb (morph targets animated by the weights). Prints a JSON summary with the "
+                                     "compression ratio.")
+    dco.add_argument("inputs", nargs="+", metavar="[JOB] WEIGHTS",
+                     help="job id (without --model) and weights: .npy (frames, K) or (frames, K, 4), or an .npz from encode")
+    dco.add_argument("--model", metavar="MODEL.npz", help="decode locally with this shape space (a job's model.npz)")
+    dco.add_argument("--centroids", metavar="C.npy", help="pca/qpca: per-frame centroids (frames, 3) (default: WEIGHTS' "
+                                                          "NAME.centroids.npy if present; without: frames centred at the origin)")
+    dco.add_argument("--out", required=True, metavar="FRAMES", help="output: .npz or .glb")
+    dco.add_argument("--fps", type=_positive_float, default=24.0, help=".glb: frames per second of the animation (default 24)")
 
     srv = sub.add_parser("serve", help="run the HTTP API (and, without QSHAPE_BROKER_URL, its worker in-process)")
     srv.add_argument("--host", help="address to bind (default 127.0.0.1; beyond loopback only with API keys)")
@@ -252,20 +376,8 @@ def _schema(args) -> int:
 def _decompose(args) -> int:
     from worker.pipeline import DecompositionSpec, decompose
 
-    from qcore.methods import SPARSE_METHODS
-
-    sparse = {k: getattr(args, k) for k in _SPARSE_FLAGS if getattr(args, k) is not None}
-    if args.method in SPARSE_METHODS:
-        dense = [f for f, given in (("--solver", args.solver != "auto"), ("--mass", args.mass is not None),
-                                    ("--center", args.center != "centroid"), ("--subtract-mean", args.subtract_mean)) if given]
-        if dense:
-            raise ValueError(f"{', '.join(dense)}: not parameters of {args.method}")
-        params = sparse
-    else:
-        if sparse:
-            flags = ", ".join(_FLAG_NAMES.get(k, "--" + k.replace("_", "-")) for k in sparse)
-            raise ValueError(f"{flags}: parameters of the sparse methods, not of {args.method}")
-        params = {"solver": args.solver, "mass": args.mass, "center": args.center, "subtract_mean": args.subtract_mean}
+    own, top = _method_params(args)
+    params = {**own, **top}
     spec = DecompositionSpec(args.method, n_components=args.n_components, energy=args.energy, folds=args.folds, seed=args.seed, params=params)
     spec.estimator()  # validate parameters before reading the input
     sequence = load_sequence(args.input)
@@ -300,6 +412,10 @@ def main(argv=None) -> int:
             return _keys(args)
         if args.command == "schema":
             return _schema(args)
+        from .cli_client import COMMANDS, run
+
+        if args.command in COMMANDS:
+            return run(args)
     except (MeshSequenceError, ValueError) as exc:
         print(f"qshape: error: {exc}", file=sys.stderr)
         return 2

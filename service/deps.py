@@ -23,7 +23,62 @@ from .metrics import Metrics
 from .settings import Settings
 from .store import Store
 
-__all__ = ["Services", "services", "principal"]
+__all__ = ["Services", "services", "principal", "LRUCache"]
+
+#: shape spaces (model.npz) kept loaded for /encode and /decode
+SPACE_CACHE_SIZE = 8
+
+
+class LRUCache:
+    """A small thread-safe least-recently-used cache: ``get(key, load)`` runs ``load()`` once per
+    missing key even when several threads ask at once (the others wait for it), and keeps at most
+    ``capacity`` values.  A failing ``load`` caches nothing."""
+
+    def __init__(self, capacity: int):
+        if capacity < 1:
+            raise ValueError(f"capacity must be at least 1, got {capacity}")
+        self.capacity = capacity
+        self._items: "OrderedDict[object, object]" = OrderedDict()
+        self._lock = threading.Lock()
+        self._loading: dict = {}  # key -> the lock its loader holds
+
+    def get(self, key, load):
+        with self._lock:
+            if key in self._items:
+                self._items.move_to_end(key)
+                return self._items[key]
+            key_lock = self._loading.setdefault(key, threading.Lock())
+        with key_lock:
+            with self._lock:
+                if key in self._items:  # loaded by the thread we waited for
+                    self._items.move_to_end(key)
+                    return self._items[key]
+            try:
+                value = load()
+                with self._lock:
+                    self._items[key] = value
+                    self._items.move_to_end(key)
+                    while len(self._items) > self.capacity:
+                        self._items.popitem(last=False)
+                return value
+            finally:
+                with self._lock:
+                    if self._loading.get(key) is key_lock:
+                        del self._loading[key]
+
+    def discard(self, match) -> None:
+        """Drop every key for which ``match(key)`` is true."""
+        with self._lock:
+            for key in [k for k in self._items if match(k)]:
+                del self._items[key]
+
+    def keys(self) -> list:
+        with self._lock:
+            return list(self._items)
+
+    def __len__(self) -> int:
+        with self._lock:
+            return len(self._items)
 
 
 @dataclass
@@ -36,14 +91,13 @@ class Services:
     metrics: Metrics
     embedded_worker: object = None
     _local_tenant: Optional[str] = None
-    models: "OrderedDict[str, object]" = field(default_factory=OrderedDict)  # fitted models for /encode
-    models_lock: threading.Lock = field(default_factory=threading.Lock)
+    spaces: LRUCache = field(default_factory=lambda: LRUCache(SPACE_CACHE_SIZE))  # (job id, artifacts) -> ShapeSpace
     _auth_cache: dict = field(default_factory=dict)  # key -> (expiry, value)
     _heavy: Optional[anyio.CapacityLimiter] = None
 
     async def heavy(self, fn, *args):
         """Run ``fn(*args)`` in a thread among at most ``upload_concurrency``: reading, hashing and
-        storing uploads and refitting models hold whole sequences in memory, and must not take
+        storing uploads and encoding or decoding frames hold whole sequences in memory, and must not take
         the threads that quick requests (status polls) need."""
         if self._heavy is None:
             self._heavy = anyio.CapacityLimiter(self.settings.upload_concurrency)

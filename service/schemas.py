@@ -21,7 +21,7 @@ from qcore.splocs import SPLOCS
 __all__ = [
     "PCAParams", "SparseParams", "SparseLaplacianParams", "METHOD_PARAMS", "TOP_LEVEL_PARAMS", "JobCreate", "JobCreateBase", "JobOut", "JobList",
     "Progress", "Timings", "DatasetOut", "DatasetList", "ArtifactOut", "ArtifactList", "ErrorResponse", "FieldError",
-    "Health", "Readiness", "EncodeOut",
+    "Health", "Readiness", "EncodeOut", "Compression", "BasisCost", "GltfCost",
 ]
 
 #: estimator parameters that are top-level fields of a job request (flags of `qshape decompose`)
@@ -175,13 +175,60 @@ class ArtifactList(BaseModel):
     items: list[ArtifactOut]
 
 
+class BasisCost(BaseModel):
+    """The shape space as the method stores it (float32): basis, weights and what decoding also needs."""
+
+    floats_per_component: int = Field(..., description="3n for a real component, 4n for a quaternion one (section 6.2.1)")
+    basis_floats: int
+    weights_floats: int = Field(..., description="K per frame (real) or 4K (quaternion)")
+    other_floats: int = Field(..., description="pca/qpca: the centroids (3 per frame) and the mean frame if subtracted; "
+                                               "sparse methods: the rest shape (3n)")
+    bytes: int
+    ratio: float = Field(..., description="raw bytes / bytes")
+
+
+class GltfCost(BaseModel):
+    """The same as glTF morph targets: a quaternion component costs four targets of 3n floats."""
+
+    morph_targets: int
+    floats_per_component: int
+    target_floats: int
+    weights_floats: int
+    other_floats: int = Field(..., description="the base POSITION (3n) and, for pca/qpca, the node translations (3 per frame)")
+    bytes: int
+    ratio: float
+    sparse_bytes: Optional[int] = Field(None, description="sparse methods: with sparse accessors (index + values per moved vertex)")
+    sparse_ratio: Optional[float] = None
+    moved_vertices: Optional[list[int]] = Field(None, description="sparse methods: vertices each component moves")
+
+
+class Compression(BaseModel):
+    """Bytes of basis plus weights against the raw float32 frames (``ShapeSpace.compression``)."""
+
+    ratio: float = Field(..., description="raw_bytes / bytes: the compression ratio of basis plus weights (larger is better)")
+    bytes: int = Field(..., description="float32 bytes of the basis, the weights and the centroids/mean or rest shape")
+    n_frames: int
+    n_vertices: int
+    n_components: int
+    raw_bytes: int = Field(..., description="the frames as float32: frames x n x 3 x 4 bytes")
+    basis: BasisCost
+    gltf: GltfCost
+
+
 class EncodeOut(BaseModel):
+    method: str
     n_frames: int
     n_components: int
     quaternion: bool
     weights: list = Field(..., description="(frames, K) real or (frames, K, 4) quaternion (w, x, y, z) weights")
+    centroids: Optional[list[list[float]]] = Field(
+        None, description="pca/qpca: (frames, 3) per-frame centroids by the job's centring rule (4.21); decode adds them "
+                          "back. Null for the sparse methods (they reconstruct from their rest shape)")
     e_rms: list[float] = Field(..., description="E_RMS (6.1) of each frame's reconstruction with all K components")
-    e_rms_all: float = Field(..., description="E_RMS of all frames together")
+    e_rms_all: float = Field(..., description="E_RMS of all frames together (mass-weighted when the job is)")
+    compression_ratio: float = Field(..., description="raw float32 frames / (basis + weights + centroids or rest shape), "
+                                                      "as compression.ratio")
+    compression: Compression
 
 
 # ----------------------------------------------------------------------------------------------

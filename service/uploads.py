@@ -28,7 +28,7 @@ from qcore.io import LimitExceeded, MeshSequenceError, load_sequence
 from .errors import ApiError, field
 from .store import Store
 
-__all__ = ["Upload", "receive_upload", "read_sequence", "UPLOAD_OPENAPI"]
+__all__ = ["Upload", "receive_upload", "read_sequence", "receive_parts", "UPLOAD_OPENAPI"]
 
 log = logging.getLogger("qshape.api")
 
@@ -77,8 +77,8 @@ def _safe_filename(raw: str) -> str:
     return "" if name.strip(". ") == "" else name
 
 
-def _too_large(limit: int) -> ApiError:
-    return ApiError(413, f"file: the upload is larger than the limit of {limit} bytes", [field("file", f"larger than {limit} bytes", "too_large")])
+def _too_large(limit: int, name: str = "file") -> ApiError:
+    return ApiError(413, f"{name}: the upload is larger than the limit of {limit} bytes", [field(name, f"larger than {limit} bytes", "too_large")])
 
 
 class _Receiver:
@@ -235,3 +235,84 @@ async def read_sequence(upload: Upload, limits, run=None):
         log.warning("reader failed on %s", upload.filename, exc_info=True)
         msg = f"{upload.filename}: could not be read as a mesh sequence ({type(exc).__name__}: {_describe(exc)})"
         raise ApiError(422, f"file: {msg}", [field("file", msg, "invalid_mesh_sequence")]) from None
+
+
+# ------------------------------------------------------------------------------------------------
+# small multipart bodies kept in memory (the arrays of /decode)
+# ------------------------------------------------------------------------------------------------
+
+
+class _PartsReceiver:
+    """Callbacks of the streaming parser: the allowed parts go to memory, within ``limit`` bytes in all."""
+
+    def __init__(self, allowed: tuple, limit: int):
+        self.allowed, self.limit = allowed, limit
+        self.headers: dict[bytes, bytes] = {}
+        self._hname, self._hvalue = b"", b""
+        self.part: str | None = None
+        self.parts: dict[str, list[bytes]] = {}
+        self.total = 0
+
+    def on_part_begin(self):
+        self.headers, self.part = {}, None
+
+    def on_header_field(self, data, start, end):
+        self._hname += data[start:end]
+
+    def on_header_value(self, data, start, end):
+        self._hvalue += data[start:end]
+
+    def on_header_end(self):
+        self.headers[self._hname.strip().lower()] = self._hvalue.strip()
+        self._hname, self._hvalue = b"", b""
+
+    def on_headers_finished(self):
+        _, options = parse_options_header(self.headers.get(b"content-disposition", b""))
+        name = options.get(b"name", b"").decode("utf-8", "replace")
+        if name not in self.allowed:
+            shown = name[:40] or "(a part without a name)"
+            raise _Stop(ApiError(422, f"{shown}: unknown field; send {' and '.join(repr(a) for a in self.allowed)}",
+                                 [field(shown, f"unknown field; allowed: {', '.join(self.allowed)}", "extra_forbidden")]))
+        if name in self.parts:
+            raise _Stop(ApiError(422, f"{name}: sent more than once", [field(name, "send it once")]))
+        self.part = name
+        self.parts[name] = []
+
+    def on_part_data(self, data, start, end):
+        self.total += end - start
+        if self.total > self.limit:
+            raise _Stop(_too_large(self.limit, "body"))
+        self.parts[self.part].append(data[start:end])
+
+    def on_part_end(self):
+        self.part = None
+
+
+async def receive_parts(request: Request, allowed: tuple, required: tuple, limit: int) -> dict[str, bytes]:
+    """The parts ``allowed`` of a multipart body, in memory (413 past ``limit`` bytes; 422 for
+    unknown, repeated or missing ``required`` parts; 415 for another content type)."""
+    kind, params = parse_options_header(request.headers.get("content-type", ""))
+    if kind != b"multipart/form-data" or b"boundary" not in params:
+        raise ApiError(415, f"body: send multipart/form-data with the fields {', '.join(allowed)}",
+                       [field("body", "expected multipart/form-data", "unsupported_media_type")])
+    length = request.headers.get("content-length")
+    if length is not None and length.isdigit() and int(length) > limit + _OVERHEAD_BYTES:
+        raise _too_large(limit, "body")
+    rx = _PartsReceiver(allowed, limit)
+    callbacks = {name: getattr(rx, name) for name in (
+        "on_part_begin", "on_header_field", "on_header_value", "on_header_end", "on_headers_finished", "on_part_data", "on_part_end")}
+    parser = MultipartParser(params[b"boundary"], callbacks)
+    try:
+        async for chunk in request.stream():
+            parser.write(chunk)
+        parser.finalize()
+    except _Stop as stop:
+        raise stop.error from None
+    except FormParserError as exc:
+        raise ApiError(400, f"body: malformed multipart data ({exc})") from None
+    except ClientDisconnect:
+        raise ApiError(400, "body: the client disconnected during the upload") from None
+    missing = [name for name in required if name not in rx.parts]
+    if missing:
+        raise ApiError.fields([field(name, "field required (a multipart part of that name)", "missing") for name in missing])
+    return {name: b"".join(chunks) for name, chunks in rx.parts.items()}

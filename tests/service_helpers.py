@@ -5,12 +5,15 @@ from __future__ import annotations
 import io
 import json
 import os
+import signal
 import socket
+import subprocess
 import sys
 import time
 import zipfile
 from pathlib import Path
 
+import httpx
 import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
@@ -145,3 +148,35 @@ def wait_http(url: str, timeout: float = 30.0, proc=None) -> None:
             pass
         time.sleep(0.1)
     raise AssertionError(f"{url} did not answer in {timeout}s")
+
+
+class Server:
+    """`qshape serve --data-dir DIR --port P` in a subprocess (its own session), as a user starts it."""
+
+    def __init__(self, data_dir: Path, *extra: str, env: dict | None = None):
+        self.port = free_port()
+        self.url = f"http://127.0.0.1:{self.port}"
+        self.log = data_dir.parent / f"serve-{self.port}.log"
+        self.env = env or clean_env()
+        cmd = qshape_command("serve", "--data-dir", str(data_dir), "--port", str(self.port), *extra)
+        with open(self.log, "wb") as fh:
+            self.proc = subprocess.Popen(cmd, env=self.env, stdout=fh, stderr=subprocess.STDOUT, cwd=REPO, start_new_session=True)
+        self.http = httpx.Client(base_url=self.url, timeout=30)
+
+    def wait(self):
+        wait_http(self.url + "/readyz", proc=self.proc)
+        return self
+
+    def get(self, url, **kw):
+        return self.http.get(url, **kw)
+
+    def stop(self, sig=signal.SIGTERM, timeout=30) -> float:
+        t0 = time.monotonic()
+        if self.proc.poll() is None:
+            os.killpg(self.proc.pid, sig)
+            self.proc.wait(timeout=timeout)
+        self.http.close()
+        return time.monotonic() - t0
+
+    def text(self) -> str:
+        return self.log.read_text(errors="replace")

@@ -10,49 +10,15 @@ from __future__ import annotations
 
 import io
 import json
-import os
 import signal
 import subprocess
-import time
-from pathlib import Path
 
-import httpx
 import numpy as np
 import pytest
 
 from service_helpers import (
-    REPO, clean_env, free_port, heavy_sequence, npz_bytes, qshape_command, small_sequence, wait_for_job, wait_http, without_timings,
+    REPO, Server, clean_env, free_port, heavy_sequence, npz_bytes, qshape_command, small_sequence, wait_for_job, without_timings,
 )
-
-
-class Server:
-    def __init__(self, data_dir: Path, *extra: str, env: dict | None = None):
-        self.port = free_port()
-        self.url = f"http://127.0.0.1:{self.port}"
-        self.log = data_dir.parent / f"serve-{self.port}.log"
-        self.env = env or clean_env()
-        cmd = qshape_command("serve", "--data-dir", str(data_dir), "--port", str(self.port), *extra)
-        with open(self.log, "wb") as fh:
-            self.proc = subprocess.Popen(cmd, env=self.env, stdout=fh, stderr=subprocess.STDOUT, cwd=REPO, start_new_session=True)
-        self.http = httpx.Client(base_url=self.url, timeout=30)
-
-    def wait(self):
-        wait_http(self.url + "/readyz", proc=self.proc)
-        return self
-
-    def get(self, url, **kw):
-        return self.http.get(url, **kw)
-
-    def stop(self, sig=signal.SIGTERM, timeout=30) -> float:
-        t0 = time.monotonic()
-        if self.proc.poll() is None:
-            os.killpg(self.proc.pid, sig)
-            self.proc.wait(timeout=timeout)
-        self.http.close()
-        return time.monotonic() - t0
-
-    def text(self) -> str:
-        return self.log.read_text(errors="replace")
 
 
 @pytest.fixture

@@ -224,3 +224,12 @@ def test_partial_reconstructions_are_independent_arrays(rng):
 def test_bad_component_counts_are_rejected(rng, bad):
     with pytest.raises(ValueError, match="n_components"):
         PCA(bad).fit(random_sequence(rng))
+
+
+def test_the_design_names_are_importable_from_qcore():
+    import qcore
+
+    for name in ("PCA", "QPCA", "SPLOCS", "QSPLOCS"):
+        assert hasattr(qcore, name), name
+        est = getattr(qcore, name)(n_components=2)
+        assert hasattr(est, "fit") and hasattr(est, "transform") and hasattr(est, "inverse_transform")

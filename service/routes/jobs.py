@@ -1,21 +1,20 @@
-"""``/v1/jobs``: create (202), list, get, cancel, delete; artifacts; encode new frames."""
+"""``/v1/jobs``: create (202), list, get, cancel, delete; artifacts; encode frames and decode weights."""
 
 from __future__ import annotations
 
 import logging
 from typing import Annotated, Literal, Optional
 
-import numpy as np
 from fastapi import APIRouter, Body, Depends, Query, Request, Response
 from fastapi.responses import FileResponse
 from sqlalchemy import select
 from starlette.concurrency import run_in_threadpool
 
-from qcore.methods import QUATERNION_METHODS, method_parameters
-from qcore.metrics import e_rms
+from qcore.methods import method_parameters
+from qcore.shape_space import ShapeSpace
 from worker.pipeline import DecompositionSpec
 
-from .. import lifecycle
+from .. import codec, lifecycle
 from ..auth import Principal
 from ..db import ACTIVE_STATES, Dataset, Job, new_id
 from ..deps import Services, principal, services
@@ -24,8 +23,9 @@ from ..logs import bind, log_event
 from ..schemas import (
     TOP_LEVEL_PARAMS, ArtifactList, ArtifactOut, EncodeOut, JobCreate, JobCreateBase, JobList, JobOut, Progress, Timings,
 )
+from ..codec import CodecError
 from ..store import MEDIA_TYPES
-from ..uploads import UPLOAD_OPENAPI, read_sequence, receive_upload
+from ..uploads import UPLOAD_OPENAPI, read_sequence, receive_parts, receive_upload
 from .common import aware, errors, page
 from .datasets import get_dataset
 
@@ -34,7 +34,6 @@ router = APIRouter(prefix="/v1/jobs", tags=["jobs"], responses=errors(401, 422))
 log = logging.getLogger("qshape.api")
 
 State = Literal["queued", "running", "succeeded", "failed", "cancelled"]
-_MODEL_CACHE = 4
 
 
 def job_out(job: Job, svc: Services) -> JobOut:
@@ -168,6 +167,7 @@ def delete_job(job_id: str, who: Principal = Depends(principal), svc: Services =
         s.execute(Job.__table__.delete().where(Job.id == job_id, Job.tenant_id == who.tenant_id))
         s.commit()
     svc.store.delete_job(job_id)
+    svc.spaces.discard(lambda key: key[0] == job_id)
     return Response(status_code=204)
 
 
@@ -208,59 +208,135 @@ def download_artifact(job_id: str, name: str, who: Principal = Depends(principal
 
 
 # ------------------------------------------------------------------------------------------------
-# encode
+# encode and decode with the job's shape space (model.npz)
 # ------------------------------------------------------------------------------------------------
 
 
-def _fitted_model(svc: Services, job: Job):
-    """The job's model, fitted again on its dataset (deterministic: the same model the job fitted)."""
-    with svc.models_lock:
-        model = svc.models.get(job.id)
-        if model is not None:
-            svc.models.move_to_end(job.id)
-            return model
-    with svc.db.session() as s:
-        dataset = s.get(Dataset, job.dataset_id)
-        path = None if dataset is None else dataset.path
+def _space(svc: Services, job: Job) -> ShapeSpace:
+    """The job's ``model.npz``, loaded once and kept in the services' LRU cache."""
+    path = svc.store.artifact_file(job.artifacts_path, "model.npz")
     if path is None:
-        raise ApiError(409, f"the dataset of job {job.id} was deleted; its model cannot be rebuilt")
-    from qcore.io import load_sequence
+        raise ApiError(409, f"job {job.id} has no model.npz (it ran before jobs stored their shape space); "
+                            f"run the job again to encode or decode with it")
 
-    seq = load_sequence(svc.store.path(path), svc.settings.limits())
-    model = DecompositionSpec(**job.spec).estimator().fit(seq.vertices, seq.faces)
-    model._qshape_faces = seq.faces
-    with svc.models_lock:
-        svc.models[job.id] = model
-        while len(svc.models) > _MODEL_CACHE:
-            svc.models.popitem(last=False)
-    return model
+    def load():
+        try:
+            return ShapeSpace.load(path)
+        except (ValueError, OSError) as exc:
+            with bind(job_id=job.id):
+                log.error("model.npz of job %s cannot be read", job.id, exc_info=True)
+            raise ApiError(409, f"job {job.id}: its model.npz cannot be read ({exc}); run the job again") from None
+
+    return svc.spaces.get((job.id, job.artifacts_path), load)
+
+
+def _codec_error(exc: CodecError) -> ApiError:
+    return ApiError(exc.status, str(exc), [field(exc.field, exc.message, exc.type)])
 
 
 @router.post("/{job_id}/encode", response_model=EncodeOut, responses=errors(401, 404, 409, 413, 415, 422),
              openapi_extra=UPLOAD_OPENAPI, summary="Weights and E_RMS of new frames of the same mesh")
 async def encode(job_id: str, request: Request, who: Principal = Depends(principal), svc: Services = Depends(services)):
-    """Multipart field ``file`` with frames of the job's mesh (same vertices and faces), in any dataset format."""
+    """Multipart field ``file`` with frames of the job's mesh (same vertices and faces), in any dataset format.
+
+    The frames are projected onto the job's stored shape space (its ``model.npz``; nothing is
+    refitted): the answer holds their weights (quaternion weights for quaternion methods), the
+    per-frame centroids of pca/qpca, their E_RMS (6.1) against the input and the compression
+    ratio of basis plus weights against the raw float32 frames.  Post ``weights`` (and
+    ``centroids``) to ``/decode`` to get the frames back.
+    """
     job = await run_in_threadpool(_succeeded, svc, who, job_id)
+    space = await svc.heavy(_space, svc, job)
     upload = await receive_upload(request, svc.store, svc.settings.max_upload_bytes)
     try:
         frames = await read_sequence(upload, svc.settings.limits(), run=svc.heavy)
     finally:
         upload.remove()
-    model = await svc.heavy(_fitted_model, svc, job)
-    if frames.n_vertices != model.n_vertices_:
-        raise ApiError.fields([field("file", f"the frames have {frames.n_vertices} vertices; the job's mesh has {model.n_vertices_}")])
-    if frames.faces.shape != model._qshape_faces.shape or not np.array_equal(frames.faces, model._qshape_faces):
-        raise ApiError.fields([field("file", "the frames' faces differ from the job's mesh (a different topology)")])
+    try:
+        out = await svc.heavy(codec.encode, space, frames.vertices, frames.faces)
+    except CodecError as exc:
+        raise _codec_error(exc) from None
+    return EncodeOut(method=out["method"], n_frames=out["n_frames"], n_components=out["n_components"], quaternion=out["quaternion"],
+                     weights=out["weights"].tolist(), centroids=None if out["centroids"] is None else out["centroids"].tolist(),
+                     e_rms=out["e_rms"], e_rms_all=out["e_rms_all"], compression_ratio=out["compression"]["ratio"],
+                     compression=out["compression"])
+
+
+_ARRAY_PART = {"type": "string", "format": "binary"}
+DECODE_OPENAPI = {
+    "requestBody": {
+        "required": True,
+        "content": {
+            "multipart/form-data": {
+                "schema": {
+                    "type": "object",
+                    "required": ["weights"],
+                    "properties": {
+                        "weights": {**_ARRAY_PART, "description": "a .npy file (numpy.save, no pickles) of real numbers: "
+                                    "(frames, K) for pca and the real sparse methods, (frames, K, 4) as (w, x, y, z) for "
+                                    "the quaternion methods -- e.g. the job's weights.npy, or the weights /encode answered"},
+                        "centroids": {**_ARRAY_PART, "description": "optional, pca/qpca only: a .npy (frames, 3) of per-frame "
+                                      "centroids (as /encode answers); without it the frames are centred at the origin"},
+                    },
+                }
+            }
+        },
+    }
+}
+_DECODE_HEADERS = {
+    "X-QShape-Compression-Ratio": {"description": "raw float32 frames / (basis + weights + centroids or rest shape) bytes",
+                                   "schema": {"type": "number"}},
+    "X-QShape-Raw-Bytes": {"description": "bytes of the frames as float32", "schema": {"type": "integer"}},
+    "X-QShape-Compressed-Bytes": {"description": "float32 bytes of basis, weights and centroids or rest shape",
+                                  "schema": {"type": "integer"}},
+    "X-QShape-Frames": {"description": "number of frames decoded", "schema": {"type": "integer"}},
+}
+
+
+@router.post("/{job_id}/decode", response_class=Response, openapi_extra=DECODE_OPENAPI, summary="Frames from weights",
+             responses={**errors(401, 404, 409, 413, 415, 422), 200: {
+                 "description": "the decoded frames: an .npz (format=npz) or a .glb (format=glb)",
+                 "content": {"application/octet-stream": {}, "model/gltf-binary": {}}, "headers": _DECODE_HEADERS}})
+async def decode(job_id: str, request: Request,
+                 fmt: Literal["npz", "glb"] = Query("npz", alias="format", description=(
+                     "npz: a mesh sequence, 'vertices' float32 (frames, n, 3) and 'faces' (m, 3), readable by every qshape "
+                     "input; glb: glTF 2.0, the job's shape space as morph targets with an animation of these weights "
+                     "(and the centroids as node translation), as basis.glb replays the training frames")),
+                 fps: float = Query(24.0, gt=0, le=1000, description="glb: frames per second of the animation"),
+                 who: Principal = Depends(principal), svc: Services = Depends(services)):
+    """Turn weights back into frames of the job's mesh with its stored shape space (``model.npz``).
+
+    Multipart body: the field ``weights``, a ``.npy`` of shape (frames, K) (real methods) or
+    (frames, K, 4) (quaternion methods, (w, x, y, z)), and for pca/qpca optionally ``centroids``,
+    a ``.npy`` (frames, 3).  The frames are ``U W`` plus the mean and the centroids (pca/qpca,
+    real parts dropped for quaternions) or ``rest + U W`` (sparse methods).  The answer is the
+    file; its headers state the compression ratio (``X-QShape-Compression-Ratio``: raw float32
+    frames against basis plus weights).  A wrong shape, dtype, non-finite value or a file that
+    is not a ``.npy`` answers 422 naming the field.
+    """
+    job = await run_in_threadpool(_succeeded, svc, who, job_id)
+    space = await svc.heavy(_space, svc, job)
+    limits = svc.settings.limits()
+    per_frame = space.n_components * (4 if space.quaternion else 1) + 3
+    cap = min(svc.settings.max_upload_bytes, limits.max_frames * per_frame * 8 + 2 * 4096)
+    parts = await receive_parts(request, ("weights", "centroids"), ("weights",), cap)
 
     def compute():
-        v = np.asarray(frames.vertices, dtype=float)
-        weights = model.transform(v)
-        for rec in model.reconstructions_by_rank(v):  # the last one uses all K components
-            pass
-        masses = getattr(model, "masses_", None)
-        per_frame = [float(e_rms(v[i:i + 1], rec[i:i + 1], masses)) for i in range(len(v))]
-        return weights, per_frame, float(e_rms(v, rec, masses))
+        weights = codec.load_npy(parts["weights"], "weights")
+        centroids = codec.load_npy(parts["centroids"], "centroids") if "centroids" in parts else None
+        if weights.ndim >= 1:
+            codec.check_decode_size(space, int(weights.shape[0]), limits)
+        return codec.frames_file_bytes(space, weights, centroids, fmt, fps=fps, scratch=svc.store.tmp)
 
-    weights, per_frame, total = await svc.heavy(compute)
-    return EncodeOut(n_frames=int(frames.n_frames), n_components=int(model.n_components_), quaternion=job.method in QUATERNION_METHODS,
-                     weights=np.asarray(weights).tolist(), e_rms=per_frame, e_rms_all=total)
+    try:
+        data, comp = await svc.heavy(compute)
+    except CodecError as exc:
+        raise _codec_error(exc) from None
+    headers = {
+        "Content-Disposition": f'attachment; filename="{job.id}-frames.{fmt}"',
+        "X-QShape-Compression-Ratio": repr(comp["ratio"]),
+        "X-QShape-Raw-Bytes": str(comp["raw_bytes"]),
+        "X-QShape-Compressed-Bytes": str(comp["bytes"]),
+        "X-QShape-Frames": str(comp["n_frames"]),
+    }
+    return Response(data, media_type=codec.FORMATS[fmt], headers=headers)

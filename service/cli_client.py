@@ -1,0 +1,330 @@
+"""The client commands of `qshape`: upload, submit, status, download, encode, decode.
+
+They talk to ``--server URL`` (default ``$QSHAPE_SERVER``, else http://127.0.0.1:8000) with
+``--api-key`` (default ``$QSHAPE_API_KEY``) through :class:`service.client.QShapeClient`;
+``encode`` and ``decode`` also run locally on a job's ``model.npz`` (``--model``), with the same
+code as the server (:mod:`service.codec`).
+
+Output: what a script wants on stdout (an id, a path, a JSON summary), messages and the
+progress bar on stderr.  Errors print ``qshape: error: <message>`` -- for a refused request, the
+server's own message -- and exit 2 for a 4xx or a bad local input, 1 when the server stays
+unreachable after the retries (or answers 5xx), or when a job waited for is cancelled.  A failed
+job exits 2, like `qshape decompose` on the same input.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from .client import ClientError, ProgressBar, QShapeClient
+
+__all__ = ["COMMANDS", "run"]
+
+
+def _say(args, message: str) -> None:
+    if not getattr(args, "quiet", False):
+        print(f"qshape: {message}", file=sys.stderr)
+
+
+def _client(args) -> QShapeClient:
+    def on_retry(message, delay):
+        print(f"qshape: {message}", file=sys.stderr)
+
+    return QShapeClient(args.server, args.api_key, timeout=args.timeout, retries=args.retries, on_retry=on_retry)
+
+
+def _print_json(value) -> None:
+    print(json.dumps(value, indent=2, default=_jsonable))
+
+
+def _jsonable(value):
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, Path):
+        return str(value)
+    raise TypeError(type(value).__name__)
+
+
+# ------------------------------------------------------------------------------------------------
+# datasets and jobs
+# ------------------------------------------------------------------------------------------------
+
+
+def _describe_dataset(d: dict) -> str:
+    return f"dataset {d['id']} ({d['n_frames']} frames, {d['n_vertices']} vertices, {d['n_faces']} triangles)"
+
+
+def upload(args) -> int:
+    with _client(args) as qs:
+        d = qs.upload(args.file)
+    _say(args, f"uploaded {args.file}: {_describe_dataset(d)}")
+    _print_json(d) if args.json else print(d["id"])
+    return 0
+
+
+def _size(job: dict) -> str:
+    spec = job.get("spec") or {}
+    if job.get("n_components"):
+        return f"K={job['n_components']}"
+    if spec.get("n_components"):
+        return f"K={spec['n_components']}"
+    return f"energy={spec.get('energy')}"
+
+
+def _follow(qs: QShapeClient, job: dict, args) -> int:
+    """--wait: poll with a progress bar; the exit code of the job's final state."""
+    bar = None if args.quiet else ProgressBar(sys.stderr)
+    try:
+        job = qs.wait(job["id"], interval=args.interval, timeout=args.max_wait, on_progress=bar)
+    except KeyboardInterrupt:
+        print(f"\nqshape: stopped waiting; job {job['id']} goes on (follow it with `qshape status {job['id']} --wait`)",
+              file=sys.stderr)
+        return 130
+    return _finish(job, args)
+
+
+def _finish(job: dict, args) -> int:
+    _print_json(job) if args.json else print(job["id"])
+    t = job.get("timings") or {}
+    if job["state"] == "succeeded":
+        run = t.get("run_seconds")
+        took = f" in {run:.1f} s" if run is not None else ""
+        _say(args, f"job {job['id']} succeeded{took} ({job['method']}, {_size(job)}); artifacts: {', '.join(job['artifacts'])}; "
+                   f"fetch them with `qshape download {job['id']}`")
+        return 0
+    if job["state"] == "failed":
+        print(f"qshape: error: job {job['id']} failed: {job.get('error') or 'no error message'}", file=sys.stderr)
+        return 2
+    if job["state"] == "cancelled":
+        print(f"qshape: error: job {job['id']} was cancelled", file=sys.stderr)
+        return 1
+    return 0
+
+
+def submit(args) -> int:
+    from .cli import _method_params
+
+    own, top = _method_params(args)  # ValueError (exit 2) before anything is sent
+    with _client(args) as qs:
+        dataset = args.dataset
+        if Path(dataset).is_file():
+            d = qs.upload(dataset)
+            _say(args, f"uploaded {dataset}: {_describe_dataset(d)}")
+            dataset = d["id"]
+        job = qs.submit(dataset, args.method, n_components=args.n_components, energy=args.energy, folds=args.folds,
+                        seed=args.seed, mass=top.get("mass"), center=top.get("center", "centroid"), params=own)
+        _say(args, f"job {job['id']} {job['state']} ({args.method}, {_size(job)}, dataset {dataset})")
+        if not args.wait:
+            _print_json(job) if args.json else print(job["id"])
+            return 0
+        return _follow(qs, job, args)
+
+
+def _show_job(job: dict) -> None:
+    p = job.get("progress") or {}
+    t = job.get("timings") or {}
+    line = f"{job['id']}  {job['method']}  {_size(job)}  {job['state']}  {100 * (p.get('fraction') or 0):.0f}%"
+    if job["state"] in ("queued", "running") and p.get("stage"):
+        line += f"  {p['stage']}" + (f" ({p['iteration']})" if p.get("iteration") is not None else "")
+    print(line)
+    print(f"  dataset {job['dataset_id']}, attempts {job['attempts']}, created {t.get('created_at')}"
+          + (f", ran {t['run_seconds']:.2f} s" if t.get("run_seconds") is not None else ""))
+    if job.get("error"):
+        print(f"  error: {job['error']}")
+    if job.get("artifacts"):
+        print(f"  artifacts: {', '.join(job['artifacts'])}")
+
+
+def status(args) -> int:
+    with _client(args) as qs:
+        if args.job is None:
+            if args.wait:
+                raise ValueError("--wait needs a JOB")
+            jobs = qs.jobs()
+            if args.json:
+                _print_json(jobs)
+            else:
+                for job in jobs:
+                    p = job.get("progress") or {}
+                    print(f"{job['id']}  {job['method']:<16} {_size(job):<10} {job['state']:<10} "
+                          f"{100 * (p.get('fraction') or 0):3.0f}%  {job['dataset_id']}")
+            return 0
+        job = qs.status(args.job)
+        if args.wait:  # like `submit --wait`: the job id (or JSON), and the exit code of its final state
+            return _follow(qs, job, args)
+        if args.json:
+            _print_json(job)
+        else:
+            _show_job(job)
+        return 0
+
+
+def download(args) -> int:
+    folder = Path(args.out) if args.out else Path(args.job)
+    with _client(args) as qs:
+        paths = qs.download_all(args.job, folder, args.names or None)
+    for p in paths:
+        print(p)
+    _say(args, f"downloaded {len(paths)} artifact{'s' if len(paths) != 1 else ''} of job {args.job} into {folder}")
+    return 0
+
+
+# ------------------------------------------------------------------------------------------------
+# encode and decode, on the server or locally
+# ------------------------------------------------------------------------------------------------
+
+
+def _split(args, what: str) -> tuple[str | None, str]:
+    """(job, path) of ``[JOB] PATH``: one positional with --model, two without."""
+    if args.model is not None:
+        if len(args.inputs) != 1:
+            raise ValueError(f"with --model give only {what} (a JOB is for the server)")
+        return None, args.inputs[0]
+    if len(args.inputs) != 2:
+        raise ValueError(f"give JOB {what} (on the server) or --model MODEL.npz {what} (locally)")
+    return args.inputs[0], args.inputs[1]
+
+
+def _write_weights(out: Path, weights: np.ndarray, centroids) -> list[str]:
+    from qcore.atomic import write_bytes_atomic
+
+    def npy(a) -> bytes:
+        buf = io.BytesIO()
+        np.save(buf, np.asarray(a, dtype=np.float32), allow_pickle=False)
+        return buf.getvalue()
+
+    suffix = out.suffix.lower()
+    if suffix == ".npz":
+        arrays = {"weights": np.asarray(weights, dtype=np.float32)}
+        if centroids is not None:
+            arrays["centroids"] = np.asarray(centroids, dtype=np.float32)
+        buf = io.BytesIO()
+        np.savez(buf, **arrays)
+        write_bytes_atomic(out, buf.getvalue())
+        return [str(out)]
+    if suffix != ".npy":
+        raise ValueError(f"{out}: --out must end in .npy or .npz")
+    written = [str(write_bytes_atomic(out, npy(weights)))]
+    if centroids is not None:
+        written.append(str(write_bytes_atomic(_centroids_beside(out), npy(centroids))))
+    return written
+
+
+def _centroids_beside(weights_path: Path) -> Path:
+    return weights_path.with_name(weights_path.stem + ".centroids.npy")
+
+
+def encode(args) -> int:
+    job, frames = _split(args, "FRAMES")
+    if job is None:
+        from qcore.io import load_sequence
+
+        from . import codec
+
+        space = codec.load_space(args.model)
+        seq = load_sequence(frames)
+        try:
+            out = codec.encode(space, seq.vertices, seq.faces)
+        except codec.CodecError as exc:
+            raise ValueError(f"{frames}: {exc.message}") from None
+        where = {"model": str(args.model)}
+    else:
+        with _client(args) as qs:
+            out = qs.encode(job, frames)
+        where = {"job": job}
+    written = _write_weights(Path(args.out), out["weights"], out.get("centroids")) if args.out else []
+    comp = out["compression"]
+    summary = {**where, "method": out["method"], "n_frames": out["n_frames"], "n_components": out["n_components"],
+               "quaternion": out["quaternion"], "weights_shape": list(np.shape(out["weights"])),
+               "e_rms": out["e_rms_all"], "e_rms_max_frame": max(out["e_rms"]),
+               "compression_ratio": comp["ratio"], "raw_bytes": comp["raw_bytes"], "compressed_bytes": comp["bytes"],
+               "out": written}
+    print(json.dumps(summary))
+    return 0
+
+
+def _read_weights(path: str, centroids_path: str | None) -> tuple[np.ndarray, np.ndarray | None, str | None]:
+    """Weights (and centroids, and where they came from) of `qshape decode`'s input."""
+    p = Path(path)
+    if not p.is_file():
+        raise ValueError(f"{p}: no such file")
+    centroids, source = None, None
+    try:
+        if p.suffix.lower() == ".npz":
+            with np.load(p, allow_pickle=False) as z:
+                if "weights" not in z.files:
+                    raise ValueError(f"{p}: an .npz of weights needs an array 'weights' (it has {', '.join(z.files) or 'none'})")
+                weights = z["weights"]
+                if "centroids" in z.files:
+                    centroids, source = z["centroids"], f"{p}:centroids"
+        else:
+            weights = np.load(p, allow_pickle=False)
+            if not isinstance(weights, np.ndarray):
+                raise ValueError(f"{p}: expected a .npy array")
+            beside = _centroids_beside(p)
+            if centroids_path is None and beside.is_file():
+                centroids_path = str(beside)
+        if centroids_path is not None:
+            if not Path(centroids_path).is_file():
+                raise ValueError(f"{centroids_path}: no such file")
+            centroids, source = np.load(centroids_path, allow_pickle=False), centroids_path
+    except (OSError, EOFError) as exc:
+        raise ValueError(f"{p}: not a .npy or .npz of weights ({exc})") from None
+    return weights, centroids, source
+
+
+def decode(args) -> int:
+    job, weights_path = _split(args, "WEIGHTS")
+    out = Path(args.out)
+    fmt = out.suffix.lower().lstrip(".")
+    if fmt not in ("npz", "glb"):
+        raise ValueError(f"{out}: --out must end in .npz (frames) or .glb (glTF morph targets and animation)")
+    weights, centroids, source = _read_weights(weights_path, args.centroids)
+    if source is not None and args.centroids is None:
+        print(f"qshape: using the centroids in {source}", file=sys.stderr)
+    if job is None:
+        from . import codec
+
+        space = codec.load_space(args.model)
+        if centroids is None and not space.sparse:
+            print(f"qshape: no centroids given: the {space.method} frames are centred at the origin", file=sys.stderr)
+        try:
+            comp = codec.write_frames(out, space, weights, centroids, fps=args.fps)
+        except codec.CodecError as exc:
+            raise ValueError(f"{weights_path if exc.field == 'weights' else source}: {exc.message}") from None
+        summary = {"model": str(args.model), "method": space.method, "n_frames": comp["n_frames"],
+                   "n_vertices": comp["n_vertices"], "format": fmt, "compression_ratio": comp["ratio"],
+                   "raw_bytes": comp["raw_bytes"], "compressed_bytes": comp["bytes"], "out": str(out)}
+    else:
+        with _client(args) as qs:
+            info = qs.decode(job, weights, centroids, format=fmt, out=out, fps=args.fps)
+        summary = {"job": job, "n_frames": info["n_frames"], "format": fmt, "compression_ratio": info["compression_ratio"],
+                   "raw_bytes": info["raw_bytes"], "compressed_bytes": info["compressed_bytes"], "out": str(info["path"])}
+    print(json.dumps(summary))
+    return 0
+
+
+COMMANDS = {"upload": upload, "submit": submit, "status": status, "download": download, "encode": encode, "decode": decode}
+
+
+def run(args) -> int:
+    """Run a client command; ClientError becomes ``qshape: error: ...`` and its exit code."""
+    try:
+        return COMMANDS[args.command](args)
+    except ClientError as exc:
+        message = exc.message
+        if exc.status == 401:
+            message += " (give an API key with --api-key or QSHAPE_API_KEY)"
+        print(f"qshape: error: {message}", file=sys.stderr)
+        return exc.exit_code
+    except KeyboardInterrupt:
+        print("\nqshape: interrupted", file=sys.stderr)
+        return 130
+    finally:
+        sys.stdout.flush()
+
