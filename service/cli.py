@@ -178,7 +178,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True)
 
     dec = sub.add_parser("decompose", help="decompose a mesh sequence locally and write result.json, weights.npy")
-    dec.add_argument("input", help="mesh sequence (.npz with 'vertices' (frames, n, 3) and 'faces' (m, 3))")
+    dec.add_argument("input", help="mesh sequence: .npz with 'vertices' (frames, n, 3) and 'faces' (m, 3), a .zip or folder of OBJ/PLY/OFF frames, or a glTF/GLB with morph targets")
     _method_options(dec)
     dec.add_argument("--out", required=True, help="output folder")
     dec.add_argument("--quiet", action="store_true", help="print nothing but errors")

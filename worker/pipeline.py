@@ -1,7 +1,8 @@
 """One decomposition, start to finish: what a job runs and what `qshape decompose` runs.
 
 ``decompose`` fits the method on every frame, measures the (cross-validated) error curves and
-writes the artifacts of DESIGN.md into a folder: ``result.json``, ``weights.npy``, ``basis.glb``
+writes the artifacts of DESIGN.md into a folder: ``result.json``, ``weights.npy`` (and for
+pca/qpca the frames' ``centroids.npy``), ``basis.glb``
 (and its quantized sibling ``basis.compact.glb``), ``model.npz`` (the shape space that encodes
 and decodes new frames) and the figures ``error_curves.png``, ``variance.png`` or
 ``convergence.png``.
@@ -134,6 +135,8 @@ def decompose(sequence: MeshSequence, spec: DecompositionSpec, out_dir, progress
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     write_npy_atomic(out / "weights.npy", model.weights_.astype(np.float32))
+    if not sparse:  # the training frames' centroids, so that decoding weights.npy puts them back in place
+        write_npy_atomic(out / "centroids.npy", model.centroids_.astype(np.float32))
     params = {k: _jsonable(val) for k, val in model.get_params().items() if k != "n_components"}
     result = {
         "method": spec.method,
