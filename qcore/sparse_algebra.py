@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import numpy as np
 import scipy.linalg
+from scipy.linalg import blas
 
 from .qfactor import qcho_solve, qcholesky
 from .quaternion import QArray, identity, random_unit_quaternions
@@ -111,6 +112,11 @@ class RealAlgebra:
     def scale_columns(X, s) -> np.ndarray:
         """Column j of a big matrix times the real s_j."""
         return X * s[None, :]
+
+    @staticmethod
+    def subtract_product(R, col, w) -> None:
+        """R -= col w in place for a big R (3n, f), col (3n, 1) and a small w (1, f): one BLAS ger."""
+        blas.dger(-1.0, w[0], col[:, 0], a=R.T, overwrite_a=True)
 
     @staticmethod
     def set_column(X, j: int, col) -> None:
@@ -288,6 +294,12 @@ class QuaternionAlgebra:
     def scale_columns(X, s) -> np.ndarray:
         """Quaternion column j of a big (n, 4m) matrix times the real s_j (all four parts)."""
         return X * np.tile(s, 4)[None, :]
+
+    @staticmethod
+    def subtract_product(R, col, w: QArray) -> None:
+        """R -= col w in place for a big R (n, 4f), col (n, 4) and a small w (1, f): one BLAS gemm."""
+        rho = np.asfortranarray(right_representation(w).T)  # (4f, 4)
+        blas.dgemm(-1.0, rho, np.asfortranarray(col.T), beta=1.0, c=R.T, overwrite_c=True)
 
     @staticmethod
     def set_column(X, j: int, col) -> None:

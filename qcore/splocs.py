@@ -193,16 +193,22 @@ class _SparseComponents:
         W = A.small_zeros(K, f)
         centres = np.zeros(K, dtype=np.int64)
         lam = max(float(self.sparsity), np.finfo(float).tiny)
+        energy = A.vertex_energy(R)  # per vertex, Σ over frames of |r|^2, kept up to date below
         for i in range(K):
-            j = int(np.argmax(A.vertex_energy(R)))  # largest displacement over all samples
+            j = int(np.argmax(energy))  # largest displacement over all samples
             w = A.vertex_weights(R, j)
             peak = float(A.modulus(w).max())
             if peak <= 0:
                 break  # nothing left to explain
             w = w / peak  # the constraint (5.2)
-            support = 1.0 - _support_strengths(geo([j]), self.d_min, self.d_max, lam) / lam
-            col = A.scale_groups(A.cross(R, w) / float(np.sum(A.modulus(w) ** 2)), support)  # line 6
-            R = R - A.rmul(col, w)  # line 7
+            support = 1.0 - _support_strengths(geo([j]), self.d_min, self.d_max, lam) / lam  # (n, 1)
+            ww = float(np.sum(A.modulus(w) ** 2))
+            rw = A.cross(R, w)  # R w*
+            col = A.scale_groups(rw / ww, support)  # line 6
+            A.subtract_product(R, col, w)  # line 7, in place
+            # |r_v - col_v w|^2 = |r_v|^2 - (2 s_v - s_v^2) |(R w*)_v|^2 / ||w||^2
+            s = support[:, 0]
+            energy -= (2.0 * s - s**2) * A.norms(rw)[:, 0] ** 2 / ww
             A.set_column(U, i, col)
             W[i : i + 1] = w
             centres[i] = j
