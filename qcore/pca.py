@@ -23,6 +23,7 @@ import warnings
 
 import numpy as np
 import scipy.linalg
+from scipy.linalg import blas
 
 from . import preprocessing as pre
 from .qfactor import qcholesky, qsolve_triangular
@@ -150,11 +151,13 @@ class _ShapePCA:
         lam, V = lam[:k], V[:, :k]
 
         if solver == "snapshots":
-            components = self._lift(blocks, n, V, np.sqrt(lam))
-            weights = self._snapshot_weights(V, np.sqrt(lam))
-            # (4.9) loses orthonormality as eps * λ_1 / λ_k for small λ_k: restore it when visible
-            if self._orthonormality_error(components, masses) > 1e-11:
-                components, weights = self._reorthonormalize(components, masses), None
+            C = self._lift_coefficients(G, V, lam)
+            components = self._lift(blocks, n, C)
+            weights = self._snapshot_weights(G, C)
+            # rounding in the Gram matrix costs (4.9) orthonormality as eps λ_1 / λ_k: mend it if visible
+            S = self._basis_gram(components, sqrt_m)
+            if self._off_identity(S) > 1e-11:
+                components, weights = self._cholesky_qr(components, weights, S)
         else:
             components = self._unweight(V, sqrt_m)
         components, phase = self._canonical(components)
@@ -169,7 +172,7 @@ class _ShapePCA:
         self.total_variance_ = float(total)
         self.explained_variance_ratio_ = lam / total if total > 0 else np.zeros_like(lam)
         self._store_components(components)
-        if weights is not None and solver == "snapshots":
+        if weights is not None:
             self.weights_ = self._apply_phase_to_weights(weights, phase)
         else:
             self.weights_ = self._project(blocks, f)
@@ -344,19 +347,48 @@ class PCA(_ShapePCA):
     def _eigvals(G):
         return scipy.linalg.eigvalsh(G, check_finite=False)[::-1]
 
-    def _lift(self, blocks, n, V, s):
-        """Components ``u_i = Y v_i / sqrt(λ_i)`` of (4.9)/(4.15), block by block."""
-        K = V.shape[1]
+    @staticmethod
+    def _lift_coefficients(G, V, lam):
+        """C with U = Y C: V Λ^-1/2 of (4.9)/(4.15), times R^-1 from C^T G C = R^T R when rounding
+        left U^T M U = C^T G C visibly off I (it drifts as eps λ_1 / λ_k): f x K work, no data pass."""
+        C = V / np.sqrt(lam)
+        S = C.T @ G @ C
+        if np.abs(S - np.eye(len(S))).max() > 1e-12:
+            C = scipy.linalg.solve_triangular(scipy.linalg.cholesky(S), C.T, trans="T").T
+        return C
+
+    @staticmethod
+    def _basis_gram(U, sqrt_m):
+        """U^T M U for components (K, n, 3): one SYRK."""
+        flat = U.reshape(U.shape[0], -1)
+        if sqrt_m is not None:
+            flat = flat * np.repeat(sqrt_m, 3)[None, :]
+        return flat @ flat.T
+
+    @staticmethod
+    def _off_identity(S) -> float:
+        return float(np.abs(S - np.eye(len(S))).max())
+
+    @staticmethod
+    def _cholesky_qr(U, weights, S):
+        """U' = U R^-1 with S = U^T M U = R^T R (M-orthonormal again, the same span), and the
+        projection weights on it, U'^T M Y = R^-T (U^T M Y): W R^-1 in the frames x K layout."""
+        R = scipy.linalg.cholesky(S, lower=False)
+        flat = scipy.linalg.solve_triangular(R, U.reshape(U.shape[0], -1), trans="T")
+        return flat.reshape(U.shape), scipy.linalg.solve_triangular(R, weights.T, trans="T").T
+
+    def _lift(self, blocks, n, C):
+        """Components ``U = Y C`` (4.9)/(4.15), block by block."""
+        K = C.shape[1]
         U = np.empty((K, n, 3))
-        scaled = V / s
         for sl, block in blocks:
-            U[:, sl] = (scaled.T @ block.reshape(block.shape[0], -1)).reshape(K, -1, 3)
+            U[:, sl] = (C.T @ block.reshape(block.shape[0], -1)).reshape(K, -1, 3)
         return U
 
     @staticmethod
-    def _snapshot_weights(V, s):
-        # W = U* M Y = Λ^-1/2 V^T (Y^T M Y) = Λ^1/2 V^T, stored frames x K
-        return V * s
+    def _snapshot_weights(G, C):
+        # W = U^T M Y = C^T (Y^T M Y) = C^T G, stored frames x K
+        return G @ C
 
     def _unweight(self, V, sqrt_m):
         U = V.T.reshape(V.shape[1], -1, 3)
@@ -364,21 +396,6 @@ class PCA(_ShapePCA):
 
     def _store_components(self, U):
         self.components_ = U
-
-    @staticmethod
-    def _orthonormality_error(U, masses) -> float:
-        """max |U^T M U - I| for components (K, n, 3)."""
-        flat = U.reshape(U.shape[0], -1)
-        weighted = flat if masses is None else flat * np.repeat(masses, 3)[None, :]
-        return float(np.abs(weighted @ flat.T - np.eye(len(flat))).max())
-
-    @staticmethod
-    def _reorthonormalize(U, masses):
-        """Cholesky QR in the M inner product: U <- U R^-1 with U^T M U = R^T R."""
-        flat = U.reshape(U.shape[0], -1)
-        weighted = flat if masses is None else flat * np.repeat(masses, 3)[None, :]
-        R = scipy.linalg.cholesky(weighted @ flat.T, lower=False)
-        return scipy.linalg.solve_triangular(R, flat, trans="T").reshape(U.shape)
 
     @staticmethod
     def _canonical(U):
@@ -467,18 +484,6 @@ class QPCA(_ShapePCA):
         self.basis_ = U
 
     @staticmethod
-    def _orthonormality_error(U: QArray, masses) -> float:
-        """max |U* M U - I| for the (n, K) quaternion basis."""
-        G = U.H @ (U if masses is None else U * masses[:, None])
-        return max(float(np.abs(G.z1 - np.eye(G.shape[0])).max()), float(np.abs(G.z2).max()))
-
-    @staticmethod
-    def _reorthonormalize(U: QArray, masses) -> QArray:
-        """Quaternion Cholesky QR in the M inner product: U <- U R^-1 with U* M U = R* R."""
-        R = qcholesky(U.H @ (U if masses is None else U * masses[:, None]), check_hermitian=False)
-        return qsolve_triangular(R, U.H, trans="C").H
-
-    @staticmethod
     def _centred_block(v, c, mean, sl) -> np.ndarray:
         """Coordinate-major centred block (d, frames, b): one (frames x b) matrix per part."""
         block = np.subtract(v[:, sl].transpose(2, 0, 1), c.T[:, :, None], order="C", dtype=float)
@@ -535,11 +540,45 @@ class QPCA(_ShapePCA):
     def _eigvals(G):
         return qeigvalsh(G, check=False)
 
-    def _lift(self, blocks, n, V, s) -> QArray:
-        """Basis ``u_i = Y v_i / sqrt(λ_i)`` of (4.9)/(4.15), block by block, as real GEMMs."""
-        K = V.shape[1]
+    @staticmethod
+    def _lift_coefficients(G, V, lam):
+        """C with U = Y C: V Λ^-1/2 of (4.9)/(4.15), times R^-1 from C* G C = R* R (quaternion
+        Cholesky) when rounding left U* M U = C* G C visibly off I: f x K work, no data pass."""
+        C = V / np.sqrt(lam)
+        S = C.H @ G @ C
+        if max(float(np.abs(S.z1 - np.eye(S.shape[0])).max()), float(np.abs(S.z2).max())) > 1e-12:
+            C = qsolve_triangular(qcholesky(S, check_hermitian=False), C.H, trans="C").H
+        return C
+
+    @staticmethod
+    def _basis_gram(U: QArray, sqrt_m) -> QArray:
+        """U* M U for the (n, K) basis from three BLAS calls on its complex pair (no copies unweighted):
+        (U* U)_1 = z1^H z1 + conj(z2^H z2), (U* U)_2 = z1^H z2 - (z1^H z2)^T."""
+        z1, z2 = (U.z1, U.z2) if sqrt_m is None else (U.z1 * sqrt_m[:, None], U.z2 * sqrt_m[:, None])
+
+        def herk(z):  # z^H z from the (K, n) Fortran view z.T: herk gives z.T conj(z.T)^T = conj(z^H z)
+            c = blas.zherk(1.0, z.T, trans=0)
+            c = np.triu(c) + np.triu(c, 1).conj().T
+            return c.conj()
+
+        c12 = blas.zgemm(1.0, z1.T, z2.T, trans_b=2).conj()  # z1^H z2
+        return QArray(herk(z1) + herk(z2).conj(), c12 - c12.T)
+
+    @staticmethod
+    def _off_identity(S: QArray) -> float:
+        return max(float(np.abs(S.z1 - np.eye(S.shape[0])).max()), float(np.abs(S.z2).max()))
+
+    @staticmethod
+    def _cholesky_qr(U: QArray, weights: QArray, S: QArray):
+        """U' = U R^-1 with S = U* M U = R* R (quaternion Cholesky; M-orthonormal again, the same
+        span), and the projection weights on it, U'* M Y = R^-* (U* M Y), stored frames x K."""
+        R = qcholesky(S, check_hermitian=False)
+        return qsolve_triangular(R, U.H, trans="C").H, qsolve_triangular(R, weights.T, trans="C").T
+
+    def _lift(self, blocks, n, Vs) -> QArray:
+        """Basis ``U = Y C`` of (4.9)/(4.15), block by block, as real GEMMs."""
+        K = Vs.shape[1]
         U = QArray(np.empty((n, K), complex), np.empty((n, K), complex))
-        Vs = V / s
         Vr = np.concatenate([Vs.w, Vs.x, Vs.y, Vs.z], axis=1)  # (f, 4K)
         for sl, block in blocks:
             if block.shape[0] == 4:
@@ -553,9 +592,9 @@ class QPCA(_ShapePCA):
         return U
 
     @staticmethod
-    def _snapshot_weights(V, s):
-        # W = U* M Y = Λ^-1/2 V* (Y* M Y) = Λ^1/2 V*; stored frames x K: (V*)^T = conj(V)
-        return V.conj() * s
+    def _snapshot_weights(G, C):
+        # W = U* M Y = C* (Y* M Y) = C* G (K x frames), stored frames x K
+        return (C.H @ G).T
 
     def _unweight(self, V, sqrt_m) -> QArray:
         return V if sqrt_m is None else V / sqrt_m[:, None]

@@ -26,9 +26,10 @@ def is_hermitian(H: QArray, rtol: float = 1e-10) -> bool:
     return bool(np.abs(H.z1 - Hh.z1).max(initial=0.0) <= rtol * scale and np.abs(H.z2 - Hh.z2).max(initial=0.0) <= rtol * scale)
 
 
-def _group_tolerance(w: np.ndarray) -> float:
-    """Eigenvalues closer than this form one group in :func:`_quaternion_eigenvectors`."""
-    return np.sqrt(np.finfo(float).eps) * max(float(np.abs(w).max(initial=0.0)), np.finfo(float).tiny)
+def _cluster_tolerance(w: np.ndarray, size: int) -> float:
+    """Eigenvalues closer than this are one cluster (the backward error of LAPACK's eigh)."""
+    scale = float(np.abs(w).max(initial=0.0))
+    return 64.0 * size * np.finfo(float).eps * max(scale, np.finfo(float).tiny)
 
 
 def _cluster_bounds(w: np.ndarray, tol: float) -> np.ndarray:
@@ -56,28 +57,19 @@ def _pivoted_quaternion_basis(X: np.ndarray, m: int) -> np.ndarray:
     return chosen
 
 
-def _jcols(X: np.ndarray) -> np.ndarray:
-    """J X: the adjoint's second columns [z2; conj z1] for first columns X = [z1; -conj z2]."""
-    n = X.shape[0] // 2
-    return np.concatenate([-X[n:].conj(), X[:n].conj()])
-
-
-def _quaternion_eigenvectors(w: np.ndarray, X: np.ndarray, H_adj: np.ndarray, refine: bool = True):
+def _quaternion_eigenvectors(w: np.ndarray, X: np.ndarray, H_adj: np.ndarray):
     """Turn descending adjoint eigenpairs ``(w, X)`` into quaternion eigenpairs.
 
-    Eigenvalues closer than ``sqrt(eps) * max|w|`` form a group.  An isolated pair gives one
-    quaternion eigenvector (any column of it).  In a larger group LAPACK's vectors are arbitrary
-    mixtures, not orthogonal to each other's J images: a pivoted quaternion Gram-Schmidt picks
-    an orthonormal quaternion basis Q of the group's space, and (``refine``) a Rayleigh-Ritz step
-    on the small shifted matrix Q* H Q - μ I, whose eigenvalues are well separated again,
-    resolves eigenvectors that are only nearly degenerate.  Returns ``(values, columns)``.
+    Eigenvalues equal to LAPACK's accuracy (within 64 N eps max|w|) form a cluster.  An isolated
+    pair gives one quaternion eigenvector (either column).  In a larger cluster the complex
+    vectors are arbitrary mixtures: a pivoted quaternion Gram-Schmidt picks an orthonormal
+    quaternion basis of its space, with Rayleigh quotients as eigenvalues.  (Eigenvalues only
+    nearly equal are separated by LAPACK, and the few pairs it leaves slightly non-orthogonal are
+    mended by :func:`_orthonormalized`.)  Returns ``(values, columns)``.
     """
-    eps = np.finfo(float).eps
-    scale = max(float(np.abs(w).max(initial=0.0)), np.finfo(float).tiny)
-    tol = _group_tolerance(w) if refine else 64.0 * X.shape[0] * eps * scale
-    bounds = _cluster_bounds(w, tol)
+    bounds = _cluster_bounds(w, _cluster_tolerance(w, X.shape[0]))
     sizes = np.diff(bounds)
-    if (sizes == 2).all():  # the generic case: every quaternion eigenvalue well separated
+    if (sizes == 2).all():  # the generic case: every quaternion eigenvalue simple
         starts = bounds[:-1]
         return 0.5 * (w[starts] + w[starts + 1]), X[:, starts]
     values, columns = [], []
@@ -88,24 +80,11 @@ def _quaternion_eigenvectors(w: np.ndarray, X: np.ndarray, H_adj: np.ndarray, re
             continue
         m = max(1, int(round(size / 2)))
         cols = _pivoted_quaternion_basis(X[:, start : start + size], m)
-        if refine and m > 1:
-            B = np.concatenate([cols, _jcols(cols)], axis=1)  # = chi(Q), Q the group's quaternion basis
-            T = B.conj().T @ (H_adj @ B)  # = chi(Q* H Q)
-            mu = float(np.real(np.trace(T))) / (2 * m)
-            small = QArray(T[:m, :m] - mu * np.eye(m), T[:m, m:])
-            small = QArray(0.5 * (small.z1 + small.z1.conj().T), 0.5 * (small.z2 - small.z2.T))  # exactly Hermitian
-            wt, Xt = np.linalg.eigh(complex_adjoint(small))
-            vals, vcols = _quaternion_eigenvectors(wt[::-1], Xt[:, ::-1], complex_adjoint(small), refine=False)
-            values.append(mu + vals)
-            columns.append(B @ vcols)  # the adjoint columns of Q v
-            continue
         rayleigh = np.real(np.einsum("ij,ij->j", cols.conj(), H_adj @ cols))
         order = np.argsort(-rayleigh, kind="stable")
         values.append(rayleigh[order])
         columns.append(cols[:, order])
-    values, columns = np.concatenate(values), np.concatenate(columns, axis=1)
-    order = np.argsort(-values, kind="stable")
-    return values[order], columns[:, order]
+    return np.concatenate(values), np.concatenate(columns, axis=1)
 
 
 def qeigh(H: QArray, k: int | None = None, *, check: bool = True):
@@ -147,7 +126,7 @@ def qeigh(H: QArray, k: int | None = None, *, check: bool = True):
         w, X = w[::-1], X[:, ::-1]
         if want >= N:
             break
-        bounds = _cluster_bounds(w, _group_tolerance(w))
+        bounds = _cluster_bounds(w, _cluster_tolerance(w, N))
         # the last computed cluster may continue below the computed range: it must not reach into the top 2k
         if bounds[-2] >= 2 * k:
             break
@@ -158,7 +137,12 @@ def qeigh(H: QArray, k: int | None = None, *, check: bool = True):
 
 
 def _orthonormalized(U: QArray, tol: float = 1e-14) -> QArray:
-    """U, or its quaternion Cholesky QR when rounding left U* U visibly off the identity."""
+    """U, or its quaternion Cholesky QR when rounding left U* U visibly off the identity.
+
+    LAPACK's vectors for two nearly equal eigenvalues (gap δ) can lose quaternion orthogonality
+    by about eps ||H|| / δ; Cholesky QR mixes just those vectors by that much, which changes
+    their residuals by about eps ||H||: the basis becomes orthonormal and stays accurate.
+    """
     G = U.H @ U
     if max(float(np.abs(G.z1 - np.eye(G.shape[0])).max()), float(np.abs(G.z2).max())) <= tol:
         return U

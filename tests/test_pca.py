@@ -233,3 +233,21 @@ def test_the_design_names_are_importable_from_qcore():
         assert hasattr(qcore, name), name
         est = getattr(qcore, name)(n_components=2)
         assert hasattr(est, "fit") and hasattr(est, "transform") and hasattr(est, "inverse_transform")
+
+
+@pytest.mark.filterwarnings("ignore:the data have numerical rank")
+@pytest.mark.parametrize("cls", [PCA, QPCA])
+def test_snapshot_basis_stays_orthonormal_on_ill_conditioned_data(cls):
+    """Singular values decaying to 1e-9: the Gram matrix's rounding would cost (4.9) orthonormality."""
+    rng = np.random.default_rng(0)
+    f, n = 30, 200
+    U, _ = np.linalg.qr(rng.standard_normal((3 * n, f)))
+    V, _ = np.linalg.qr(rng.standard_normal((f, f)))
+    v = ((U * np.logspace(0, -9, f)) @ V.T).T.reshape(f, n, 3)
+    model = cls(20, solver="snapshots", center="none").fit(v)
+    if cls is QPCA:
+        assert quaternion_identity_error(model.basis) < 1e-12
+    else:
+        flat = model.components_.reshape(model.n_components_, -1)
+        np.testing.assert_allclose(flat @ flat.T, np.eye(model.n_components_), atol=1e-12)
+    np.testing.assert_allclose(model.transform(v), model.weights_, atol=1e-9)
