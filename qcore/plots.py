@@ -34,9 +34,11 @@ _STYLE = {"font.size": 9, "axes.grid": True, "grid.alpha": 0.3, "savefig.dpi": _
 
 
 def _figure(width: float, height: float):
-    from matplotlib.figure import Figure
+    """A figure with fixed margins (a layout engine would cost more than the drawing itself)."""
+    from matplotlib.figure import Figure, SubplotParams
 
-    return Figure(figsize=(width, height), dpi=_DPI, layout="constrained")
+    margins = SubplotParams(left=0.1, right=0.98, bottom=0.17, top=0.85, wspace=0.3)
+    return Figure(figsize=(width, height), dpi=_DPI, subplotpars=margins)
 
 
 def _styled(draw):
