@@ -81,26 +81,14 @@ def _too_large(limit: int, name: str = "file") -> ApiError:
     return ApiError(413, f"{name}: the upload is larger than the limit of {limit} bytes", [field(name, f"larger than {limit} bytes", "too_large")])
 
 
-class _Receiver:
-    """Callbacks of the streaming multipart parser: the ``file`` part goes to disk, nothing else is kept."""
+class _PartHeaders:
+    """The header callbacks of the streaming multipart parser, shared by both receivers."""
 
-    def __init__(self, store: Store, limit: int):
-        self.store, self.limit = store, limit
+    def __init__(self):
         self.headers: dict[bytes, bytes] = {}
         self._hname, self._hvalue = b"", b""
-        self.part = None  # "file", "other" or None
-        self.file_seen = False
-        self.fh = None
-        self.path: Path | None = None
-        self.filename = ""
-        self.size = 0
-        self.sha = hashlib.sha256()
-        self.pending: list[bytes] = []
-        self.pending_bytes = 0
-        self.other_bytes = 0
-        self.error: ApiError | None = None
+        self.part = None
 
-    # parser callbacks (synchronous, cheap: data is only queued here)
     def on_part_begin(self):
         self.headers, self.part = {}, None
 
@@ -114,9 +102,33 @@ class _Receiver:
         self.headers[self._hname.strip().lower()] = self._hvalue.strip()
         self._hname, self._hvalue = b"", b""
 
-    def on_headers_finished(self):
+    def disposition(self, key: bytes = b"name") -> str:
+        """A parameter (``name``, ``filename``) of the current part's Content-Disposition header."""
         _, options = parse_options_header(self.headers.get(b"content-disposition", b""))
-        name = options.get(b"name", b"").decode("utf-8", "replace")
+        return options.get(key, b"").decode("utf-8", "replace")
+
+
+class _Receiver(_PartHeaders):
+    """Callbacks of the streaming multipart parser: the ``file`` part goes to disk, nothing else is kept."""
+
+    def __init__(self, store: Store, limit: int):
+        super().__init__()
+        self.store, self.limit = store, limit
+        self.part = None  # "file", "other" or None
+        self.file_seen = False
+        self.fh = None
+        self.path: Path | None = None
+        self.filename = ""
+        self.size = 0
+        self.sha = hashlib.sha256()
+        self.pending: list[bytes] = []
+        self.pending_bytes = 0
+        self.other_bytes = 0
+        self.error: ApiError | None = None
+
+    # parser callbacks (synchronous, cheap: data is only queued here)
+    def on_headers_finished(self):
+        name = self.disposition()
         if name != "file":
             self.part = "other"
             return
@@ -124,7 +136,7 @@ class _Receiver:
             raise _Stop(ApiError(422, "file: send exactly one file", [field("file", "send exactly one file part named 'file'")]))
         self.file_seen, self.part = True, "file"
         # the reader recognises formats by content, so a missing name is fine
-        self.filename = _safe_filename(options.get(b"filename", b"").decode("utf-8", "replace")) or "upload"
+        self.filename = _safe_filename(self.disposition(b"filename")) or "upload"
         folder = self.store.temp_path("upload")  # the file keeps its name, so readers' messages name it
         folder.mkdir(parents=True)
         self.path = folder / self.filename
@@ -242,33 +254,17 @@ async def read_sequence(upload: Upload, limits, run=None):
 # ------------------------------------------------------------------------------------------------
 
 
-class _PartsReceiver:
+class _PartsReceiver(_PartHeaders):
     """Callbacks of the streaming parser: the allowed parts go to memory, within ``limit`` bytes in all."""
 
     def __init__(self, allowed: tuple, limit: int):
+        super().__init__()
         self.allowed, self.limit = allowed, limit
-        self.headers: dict[bytes, bytes] = {}
-        self._hname, self._hvalue = b"", b""
-        self.part: str | None = None
         self.parts: dict[str, list[bytes]] = {}
         self.total = 0
 
-    def on_part_begin(self):
-        self.headers, self.part = {}, None
-
-    def on_header_field(self, data, start, end):
-        self._hname += data[start:end]
-
-    def on_header_value(self, data, start, end):
-        self._hvalue += data[start:end]
-
-    def on_header_end(self):
-        self.headers[self._hname.strip().lower()] = self._hvalue.strip()
-        self._hname, self._hvalue = b"", b""
-
     def on_headers_finished(self):
-        _, options = parse_options_header(self.headers.get(b"content-disposition", b""))
-        name = options.get(b"name", b"").decode("utf-8", "replace")
+        name = self.disposition()
         if name not in self.allowed:
             shown = name[:40] or "(a part without a name)"
             raise _Stop(ApiError(422, f"{shown}: unknown field; send {' and '.join(repr(a) for a in self.allowed)}",
