@@ -40,24 +40,23 @@ def _mass_value(text: str):
         raise argparse.ArgumentTypeError(f"--mass takes 'first', 'median' or a frame index, got {text!r}") from None
 
 
-def _fraction(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"--energy takes a fraction in (0, 1], got {text!r}") from None
-    if not 0.0 < value <= 1.0:
-        raise argparse.ArgumentTypeError(f"--energy takes a fraction in (0, 1], got {text!r}")
-    return value
+def _checked(kind, accept, message: str):
+    """An argparse type: ``kind(text)`` that ``accept`` admits, else ``message`` naming the text."""
+
+    def parse(text: str):
+        try:
+            value = kind(text)
+        except ValueError:
+            value = None
+        if value is None or not accept(value):
+            raise argparse.ArgumentTypeError(f"{message}, got {text!r}")
+        return value
+
+    return parse
 
 
-def _positive_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}")
-    return value
+_fraction = _checked(float, lambda v: 0.0 < v <= 1.0, "--energy takes a fraction in (0, 1]")
+_positive_int = _checked(int, lambda v: v >= 1, "expected a positive integer")
 
 
 def _laplacian_value(text: str):
@@ -132,24 +131,8 @@ def _method_params(args) -> tuple[dict, dict]:
     return {"solver": args.solver, "subtract_mean": args.subtract_mean}, {"mass": args.mass, "center": args.center}
 
 
-def _nonnegative_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {text!r}") from None
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {text!r}")
-    return value
-
-
-def _positive_float(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}") from None
-    if not value > 0 or value != value or value == float("inf"):
-        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}")
-    return value
+_nonnegative_int = _checked(int, lambda v: v >= 0, "expected an integer >= 0")
+_positive_float = _checked(float, lambda v: 0 < v < float("inf"), "expected a positive number")
 
 
 def _client_options() -> argparse.ArgumentParser:

@@ -10,6 +10,8 @@ temporary file is removed: nothing is kept.
 
 from __future__ import annotations
 
+import contextlib
+
 import hashlib
 import logging
 import re
@@ -184,6 +186,19 @@ class _Stop(Exception):
         self.error = error
 
 
+@contextlib.contextmanager
+def _multipart_errors():
+    """The streaming parser's failures as the API's answers: the receiver's own 4xx, 400 otherwise."""
+    try:
+        yield
+    except _Stop as stop:
+        raise stop.error from None
+    except FormParserError as exc:
+        raise ApiError(400, f"body: malformed multipart data ({exc})") from None
+    except ClientDisconnect:
+        raise ApiError(400, "body: the client disconnected during the upload") from None
+
+
 async def receive_upload(request: Request, store: Store, limit: int) -> Upload:
     """Stream the multipart ``file`` field of ``request`` to a temporary file (413 past ``limit``)."""
     ctype = request.headers.get("content-type", "")
@@ -201,18 +216,13 @@ async def receive_upload(request: Request, store: Store, limit: int) -> Upload:
     parser = MultipartParser(params[b"boundary"], callbacks)
     try:
         try:
-            async for chunk in request.stream():
-                parser.write(chunk)
-                if rx.pending_bytes >= _FLUSH_BYTES:
-                    await run_in_threadpool(rx.flush)
-            parser.finalize()
-            await run_in_threadpool(rx.flush)
-        except _Stop as stop:
-            raise stop.error from None
-        except FormParserError as exc:
-            raise ApiError(400, f"body: malformed multipart data ({exc})") from None
-        except ClientDisconnect:
-            raise ApiError(400, "body: the client disconnected during the upload") from None
+            with _multipart_errors():
+                async for chunk in request.stream():
+                    parser.write(chunk)
+                    if rx.pending_bytes >= _FLUSH_BYTES:
+                        await run_in_threadpool(rx.flush)
+                parser.finalize()
+                await run_in_threadpool(rx.flush)
         except OSError as exc:
             log.error("upload: the store could not write", exc_info=True)
             raise ApiError(507, f"the store could not write the upload ({exc.strerror or exc})") from None
@@ -298,16 +308,10 @@ async def receive_parts(request: Request, allowed: tuple, required: tuple, limit
     callbacks = {name: getattr(rx, name) for name in (
         "on_part_begin", "on_header_field", "on_header_value", "on_header_end", "on_headers_finished", "on_part_data", "on_part_end")}
     parser = MultipartParser(params[b"boundary"], callbacks)
-    try:
+    with _multipart_errors():
         async for chunk in request.stream():
             parser.write(chunk)
         parser.finalize()
-    except _Stop as stop:
-        raise stop.error from None
-    except FormParserError as exc:
-        raise ApiError(400, f"body: malformed multipart data ({exc})") from None
-    except ClientDisconnect:
-        raise ApiError(400, "body: the client disconnected during the upload") from None
     missing = [name for name in required if name not in rx.parts]
     if missing:
         raise ApiError.fields([field(name, "field required (a multipart part of that name)", "missing") for name in missing])
