@@ -11,6 +11,7 @@ from __future__ import annotations
 import numpy as np
 import scipy.sparse as sp
 
+from . import sparse_kernels
 from .cholesky import SparseCholesky
 
 __all__ = ["LaplacianSolver"]
@@ -21,7 +22,7 @@ class LaplacianSolver:
 
     def __init__(self, L, laplacian_weight: float, rho: float):
         n = L.shape[0]
-        self.weighted = sp.csr_matrix(laplacian_weight * sp.csr_matrix(L))
+        self.weighted = sparse_kernels.csr64(laplacian_weight * sp.csr_matrix(L))
         self.rho = float(rho)
         self._cholesky = SparseCholesky(self.weighted + self.rho * sp.identity(n, format="csr"))
 
@@ -33,4 +34,4 @@ class LaplacianSolver:
 
     def energy(self, C: np.ndarray) -> float:
         """(λ1 / 2) tr(C^T L C) for real columns C (n, k): the Laplacian term of (5.12)/(5.20)."""
-        return 0.5 * float(np.vdot(C, self.weighted @ C))
+        return 0.5 * sparse_kernels.quadratic_form(self.weighted, C)

@@ -28,6 +28,7 @@ from __future__ import annotations
 import numbers
 
 import numpy as np
+from threadpoolctl import threadpool_limits
 
 from . import preprocessing as pre
 from .laplacian_solver import LaplacianSolver
@@ -354,19 +355,11 @@ class _SparseComponents:
         self.history_ = []
         if not A.vertex_energy(Y).max() > 0:
             raise ValueError("the frames do not move away from the rest shape: there are no deformations to decompose")
-        U, W, centres = self._initialize(Y, geo, n, K, rng)
-        if self.support_maps:
-            centres = self._update_strengths(U, geo, state, centres)
-        self._record("init", U, W, state)
-        for it in range(int(self.n_iter)):
-            state["outer"] = it + 1
-            W = self._update_weights(Y, U, W)
-            if self.support_maps:
-                centres = self._update_strengths(U, geo, state, centres)
-            self._record("weights", U, W, state)
-            U = self._admm(U, W, state)
-        U, W = self._final_weights(Y, U)
-        self._record("final", U, W, state)
+        # the products here are tall and skinny (n x K by K x K): a second BLAS thread gains little
+        # on them, and its spin-waiting between calls takes the core the parallel sparse solves
+        # (5.18) need; single-threaded BLAS measured 1.2-1.6x faster overall (bench_splocs.py)
+        with threadpool_limits(limits=1, user_api="blas"):
+            U, W, centres = self._optimize(Y, geo, state, n, K, rng)
 
         order = self._energy_order(U, W)
         U, W, centres = A.take_columns(U, order), W[order], centres[order]
@@ -382,6 +375,23 @@ class _SparseComponents:
         self.components_ = A.components_array(self._U)
         self.weights_ = A.weights_array(W)
         return self
+
+    def _optimize(self, Y, geo, state, n, K, rng):
+        """Initialization, then ``n_iter`` rounds of weights, support maps and ADMM, then final weights."""
+        U, W, centres = self._initialize(Y, geo, n, K, rng)
+        if self.support_maps:
+            centres = self._update_strengths(U, geo, state, centres)
+        self._record("init", U, W, state)
+        for it in range(int(self.n_iter)):
+            state["outer"] = it + 1
+            W = self._update_weights(Y, U, W)
+            if self.support_maps:
+                centres = self._update_strengths(U, geo, state, centres)
+            self._record("weights", U, W, state)
+            U = self._admm(U, W, state)
+        U, W = self._final_weights(Y, U)
+        self._record("final", U, W, state)
+        return U, W, centres
 
     def _energy_order(self, U, W) -> np.ndarray:
         """Components sorted by the squared norm of their contribution, ||u_k||^2 ||w_k||^2."""

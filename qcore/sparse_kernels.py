@@ -1,0 +1,115 @@
+"""Compiled loops for a sparse matrix against many dense columns (numba).
+
+The sparse methods apply one fixed sparse operator to 3K (SPLOCS) or 4K (QSPLOCS) columns in
+every ADMM iteration: the Laplacian step (5.18) solves with the factor of ``λ1 L + ρ I``, and the
+recorded objective needs the Laplacian energy (5.12)/(5.20) of the iterate.  With 150-200 columns
+the work is bound by memory traffic, not by flops, so the loops below go through the columns in
+blocks of a few dozen: a block of the unknowns, ``n x width`` doubles, stays in the L2 cache while
+the whole factor streams past it, and the blocks run in parallel threads.  On horse-gallop
+(n = 8431, 150 columns) this solves in about 8 ms where CHOLMOD's simplicial and supernodal solves
+take 19 ms and 30-40 ms (``benchmarks/bench_splocs.py --solver``).
+
+All arrays are CSR pieces (``indptr``, ``indices``, ``data``) with sorted indices; the dense
+arrays are C-contiguous float64.
+"""
+
+from __future__ import annotations
+
+import threading
+
+import numba
+import numpy as np
+import scipy.sparse as sp
+
+__all__ = ["lu_solve", "quadratic_form", "csr64"]
+
+#: the kernels run on numba's default (workqueue) threading layer, which must not be entered by
+#: two Python threads at once (the service's worker thread and a caller's): they take turns
+_KERNEL_LOCK = threading.Lock()
+
+#: columns per block: 32 doubles are four whole cache lines per row, and n x 32 doubles of a mesh
+#: with some ten thousand vertices fit in a core's L2 cache (16, 25 and 50 measured slower)
+BLOCK_COLUMNS = 32
+
+
+def csr64(M) -> sp.csr_matrix:
+    """M as CSR with sorted int64 indices, the form the kernels take (one compiled signature)."""
+    M = sp.csr_matrix(M, dtype=float, copy=True)
+    M.sum_duplicates()
+    M.sort_indices()
+    M.indptr = M.indptr.astype(np.int64)
+    M.indices = M.indices.astype(np.int64)
+    return M
+
+
+@numba.njit(parallel=True, fastmath=True, cache=True)
+def _lu_solve_columns(lp, li, lx, up, ui, ux, u_inv_diag, source, target, B, out, width):  # pragma: no cover - compiled
+    """``out[target[i]] = x[i]`` with ``L U x = B[source]`` for every column of B.
+
+    ``L`` is unit lower triangular without its diagonal (``lp, li, lx``), ``U`` upper triangular
+    without its diagonal (``up, ui, ux``) and ``u_inv_diag`` the reciprocals of U's diagonal.
+    Forward substitution then back substitution, row by row, one block of ``width`` columns at a
+    time; B and out may not overlap.
+    """
+    n, k = B.shape
+    n_blocks = (k + width - 1) // width
+    for block in numba.prange(n_blocks):
+        c0 = block * width
+        m = min(k, c0 + width) - c0
+        y = np.empty((n, m))
+        acc = np.empty(m)
+        for i in range(n):  # L z = B[source]
+            r = source[i]
+            for c in range(m):
+                acc[c] = B[r, c0 + c]
+            for q in range(lp[i], lp[i + 1]):
+                a = lx[q]
+                j = li[q]
+                for c in range(m):
+                    acc[c] -= a * y[j, c]
+            for c in range(m):
+                y[i, c] = acc[c]
+        for i in range(n - 1, -1, -1):  # U x = z
+            for c in range(m):
+                acc[c] = y[i, c]
+            for q in range(up[i], up[i + 1]):
+                a = ux[q]
+                j = ui[q]
+                for c in range(m):
+                    acc[c] -= a * y[j, c]
+            d = u_inv_diag[i]
+            r = target[i]
+            for c in range(m):
+                v = acc[c] * d
+                y[i, c] = v
+                out[r, c0 + c] = v
+
+
+@numba.njit(parallel=True, fastmath=True, cache=True)
+def _quadratic_form(ap, ai, ax, C):  # pragma: no cover - compiled
+    """``tr(C^T A C) = Σ_i Σ_j a_ij <c_i, c_j>`` for a sparse A (CSR) and dense rows c_i of C."""
+    n, k = C.shape
+    total = 0.0
+    for i in numba.prange(n):
+        row = 0.0
+        for q in range(ap[i], ap[i + 1]):
+            j = ai[q]
+            dot = 0.0
+            for c in range(k):
+                dot += C[i, c] * C[j, c]
+            row += ax[q] * dot
+        total += row
+    return total
+
+
+def lu_solve(L: sp.csr_matrix, U: sp.csr_matrix, inv_pivots, source, target, B: np.ndarray, out: np.ndarray) -> None:
+    """``out[target] = U^-1 L^-1 B[source]`` (see :func:`_lu_solve_columns`); B and out C-contiguous, apart."""
+    with _KERNEL_LOCK:
+        _lu_solve_columns(L.indptr, L.indices, L.data, U.indptr, U.indices, U.data, inv_pivots,
+                          source, target, B, out, BLOCK_COLUMNS)
+
+
+def quadratic_form(A: sp.csr_matrix, C: np.ndarray) -> float:
+    """``tr(Cᵀ A C)`` for a sparse A (CSR, int64 indices) and a dense (n, k) C, without forming A C."""
+    with _KERNEL_LOCK:
+        return float(_quadratic_form(A.indptr, A.indices, A.data, np.ascontiguousarray(C, dtype=float)))

@@ -1,0 +1,90 @@
+"""SparseCholesky and the compiled sparse kernels against SciPy's reference solves."""
+
+import threading
+
+import numpy as np
+import pytest
+import scipy.sparse as sp
+import scipy.sparse.linalg as sla
+
+from qcore import sparse_kernels
+from qcore.cholesky import NotPositiveDefiniteError, SparseCholesky
+from qcore.operators import cotangent_laplacian
+from qcore.synthetic import grid
+
+
+def _laplacian(nx, ny):
+    V, F = grid(nx, ny)
+    return cotangent_laplacian(V[0], F)
+
+
+def _spd(shift=1.0):
+    L = _laplacian(14, 11)
+    return sp.csc_matrix(3.0 * L + shift * sp.identity(L.shape[0]))
+
+
+@pytest.mark.parametrize("k", [None, 1, 5, 32, 70])
+def test_solve_matches_scipy(k):
+    A = _spd()
+    n = A.shape[0]
+    rng = np.random.default_rng(k or 0)
+    B = rng.standard_normal(n if k is None else (n, k))
+    x = SparseCholesky(A).solve(B)
+    assert x.shape == B.shape
+    np.testing.assert_allclose(x, sla.spsolve(A, B).reshape(B.shape), rtol=1e-10, atol=1e-12)
+    assert np.abs(A @ x - B).max() < 1e-10 * np.abs(B).max()
+
+
+def test_solve_into_out_and_in_place():
+    A = _spd()
+    B = np.random.default_rng(1).standard_normal((A.shape[0], 40))
+    chol = SparseCholesky(A)
+    expected = sla.spsolve(A, B)
+    out = np.empty_like(B)
+    assert chol.solve(B, out=out) is out
+    np.testing.assert_allclose(out, expected, rtol=1e-10, atol=1e-12)
+    same = B.copy()
+    chol.solve(same, out=same)  # B and out alike: the right-hand side is copied first
+    np.testing.assert_allclose(same, expected, rtol=1e-10, atol=1e-12)
+    with pytest.raises(ValueError, match="C-contiguous float64"):
+        chol.solve(B, out=np.empty((B.shape[1], B.shape[0])).T)
+
+
+def test_rejects_matrices_that_are_not_spd():
+    A = _spd()
+    with pytest.raises(NotPositiveDefiniteError, match="not positive definite"):
+        SparseCholesky(A - 50.0 * sp.identity(A.shape[0]))  # symmetric indefinite
+    with pytest.raises(NotPositiveDefiniteError, match="not symmetric"):
+        SparseCholesky(A + sp.random(A.shape[0], A.shape[0], density=0.01, random_state=0))
+    with pytest.raises(NotPositiveDefiniteError):  # the Laplacian alone is singular
+        SparseCholesky(_laplacian(5, 4))
+    with pytest.raises(ValueError, match="square"):
+        SparseCholesky(sp.identity(3, format="csr")[:2])
+    with pytest.raises(ValueError, match="right-hand side"):
+        SparseCholesky(A).solve(np.ones(A.shape[0] + 1))
+
+
+def test_quadratic_form_is_the_trace():
+    A = sparse_kernels.csr64(_spd())
+    C = np.random.default_rng(2).standard_normal((A.shape[0], 9))
+    assert sparse_kernels.quadratic_form(A, C) == pytest.approx(float(np.vdot(C, A @ C)), rel=1e-12)
+
+
+def test_concurrent_solves_from_threads_are_correct():
+    A = _spd()
+    chol = SparseCholesky(A)
+    rng = np.random.default_rng(3)
+    rhs = [rng.standard_normal((A.shape[0], 20)) for _ in range(4)]
+    results = [None] * len(rhs)
+
+    def work(i):
+        for _ in range(5):
+            results[i] = chol.solve(rhs[i])
+
+    threads = [threading.Thread(target=work, args=(i,)) for i in range(len(rhs))]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    for B, x in zip(rhs, results):
+        np.testing.assert_allclose(x, sla.spsolve(A, B), rtol=1e-10, atol=1e-12)
