@@ -63,8 +63,9 @@ class SparseCholesky:
         self._target = np.argsort(lu.perm_c).astype(np.int64)
         self.nnz = int(self._L.nnz + self._U.nnz + n)
 
-    def solve(self, B, out: np.ndarray | None = None) -> np.ndarray:
-        """A^-1 B for B of shape (n,) or (n, k); ``out``, a float64 array of B's shape, receives it if given."""
+    def solve(self, B, out: np.ndarray | None = None, scale: float = 1.0) -> np.ndarray:
+        """``scale`` A^-1 B for B of shape (n,) or (n, k); ``out``, a C-contiguous float64 array of B's
+        shape, receives it if given."""
         B = np.asarray(B, dtype=float)
         if B.shape[0] != self.shape[0] or B.ndim not in (1, 2):
             raise ValueError(f"right-hand side must have shape ({self.shape[0]},) or ({self.shape[0]}, k), got {B.shape}")
@@ -77,5 +78,5 @@ class SparseCholesky:
             result = out.reshape(rhs.shape)
             if np.shares_memory(result, rhs):
                 rhs = rhs.copy()
-        sparse_kernels.lu_solve(self._L, self._U, self._inv_pivots, self._source, self._target, rhs, result)
+        sparse_kernels.lu_solve(self._L, self._U, self._inv_pivots, self._source, self._target, rhs, result, scale)
         return result.reshape(B.shape) if out is None else out

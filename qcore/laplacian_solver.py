@@ -28,9 +28,7 @@ class LaplacianSolver:
 
     def solve(self, X: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
         """ρ (λ1 L + ρ I)^-1 X for a real (n, k) array X (into ``out`` if given)."""
-        out = self._cholesky.solve(X, out=out)
-        out *= self.rho
-        return out
+        return self._cholesky.solve(X, out=out, scale=self.rho)
 
     def energy(self, C: np.ndarray) -> float:
         """(λ1 / 2) tr(C^T L C) for real columns C (n, k): the Laplacian term of (5.12)/(5.20)."""

@@ -21,11 +21,12 @@ import numba
 import numpy as np
 import scipy.sparse as sp
 
-__all__ = ["lu_solve", "quadratic_form", "csr64"]
+__all__ = ["lu_solve", "quadratic_form", "csr64", "KERNEL_LOCK"]
 
-#: the kernels run on numba's default (workqueue) threading layer, which must not be entered by
-#: two Python threads at once (the service's worker thread and a caller's): they take turns
-_KERNEL_LOCK = threading.Lock()
+#: the parallel kernels (here and in admm_kernels) run on numba's default (workqueue) threading
+#: layer, which must not be entered by two Python threads at once (the service's worker thread
+#: and a caller's): they take turns
+KERNEL_LOCK = threading.Lock()
 
 #: columns per block: 32 doubles are four whole cache lines per row, and n x 32 doubles of a mesh
 #: with some ten thousand vertices fit in a core's L2 cache (16, 25 and 50 measured slower)
@@ -43,8 +44,8 @@ def csr64(M) -> sp.csr_matrix:
 
 
 @numba.njit(parallel=True, fastmath=True, cache=True)
-def _lu_solve_columns(lp, li, lx, up, ui, ux, u_inv_diag, source, target, B, out, width):  # pragma: no cover - compiled
-    """``out[target[i]] = x[i]`` with ``L U x = B[source]`` for every column of B.
+def _lu_solve_columns(lp, li, lx, up, ui, ux, u_inv_diag, source, target, B, out, scale, width):  # pragma: no cover - compiled
+    """``out[target[i]] = scale x[i]`` with ``L U x = B[source]`` for every column of B.
 
     ``L`` is unit lower triangular without its diagonal (``lp, li, lx``), ``U`` upper triangular
     without its diagonal (``up, ui, ux``) and ``u_inv_diag`` the reciprocals of U's diagonal.
@@ -82,7 +83,7 @@ def _lu_solve_columns(lp, li, lx, up, ui, ux, u_inv_diag, source, target, B, out
             for c in range(m):
                 v = acc[c] * d
                 y[i, c] = v
-                out[r, c0 + c] = v
+                out[r, c0 + c] = scale * v
 
 
 @numba.njit(parallel=True, fastmath=True, cache=True)
@@ -102,14 +103,15 @@ def _quadratic_form(ap, ai, ax, C):  # pragma: no cover - compiled
     return total
 
 
-def lu_solve(L: sp.csr_matrix, U: sp.csr_matrix, inv_pivots, source, target, B: np.ndarray, out: np.ndarray) -> None:
-    """``out[target] = U^-1 L^-1 B[source]`` (see :func:`_lu_solve_columns`); B and out C-contiguous, apart."""
-    with _KERNEL_LOCK:
+def lu_solve(L: sp.csr_matrix, U: sp.csr_matrix, inv_pivots, source, target, B: np.ndarray, out: np.ndarray,
+             scale: float = 1.0) -> None:
+    """``out[target] = scale U^-1 L^-1 B[source]`` (see :func:`_lu_solve_columns`); B and out C-contiguous, apart."""
+    with KERNEL_LOCK:
         _lu_solve_columns(L.indptr, L.indices, L.data, U.indptr, U.indices, U.data, inv_pivots,
-                          source, target, B, out, BLOCK_COLUMNS)
+                          source, target, B, out, float(scale), BLOCK_COLUMNS)
 
 
 def quadratic_form(A: sp.csr_matrix, C: np.ndarray) -> float:
     """``tr(Cᵀ A C)`` for a sparse A (CSR, int64 indices) and a dense (n, k) C, without forming A C."""
-    with _KERNEL_LOCK:
+    with KERNEL_LOCK:
         return float(_quadratic_form(A.indptr, A.indices, A.data, np.ascontiguousarray(C, dtype=float)))

@@ -30,6 +30,7 @@ import numbers
 import numpy as np
 from threadpoolctl import threadpool_limits
 
+from . import admm_kernels as kernels
 from . import preprocessing as pre
 from .laplacian_solver import LaplacianSolver
 from .operators import HeatGeodesics, cotangent_laplacian, vertex_masses
@@ -257,9 +258,11 @@ class _SparseComponents:
 
         The K x K system (2 W W* + ρ I), or (2 W W* + 2ρ I) with the Laplacian, is factorized
         once (a quaternion Cholesky for QSPLOCS) and its inverse applied in every U-step; the
-        constant part 2 Y W* (...)^-1 of the U-step is formed once.  ``V + U - D`` is kept as
-        ``(U + V) - D`` so each dual update reuses the proximal operator's argument.  The large
-        matrices live in preallocated buffers: every step is a GEMM or an in-place pass.
+        constant part F = 2 Y W* (...)^-1 of the U-step is formed once.  U is only ever needed
+        as ``X = U + V_D`` (and ``X_E = U + V_E``), the arguments of the proximal and Laplacian
+        steps, and each dual update ``V = X - D`` comes out of the step that makes D.  The large
+        matrices live in preallocated buffers; every step is a GEMM, the sparse solve or one
+        fused pass of :mod:`~qcore.admm_kernels`.
         """
         A = self._algebra
         rho = float(self.rho)
@@ -270,46 +273,26 @@ class _SparseComponents:
         fixed = A.rmul(state["ywt"] * 2.0, inv)
         step = A.rmul_matrix(inv * rho)
         threshold = state["strength"] / rho
-        T, X = np.empty_like(U), np.empty_like(U)
+        T, X, Ustep = np.empty_like(U), np.empty_like(U), np.empty_like(U)
         D, VD = U.copy(), np.zeros_like(U)
-        U = np.empty_like(U)
         if lap is None:
             for _ in range(int(self.n_admm_iter)):
-                np.subtract(D, VD, out=T)
-                np.matmul(T, step, out=U)
-                U += fixed  # (5.10)
-                np.add(U, VD, out=X)
-                norms = self._prox(X, threshold, out=D)  # (5.11), or the l1/l2 group prox for SPLOCS
-                np.subtract(X, D, out=VD)
+                kernels.combine(D, VD, out=T)
+                np.matmul(T, step, out=Ustep)  # (5.10)
+                kernels.offset(Ustep, fixed, VD, X)
+                norms = kernels.shrink(A.groups(X), threshold, A.groups(D), A.groups(VD))  # (5.11) / l1-l2
                 self._record("admm", D, W, state, norms)
             return D
         E, VE, XE = D.copy(), np.zeros_like(U), np.empty_like(U)
         for _ in range(int(self.n_admm_iter)):
-            np.subtract(D, VD, out=T)
-            T += E
-            T -= VE
-            np.matmul(T, step, out=U)
-            U += fixed  # (5.16) / (5.22)
-            np.add(U, VD, out=X)
-            np.add(U, VE, out=XE)
+            kernels.combine(D, VD, E, VE, out=T)
+            np.matmul(T, step, out=Ustep)  # (5.16) / (5.22)
+            kernels.offset(Ustep, fixed, VD, X, VE, XE)
             lap.solve(A.columns(X), out=A.columns(D))  # (5.18)
-            norms = self._prox(XE, threshold, out=E)  # (5.19) / (5.23)
             np.subtract(X, D, out=VD)
-            np.subtract(XE, E, out=VE)
+            norms = kernels.shrink(A.groups(XE), threshold, A.groups(E), A.groups(VE))  # (5.19) / (5.23)
             self._record("admm", E, W, state, norms)
         return E
-
-    def _prox(self, X, threshold, out):
-        """Group soft-threshold (1 - t / |x|)_+ x of (5.11)/(5.19)/(5.23) into ``out``; returns out's group norms."""
-        A = self._algebra
-        norms = A.norms(X)
-        s = np.maximum(norms, 1e-300)  # a floor far below any group norm, far above overflow of t / s
-        np.divide(threshold, s, out=s)
-        np.subtract(1.0, s, out=s)
-        np.maximum(s, 0.0, out=s)  # (1 - t / |x|)_+, and 0 where x = 0
-        np.multiply(A.groups(X), s[:, None, :], out=A.groups(out))
-        s *= norms
-        return s
 
     # ------------------------------------------------------------------ fit
     def fit(self, vertices, faces, progress=None):
