@@ -278,7 +278,7 @@ class _SparseComponents:
         if lap is None:
             for _ in range(int(self.n_admm_iter)):
                 kernels.combine(D, VD, out=T)
-                np.matmul(T, step, out=Ustep)  # (5.10)
+                kernels.product(T, step, out=Ustep)  # (5.10)
                 kernels.offset(Ustep, fixed, VD, X)
                 norms = kernels.shrink(A.groups(X), threshold, A.groups(D), A.groups(VD))  # (5.11) / l1-l2
                 self._record("admm", D, W, state, norms)
@@ -286,7 +286,7 @@ class _SparseComponents:
         E, VE, XE = D.copy(), np.zeros_like(U), np.empty_like(U)
         for _ in range(int(self.n_admm_iter)):
             kernels.combine(D, VD, E, VE, out=T)
-            np.matmul(T, step, out=Ustep)  # (5.16) / (5.22)
+            kernels.product(T, step, out=Ustep)  # (5.16) / (5.22)
             kernels.offset(Ustep, fixed, VD, X, VE, XE)
             lap.solve(A.columns(X), out=A.columns(D))  # (5.18)
             np.subtract(X, D, out=VD)
