@@ -13,7 +13,8 @@ RUN pip install --no-cache-dir --upgrade pip \
 FROM python:3.11-slim
 ENV PYTHONDONTWRITEBYTECODE=1 \
     PYTHONUNBUFFERED=1 \
-    QSHAPE_DATA_DIR=/data
+    QSHAPE_DATA_DIR=/data \
+    NUMBA_CACHE_DIR=/home/qshape/.cache/numba
 RUN groupadd --system --gid 10001 qshape \
  && useradd --system --uid 10001 --gid qshape --create-home --home-dir /home/qshape qshape \
  && mkdir -p /data && chown qshape:qshape /data

@@ -7,7 +7,11 @@ interleaved, best of ``--repeats``, so machine noise hits them alike.  Prints ea
 and final objective, QSPLOCS / SPLOCS (target <= 2) and every Laplacian or combined variant
 against its plain counterpart (target <= 1.3).
 
-    .venv/bin/python benchmarks/bench_splocs.py [--repeats 3] [-k 50]
+``--solver`` times only the Laplacian step (5.18), ρ (λ1 L + ρ I)^-1 X with 3K and 4K columns,
+with :class:`~qcore.cholesky.SparseCholesky` against SciPy's SuperLU solve of the same factor
+(and CHOLMOD through ``cholespy`` when that is installed), interleaved, median of 15.
+
+    .venv/bin/python benchmarks/bench_splocs.py [--repeats 3] [-k 50] [--solver]
 """
 
 from __future__ import annotations
@@ -30,13 +34,61 @@ CONFIG = dict(sparsity=2.0, d_min=0.1, d_max=0.7, rho=10.0, n_iter=10, n_admm_it
 NAMES = ["splocs", "qsplocs", "splocs_lap", "qsplocs_lap", "splocs_combined", "qsplocs_combined"]
 
 
+def bench_solver(vertices, faces, k: int):
+    """The Laplacian step's solve on the fit's own matrix, each solver side by side."""
+    import scipy.sparse as sp
+    import scipy.sparse.linalg as sla
+
+    from qcore.cholesky import SparseCholesky
+    from qcore.operators import cotangent_laplacian
+
+    rest = vertices[0].astype(float)
+    rest = (rest - (rest.min(0) + rest.max(0)) / 2) / float((vertices.max(1) - vertices.min(1)).max())
+    n = rest.shape[0]
+    A = sp.csc_matrix(n / 250 * cotangent_laplacian(rest, faces) + CONFIG["rho"] * sp.identity(n))
+    ours = SparseCholesky(A)
+    superlu = sla.splu(A, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0, options={"SymmetricMode": True})
+    solvers = {"SparseCholesky": lambda B: ours.solve(B), "SuperLU.solve": superlu.solve}
+    try:
+        from cholespy import CholeskySolverD, MatrixType
+
+        coo = A.tocoo()
+        chol = CholeskySolverD(n, coo.row.astype(np.int32), coo.col.astype(np.int32), coo.data, MatrixType.COO)
+
+        def cholmod(B):
+            x = np.empty_like(B)
+            chol.solve(np.ascontiguousarray(B), x)
+            return x
+
+        solvers["CHOLMOD (cholespy)"] = cholmod
+    except ImportError:
+        pass
+    print(f"Laplacian step on horse-gallop, n = {n}, factor nnz {ours.nnz}; median ms of 15, interleaved")
+    for cols in (3 * k, 4 * k):
+        B = np.random.default_rng(0).standard_normal((n, cols))
+        ref = solvers["SuperLU.solve"](B)
+        times = {name: [] for name in solvers}
+        for _ in range(15):
+            for name, solve in solvers.items():
+                t0 = time.perf_counter()
+                x = solve(B)
+                times[name].append(time.perf_counter() - t0)
+                assert np.abs(x - ref).max() <= 1e-10 * np.abs(ref).max()
+        line = "  ".join(f"{name} {np.median(t) * 1e3:6.1f}" for name, t in times.items())
+        print(f"  {cols:4d} columns: {line}")
+
+
 def main():
     parser = argparse.ArgumentParser()
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("-k", type=int, default=50)
+    parser.add_argument("--solver", action="store_true", help="time only the Laplacian step's solve")
     args = parser.parse_args()
     with np.load(DATASETS / "horse-gallop.npz") as d:
         vertices, faces = d["vertices"], d["faces"]
+    if args.solver:
+        bench_solver(vertices, faces, args.k)
+        return
     best = {name: np.inf for name in NAMES}
     models = {}
     for _ in range(args.repeats):

@@ -6,8 +6,11 @@ recorded objective needs the Laplacian energy (5.12)/(5.20) of the iterate.  Wit
 the work is bound by memory traffic, not by flops, so the loops below go through the columns in
 blocks of a few dozen: a block of the unknowns, ``n x width`` doubles, stays in the L2 cache while
 the whole factor streams past it, and the blocks run in parallel threads.  On horse-gallop
-(n = 8431, 150 columns) this solves in about 8 ms where CHOLMOD's simplicial and supernodal solves
-take 19 ms and 30-40 ms (``benchmarks/bench_splocs.py --solver``).
+(n = 8431, 150 columns) this measured 1.4-2.4 times faster than CHOLMOD's solve (through
+cholespy) and 3-6 times faster than SuperLU's, depending on the machine's load
+(``benchmarks/bench_splocs.py --solver``).
+
+The kernels are compiled on first use and cached on disk (``NUMBA_CACHE_DIR`` to move the cache).
 
 All arrays are CSR pieces (``indptr``, ``indices``, ``data``) with sorted indices; the dense
 arrays are C-contiguous float64.
