@@ -4,7 +4,7 @@ The sparse methods apply one fixed sparse operator to 3K (SPLOCS) or 4K (QSPLOCS
 every ADMM iteration: the Laplacian step (5.18) solves with the factor of ``λ1 L + ρ I``, and the
 recorded objective needs the Laplacian energy (5.12)/(5.20) of the iterate.  With 150-200 columns
 the work is bound by memory traffic, not by flops, so the loops below go through the columns in
-blocks of a few dozen: a block of the unknowns, ``n x width`` doubles, stays in the L2 cache while
+blocks of up to a hundred: a block of the unknowns, ``n x width`` doubles, stays in cache while
 the whole factor streams past it, and the blocks run in parallel threads.  On horse-gallop
 (n = 8431, 150 columns) this measured 1.4-2.4 times faster than CHOLMOD's solve (through
 cholespy) and 3-6 times faster than SuperLU's, depending on the machine's load
@@ -31,9 +31,17 @@ __all__ = ["lu_solve", "quadratic_form", "csr64", "KERNEL_LOCK"]
 #: and a caller's): they take turns
 KERNEL_LOCK = threading.Lock()
 
-#: columns per block: 32 doubles are four whole cache lines per row, and n x 32 doubles of a mesh
-#: with some ten thousand vertices fit in a core's L2 cache (16, 25 and 50 measured slower)
-BLOCK_COLUMNS = 32
+#: the widest block of columns: wider blocks mean fewer passes over the factor, and n x 100
+#: doubles of a mesh with some ten thousand vertices (7 MB) still stay in the last-level cache
+MAX_BLOCK_COLUMNS = 100
+
+
+def block_width(k: int, threads: int) -> int:
+    """Columns per block for ``k`` right-hand sides: as few blocks as :data:`MAX_BLOCK_COLUMNS`
+    allows, in a multiple of the thread count so no thread waits on another's extra block
+    (150 columns as 2 x 75 measured 20-35 % faster than 5 blocks of 32 on horse-gallop)."""
+    blocks = threads * -(-k // (threads * MAX_BLOCK_COLUMNS))
+    return max(1, -(-k // blocks))
 
 
 def csr64(M) -> sp.csr_matrix:
@@ -111,7 +119,8 @@ def lu_solve(L: sp.csr_matrix, U: sp.csr_matrix, inv_pivots, source, target, B: 
     """``out[target] = scale U^-1 L^-1 B[source]`` (see :func:`_lu_solve_columns`); B and out C-contiguous, apart."""
     with KERNEL_LOCK:
         _lu_solve_columns(L.indptr, L.indices, L.data, U.indptr, U.indices, U.data, inv_pivots,
-                          source, target, B, out, float(scale), BLOCK_COLUMNS)
+                          source, target, B, out, float(scale),
+                          block_width(B.shape[1], numba.get_num_threads()))
 
 
 def quadratic_form(A: sp.csr_matrix, C: np.ndarray) -> float:

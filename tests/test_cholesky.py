@@ -88,3 +88,8 @@ def test_concurrent_solves_from_threads_are_correct():
         t.join()
     for B, x in zip(rhs, results):
         np.testing.assert_allclose(x, sla.spsolve(A, B), rtol=1e-10, atol=1e-12)
+
+
+@pytest.mark.parametrize("k, threads, width", [(1, 2, 1), (150, 2, 75), (200, 2, 100), (201, 2, 51), (150, 1, 75), (7, 4, 2)])
+def test_block_width_shares_the_columns_evenly(k, threads, width):
+    assert sparse_kernels.block_width(k, threads) == width
