@@ -20,6 +20,9 @@ quaternion solve is a real solve with four right-hand sides per component.
 
 from __future__ import annotations
 
+import os
+from concurrent.futures import ThreadPoolExecutor
+
 import numpy as np
 import scipy.linalg
 from scipy.linalg import blas
@@ -28,6 +31,36 @@ from .qfactor import qcho_solve, qcholesky
 from .quaternion import QArray, identity, random_unit_quaternions
 
 __all__ = ["RealAlgebra", "QuaternionAlgebra", "right_representation"]
+
+
+_helper = {"pid": None, "pool": None}
+
+#: below this many entries a product is too small to be worth a second thread
+_SPLIT_ENTRIES = 1 << 20
+
+
+def cross_product(X, Z=None) -> np.ndarray:
+    """``X^T Z`` (``X^T X`` when Z is None) for a big X, its rows in two halves on two threads.
+
+    The sparse fits run BLAS single-threaded (OpenBLAS's own threads would spin between calls
+    and take the cores from the compiled kernels), so the per-iteration Gram matrix of the
+    recorded data term is split here instead: one half on a helper thread, one on the caller's,
+    each a single-threaded SYRK/GEMM (about 2x faster on two cores).  The helper is made again
+    in a forked child, where the parent's thread does not exist.
+    """
+    if X.size < _SPLIT_ENTRIES:
+        return X.T @ X if Z is None else X.T @ Z
+    if _helper["pid"] != os.getpid():
+        _helper["pool"], _helper["pid"] = ThreadPoolExecutor(max_workers=1, thread_name_prefix="qshape-gram"), os.getpid()
+    h = X.shape[0] // 2
+    top, bottom = X[:h], X[h:]
+    if Z is None:
+        first = _helper["pool"].submit(lambda: top.T @ top)
+        rest = bottom.T @ bottom
+    else:
+        first = _helper["pool"].submit(lambda: top.T @ Z[:h])
+        rest = bottom.T @ Z[h:]
+    return first.result() + rest
 
 
 class RealAlgebra:
@@ -64,7 +97,7 @@ class RealAlgebra:
     @staticmethod
     def gram(X, Z=None):
         """X^T Z (X^T X when Z is None), a small matrix."""
-        return X.T @ X if Z is None else X.T @ Z
+        return cross_product(X, Z)
 
     @staticmethod
     def inner(A, B) -> float:
@@ -244,7 +277,7 @@ class QuaternionAlgebra:
         (conj(a) b)_w = Σ_p a_p b_p, (conj(a) b)_x = a_w b_x - a_x b_w - a_y b_z + a_z b_y, ...
         """
         k = X.shape[1] // 4
-        C = X.T @ X if Z is None else X.T @ Z
+        C = cross_product(X, Z)
         m = C.shape[1] // 4
         B = C.reshape(4, k, 4, m).transpose(0, 2, 1, 3)  # B[p, q] = X_p^T Z_q
         w = B[0, 0] + B[1, 1] + B[2, 2] + B[3, 3]
