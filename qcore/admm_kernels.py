@@ -4,9 +4,6 @@ Between its two products (the U-step GEMM and, with the Laplacian, the sparse so
 ADMM iteration only adds, subtracts and shrinks n x K matrices.  Done with one numpy call per
 operation, each of them is a pass through memory; here each group of operations is one pass:
 
-* :func:`product` -- the U-step's GEMM ``T S`` (n x K by K x K), its rows split among the
-  threads, each a single-threaded BLAS call (OpenBLAS's own threads would spin between calls
-  and take the cores from the other kernels; 20 ms -> 11 ms for QSPLOCS on horse-gallop);
 * :func:`combine` -- the U-step's argument ``D - V_D (+ E - V_E)`` of (5.10)/(5.16);
 * :func:`offset` -- ``X = U + F + V_D`` (and ``X_E = U + F + V_E``) with F the constant part of the
   U-step, the arguments of the proximal and Laplacian steps;
@@ -24,24 +21,7 @@ import numpy as np
 
 from .sparse_kernels import KERNEL_LOCK
 
-__all__ = ["product", "combine", "offset", "shrink"]
-
-
-@numba.njit(parallel=True, cache=True)
-def _product(T, S, out, parts):  # pragma: no cover - compiled
-    n = T.shape[0]
-    size = (n + parts - 1) // parts
-    for p in numba.prange(parts):
-        r0 = min(n, p * size)
-        r1 = min(n, r0 + size)
-        if r1 > r0:
-            np.dot(T[r0:r1], S, out[r0:r1])
-
-
-@numba.njit(parallel=True, fastmath=True, cache=True)
-def _combine2(a, b, out):  # pragma: no cover - compiled
-    for i in numba.prange(a.size):
-        out[i] = a[i] - b[i]
+__all__ = ["combine", "offset", "shrink"]
 
 
 @numba.njit(parallel=True, fastmath=True, cache=True)
@@ -91,25 +71,13 @@ def _flat(*arrays):
     return [a.reshape(-1) for a in arrays]
 
 
-def product(T, S, out) -> np.ndarray:
-    """``out = T @ S`` for a big T (n, m) and a small S (m, m), the rows in one block per thread."""
-    _flat(T, out)
-    S = np.ascontiguousarray(S, dtype=float)
-    if S.shape != (T.shape[1], out.shape[1]):
-        raise ValueError(f"cannot multiply {T.shape} by {S.shape} into {out.shape}")
-    with KERNEL_LOCK:
-        _product(T, S, out, numba.get_num_threads())
-    return out
-
-
 def combine(D, VD, E=None, VE=None, out=None) -> np.ndarray:
     """``D - VD`` (plain, 5.10), or ``D - VD + E - VE`` (with the Laplacian, 5.16/5.22), into ``out``."""
     out = np.empty_like(D) if out is None else out
+    if E is None:
+        return np.subtract(D, VD, out=out)
     with KERNEL_LOCK:
-        if E is None:
-            _combine2(*_flat(D, VD, out))
-        else:
-            _combine4(*_flat(D, VD, E, VE, out))
+        _combine4(*_flat(D, VD, E, VE, out))
     return out
 
 

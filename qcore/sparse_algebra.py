@@ -20,47 +20,15 @@ quaternion solve is a real solve with four right-hand sides per component.
 
 from __future__ import annotations
 
-import os
-from concurrent.futures import ThreadPoolExecutor
-
 import numpy as np
 import scipy.linalg
 from scipy.linalg import blas
 
 from .qfactor import qcho_solve, qcholesky
 from .quaternion import QArray, identity, random_unit_quaternions
+from .row_threads import cross_product
 
 __all__ = ["RealAlgebra", "QuaternionAlgebra", "right_representation"]
-
-
-_helper = {"pid": None, "pool": None}
-
-#: below this many entries a product is too small to be worth a second thread
-_SPLIT_ENTRIES = 1 << 20
-
-
-def cross_product(X, Z=None) -> np.ndarray:
-    """``X^T Z`` (``X^T X`` when Z is None) for a big X, its rows in two halves on two threads.
-
-    The sparse fits run BLAS single-threaded (OpenBLAS's own threads would spin between calls
-    and take the cores from the compiled kernels), so the per-iteration Gram matrix of the
-    recorded data term is split here instead: one half on a helper thread, one on the caller's,
-    each a single-threaded SYRK/GEMM (about 2x faster on two cores).  The helper is made again
-    in a forked child, where the parent's thread does not exist.
-    """
-    if X.size < _SPLIT_ENTRIES:
-        return X.T @ X if Z is None else X.T @ Z
-    if _helper["pid"] != os.getpid():
-        _helper["pool"], _helper["pid"] = ThreadPoolExecutor(max_workers=1, thread_name_prefix="qshape-gram"), os.getpid()
-    h = X.shape[0] // 2
-    top, bottom = X[:h], X[h:]
-    if Z is None:
-        first = _helper["pool"].submit(lambda: top.T @ top)
-        rest = bottom.T @ bottom
-    else:
-        first = _helper["pool"].submit(lambda: top.T @ Z[:h])
-        rest = bottom.T @ Z[h:]
-    return first.result() + rest
 
 
 class RealAlgebra:

@@ -33,6 +33,7 @@ from threadpoolctl import threadpool_limits
 from . import admm_kernels as kernels
 from . import preprocessing as pre
 from .laplacian_solver import LaplacianSolver
+from .row_threads import row_product
 from .operators import HeatGeodesics, cotangent_laplacian, vertex_masses
 from .sparse_algebra import QuaternionAlgebra, RealAlgebra
 
@@ -262,7 +263,8 @@ class _SparseComponents:
         as ``X = U + V_D`` (and ``X_E = U + V_E``), the arguments of the proximal and Laplacian
         steps, and each dual update ``V = X - D`` comes out of the step that makes D.  The large
         matrices live in preallocated buffers; every step is a GEMM, the sparse solve or one
-        fused pass of :mod:`~qcore.admm_kernels`.
+        fused pass of :mod:`~qcore.admm_kernels`; the GEMM's rows are split over two threads
+        (:mod:`~qcore.row_threads`).
         """
         A = self._algebra
         rho = float(self.rho)
@@ -278,7 +280,7 @@ class _SparseComponents:
         if lap is None:
             for _ in range(int(self.n_admm_iter)):
                 kernels.combine(D, VD, out=T)
-                kernels.product(T, step, out=Ustep)  # (5.10)
+                row_product(T, step, out=Ustep)  # (5.10)
                 kernels.offset(Ustep, fixed, VD, X)
                 norms = kernels.shrink(A.groups(X), threshold, A.groups(D), A.groups(VD))  # (5.11) / l1-l2
                 self._record("admm", D, W, state, norms)
@@ -286,7 +288,7 @@ class _SparseComponents:
         E, VE, XE = D.copy(), np.zeros_like(U), np.empty_like(U)
         for _ in range(int(self.n_admm_iter)):
             kernels.combine(D, VD, E, VE, out=T)
-            kernels.product(T, step, out=Ustep)  # (5.16) / (5.22)
+            row_product(T, step, out=Ustep)  # (5.16) / (5.22)
             kernels.offset(Ustep, fixed, VD, X, VE, XE)
             lap.solve(A.columns(X), out=A.columns(D))  # (5.18)
             np.subtract(X, D, out=VD)

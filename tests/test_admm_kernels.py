@@ -1,9 +1,10 @@
-"""The fused ADMM passes against the numpy expressions they replace."""
+"""The fused ADMM passes and the row-split products against the numpy expressions they replace."""
 
 import numpy as np
 import pytest
 
 from qcore import admm_kernels as kernels
+from qcore.row_threads import cross_product, row_product
 
 
 @pytest.fixture
@@ -41,17 +42,25 @@ def test_shrink_is_the_group_soft_threshold(group):
     assert np.all(out.transpose(0, 2, 1)[~small] != 0.0)
 
 
-@pytest.mark.parametrize("rows", [1, 2, 3, 101])
-def test_product_matches_matmul(rows):
+@pytest.mark.parametrize("rows", [1, 2, 3, 101, 200_001])
+def test_row_product_matches_matmul(rows):
     rng = np.random.default_rng(rows)
     T, S = rng.standard_normal((rows, 6)), rng.standard_normal((6, 6))
     out = np.empty((rows, 6))
-    np.testing.assert_allclose(kernels.product(T, np.asfortranarray(S), out), T @ S, rtol=1e-13, atol=1e-14)
+    np.testing.assert_allclose(row_product(T, np.asfortranarray(S), out), T @ S, rtol=1e-13, atol=1e-14)
+
+
+@pytest.mark.parametrize("rows", [7, 200_001])
+def test_cross_product_matches_matmul(rows):
+    rng = np.random.default_rng(rows)
+    X, Z = rng.standard_normal((rows, 6)), rng.standard_normal((rows, 3))
+    np.testing.assert_allclose(cross_product(X), X.T @ X, rtol=1e-10)
+    np.testing.assert_allclose(cross_product(X, Z), X.T @ Z, rtol=1e-10, atol=1e-9)
 
 
 def test_buffers_must_be_contiguous(arrays):
-    D, VD = arrays[0], arrays[1]
+    D, VD, E, VE = arrays[:4]
     with pytest.raises(ValueError, match="C-contiguous"):
-        kernels.combine(D, VD, out=np.empty((7, 4, 12)).T)
+        kernels.combine(D, VD, E, VE, out=np.empty((7, 4, 12)).T)
     with pytest.raises(ValueError, match="C-contiguous"):
         kernels.offset(D, VD, D, np.empty((7, 4, 12)).T)
