@@ -31,7 +31,22 @@ from .row_threads import cross_product
 __all__ = ["RealAlgebra", "QuaternionAlgebra", "right_representation"]
 
 
-class RealAlgebra:
+class _GroupOperations:
+    """What both algebras do with the groups of a big matrix, through their ``groups`` view (n, g, m)."""
+
+    @classmethod
+    def norms(cls, X) -> np.ndarray:
+        """Group norms (n, m): ||x_ij||_2 of the xyz triplets (5.4), or the quaternion moduli |x_ij| (5.7)."""
+        G = cls.groups(X)
+        return np.sqrt(np.einsum("igm,igm->im", G, G))
+
+    @classmethod
+    def scale_groups(cls, X, s):
+        """Every group (vertex i, column j) times the real s_ij."""
+        return (cls.groups(X) * s[:, None, :]).reshape(X.shape)
+
+
+class RealAlgebra(_GroupOperations):
     """Real SPLOCS: big matrices (3n, m), small matrices real ndarrays."""
 
     quaternion = False
@@ -76,17 +91,6 @@ class RealAlgebra:
     def groups(X) -> np.ndarray:
         """A (n, 3, m) view: axis 1 runs over the group of entry (vertex i, column j)."""
         return X.reshape(X.shape[0] // 3, 3, X.shape[1])
-
-    @classmethod
-    def norms(cls, X) -> np.ndarray:
-        """Group norms ||x_ij||_2 of the xyz triplets, (n, m)."""
-        G = cls.groups(X)
-        return np.sqrt(np.einsum("icm,icm->im", G, G))
-
-    @classmethod
-    def scale_groups(cls, X, s):
-        """Every group (vertex i, column j) times the real s_ij."""
-        return (cls.groups(X) * s[:, None, :]).reshape(X.shape)
 
     @staticmethod
     def rmul_matrix(S) -> np.ndarray:
@@ -205,7 +209,7 @@ def right_representation(S: QArray) -> np.ndarray:
     return np.block([[w, x, y, z], [-x, w, -z, y], [-y, z, w, -x], [-z, -y, x, w]])
 
 
-class QuaternionAlgebra:
+class QuaternionAlgebra(_GroupOperations):
     """QSPLOCS: big matrices (n, 4m) real parts side by side, small matrices QArray."""
 
     quaternion = True
@@ -265,16 +269,6 @@ class QuaternionAlgebra:
     def groups(X) -> np.ndarray:
         """A (n, 4, m) view: axis 1 runs over the four real parts of entry (i, j)."""
         return X.reshape(X.shape[0], 4, -1)
-
-    @classmethod
-    def norms(cls, X) -> np.ndarray:
-        """Moduli |x_ij| (the l1 groups of 5.7), (n, m)."""
-        G = cls.groups(X)
-        return np.sqrt(np.einsum("ipm,ipm->im", G, G))
-
-    @classmethod
-    def scale_groups(cls, X, s):
-        return (cls.groups(X) * s[:, None, :]).reshape(X.shape)
 
     @staticmethod
     def rmul_matrix(S: QArray) -> np.ndarray:

@@ -31,15 +31,6 @@ from qcore.methods import METHODS
 __all__ = ["main", "build_parser"]
 
 
-def _mass_value(text: str):
-    if text in ("first", "median"):
-        return text
-    try:
-        return int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"--mass takes 'first', 'median' or a frame index, got {text!r}") from None
-
-
 def _checked(kind, accept, message: str):
     """An argparse type: ``kind(text)`` that ``accept`` admits, else ``message`` naming the text."""
 
@@ -59,22 +50,23 @@ _fraction = _checked(float, lambda v: 0.0 < v <= 1.0, "--energy takes a fraction
 _positive_int = _checked(int, lambda v: v >= 1, "expected a positive integer")
 
 
-def _laplacian_value(text: str):
-    if text == "auto":
-        return text
-    try:
-        return float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"--laplacian takes 'auto' or a positive number, got {text!r}") from None
+def _word_or(kind, words: tuple[str, ...], message: str):
+    """An argparse type: one of ``words`` as it is, else ``kind(text)``, else ``message`` naming the text."""
+
+    def parse(text: str):
+        if text in words:
+            return text
+        try:
+            return kind(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{message}, got {text!r}") from None
+
+    return parse
 
 
-def _rest_shape_value(text: str):
-    if text in ("first", "mean"):
-        return text
-    try:
-        return int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"--rest-shape takes 'first', 'mean' or a frame index, got {text!r}") from None
+_mass_value = _word_or(int, ("first", "median"), "--mass takes 'first', 'median' or a frame index")
+_laplacian_value = _word_or(float, ("auto",), "--laplacian takes 'auto' or a positive number")
+_rest_shape_value = _word_or(int, ("first", "mean"), "--rest-shape takes 'first', 'mean' or a frame index")
 
 
 _SPARSE_FLAGS = ("sparsity", "laplacian", "d_min", "d_max", "rho", "n_iter", "n_admm_iter", "rest_shape", "init", "scale_to_box",

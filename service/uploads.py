@@ -30,7 +30,7 @@ from qcore.io import LimitExceeded, MeshSequenceError, load_sequence
 from .errors import ApiError, field
 from .store import Store
 
-__all__ = ["Upload", "receive_upload", "read_sequence", "receive_parts", "UPLOAD_OPENAPI"]
+__all__ = ["Upload", "receive_upload", "read_sequence", "receive_parts", "UPLOAD_OPENAPI", "multipart_openapi"]
 
 log = logging.getLogger("qshape.api")
 
@@ -38,27 +38,19 @@ _FLUSH_BYTES = 1 << 20
 _MAX_FIELD_BYTES = 4096
 _OVERHEAD_BYTES = 64 * 1024  # multipart headers and small fields around the file
 
-UPLOAD_OPENAPI = {
-    "requestBody": {
-        "required": True,
-        "content": {
-            "multipart/form-data": {
-                "schema": {
-                    "type": "object",
-                    "required": ["file"],
-                    "properties": {
-                        "file": {
-                            "type": "string",
-                            "format": "binary",
-                            "description": "a mesh sequence: .npz with vertices (frames, n, 3) and faces (m, 3); a .zip of "
-                            "OBJ/PLY/OFF frames (natural sort order); a .glb/.gltf with morph targets",
-                        }
-                    },
-                }
-            }
-        },
-    }
-}
+def multipart_openapi(required: list[str], **parts: str) -> dict:
+    """The ``openapi_extra`` of a route that reads its multipart body itself: one binary part per
+    keyword (its description as the value), the ``required`` ones listed."""
+    properties = {name: {"type": "string", "format": "binary", "description": text} for name, text in parts.items()}
+    schema = {"type": "object", "required": required, "properties": properties}
+    return {"requestBody": {"required": True, "content": {"multipart/form-data": {"schema": schema}}}}
+
+
+UPLOAD_OPENAPI = multipart_openapi(
+    ["file"],
+    file="a mesh sequence: .npz with vertices (frames, n, 3) and faces (m, 3); a .zip of "
+    "OBJ/PLY/OFF frames (natural sort order); a .glb/.gltf with morph targets",
+)
 
 
 @dataclass

@@ -25,7 +25,7 @@ from ..schemas import (
 )
 from ..codec import CodecError
 from ..store import MEDIA_TYPES
-from ..uploads import UPLOAD_OPENAPI, read_sequence, receive_parts, receive_upload
+from ..uploads import UPLOAD_OPENAPI, multipart_openapi, read_sequence, receive_parts, receive_upload
 from .common import aware, errors, page
 from .datasets import get_dataset
 
@@ -262,27 +262,14 @@ async def encode(job_id: str, request: Request, who: Principal = Depends(princip
                      compression=out["compression"])
 
 
-_ARRAY_PART = {"type": "string", "format": "binary"}
-DECODE_OPENAPI = {
-    "requestBody": {
-        "required": True,
-        "content": {
-            "multipart/form-data": {
-                "schema": {
-                    "type": "object",
-                    "required": ["weights"],
-                    "properties": {
-                        "weights": {**_ARRAY_PART, "description": "a .npy file (numpy.save, no pickles) of real numbers: "
-                                    "(frames, K) for pca and the real sparse methods, (frames, K, 4) as (w, x, y, z) for "
-                                    "the quaternion methods -- e.g. the job's weights.npy, or the weights /encode answered"},
-                        "centroids": {**_ARRAY_PART, "description": "optional, pca/qpca only: a .npy (frames, 3) of per-frame "
-                                      "centroids (as /encode answers); without it the frames are centred at the origin"},
-                    },
-                }
-            }
-        },
-    }
-}
+DECODE_OPENAPI = multipart_openapi(
+    ["weights"],
+    weights="a .npy file (numpy.save, no pickles) of real numbers: (frames, K) for pca and the real sparse methods, "
+    "(frames, K, 4) as (w, x, y, z) for the quaternion methods -- e.g. the job's weights.npy, or the weights /encode "
+    "answered",
+    centroids="optional, pca/qpca only: a .npy (frames, 3) of per-frame centroids (as /encode answers); without it "
+    "the frames are centred at the origin",
+)
 _DECODE_HEADERS = {
     "X-QShape-Compression-Ratio": {"description": "raw float32 frames / (basis + weights + centroids or rest shape) bytes",
                                    "schema": {"type": "number"}},
