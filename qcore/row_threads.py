@@ -4,47 +4,58 @@ The sparse fits run BLAS single-threaded: OpenBLAS's own worker threads spin bet
 take the cores from the compiled kernels of :mod:`~qcore.sparse_kernels` and
 :mod:`~qcore.admm_kernels` (two BLAS threads made SPLOCS on horse-gallop 1.9x slower).  The
 large products of an iteration -- the U-step ``T S`` (n x K by K x K) and the Gram matrix ``X^T X``
-of the recorded data term -- are split here instead: one half of the rows on a helper thread,
-one on the caller's, each a single-threaded GEMM or SYRK (about 2x faster on two cores).  The
-helper thread waits on a queue, so it costs nothing between calls; it is made again in a forked
-child, where the parent's thread does not exist.
+of the recorded data term -- are split here instead: one half of the rows per thread, each a
+single-threaded GEMM.  The halves run on numba's own worker threads, the ones that run the
+compiled kernels: with a Python helper thread instead, the operating system often put both
+halves on one core right after a compiled kernel had used both, and the product took as long
+as one thread's (9 ms instead of 6 for the U-step of QSPLOCS on horse-gallop).
 """
 
 from __future__ import annotations
 
-import os
-from concurrent.futures import ThreadPoolExecutor
-
+import numba
 import numpy as np
+
+from .sparse_kernels import KERNEL_LOCK
 
 __all__ = ["cross_product", "row_product"]
 
 #: below this many entries a product is too small to be worth a second thread
 SPLIT_ENTRIES = 1 << 20
 
-_helper = {"pid": None, "pool": None}
+
+@numba.njit(parallel=True, cache=True)
+def _halves_product(T, S, out):  # pragma: no cover - compiled
+    h = T.shape[0] // 2
+    for half in numba.prange(2):
+        lo, hi = (0, h) if half == 0 else (h, T.shape[0])
+        np.dot(T[lo:hi], S, out[lo:hi])
 
 
-def _pool() -> ThreadPoolExecutor:
-    if _helper["pid"] != os.getpid():
-        _helper["pool"] = ThreadPoolExecutor(max_workers=1, thread_name_prefix="qshape-rows")
-        _helper["pid"] = os.getpid()
-    return _helper["pool"]
+@numba.njit(parallel=True, cache=True)
+def _halves_cross(X, Z, parts):  # pragma: no cover - compiled
+    h = X.shape[0] // 2
+    for half in numba.prange(2):
+        lo, hi = (0, h) if half == 0 else (h, X.shape[0])
+        np.dot(X[lo:hi].T, Z[lo:hi], parts[half])
+
+
+def _c_float(a: np.ndarray) -> np.ndarray:
+    return np.ascontiguousarray(a, dtype=float)
 
 
 def cross_product(X: np.ndarray, Z: np.ndarray | None = None) -> np.ndarray:
     """``X^T Z`` (``X^T X`` when Z is None) for a big X (n, k): the sum over the two row halves."""
     if X.size < SPLIT_ENTRIES:
         return X.T @ X if Z is None else X.T @ Z
-    h = X.shape[0] // 2
-    top, bottom = X[:h], X[h:]
-    if Z is None:
-        first = _pool().submit(lambda: top.T @ top)
-        rest = bottom.T @ bottom
-    else:
-        first = _pool().submit(lambda: top.T @ Z[:h])
-        rest = bottom.T @ Z[h:]
-    return first.result() + rest
+    X = _c_float(X)
+    Z = X if Z is None else _c_float(Z)
+    if Z.shape[0] != X.shape[0]:
+        raise ValueError(f"cannot multiply {X.shape} transposed by {Z.shape}")
+    parts = np.empty((2, X.shape[1], Z.shape[1]))
+    with KERNEL_LOCK:
+        _halves_cross(X, Z, parts)
+    return parts[0] + parts[1]
 
 
 def row_product(T: np.ndarray, S: np.ndarray, out: np.ndarray) -> np.ndarray:
@@ -53,8 +64,8 @@ def row_product(T: np.ndarray, S: np.ndarray, out: np.ndarray) -> np.ndarray:
         raise ValueError(f"cannot multiply {T.shape} by {S.shape} into {out.shape}")
     if T.size < SPLIT_ENTRIES:
         return np.matmul(T, S, out=out)
-    h = T.shape[0] // 2
-    first = _pool().submit(np.matmul, T[:h], S, out=out[:h])
-    np.matmul(T[h:], S, out=out[h:])
-    first.result()
+    if out.dtype != np.float64 or not out.flags.c_contiguous:
+        raise ValueError("row_product needs a C-contiguous float64 out")
+    with KERNEL_LOCK:
+        _halves_product(_c_float(T), _c_float(S), out)
     return out
