@@ -4,12 +4,15 @@ Between its two products (the U-step GEMM and, with the Laplacian, the sparse so
 ADMM iteration only adds, subtracts and shrinks n x K matrices.  Done with one numpy call per
 operation, each of them is a pass through memory; here each group of operations is one pass:
 
-* :func:`combine` -- the U-step's argument ``D - V_D (+ E - V_E)`` of (5.10)/(5.16);
-* :func:`offset` -- ``X = U + F + V_D`` (and ``X_E = U + F + V_E``) with F the constant part of the
-  U-step, the arguments of the proximal and Laplacian steps;
+* :func:`combine` -- the U-step's argument ``G + D - V_D (+ E - V_E)`` of (5.10)/(5.16), with
+  G = (2/ρ) Y W* its constant part;
 * :func:`shrink` -- the group soft-threshold of (5.11)/(5.19)/(5.23), ``out = (1 - t/|x|)_+ x``
-  over each group (the xyz triplet of SPLOCS, the quaternion of QSPLOCS), with the dual update
-  ``V = X - out`` and the group norms of ``out`` in the same pass.
+  over each group (the xyz triplet of SPLOCS, the quaternion of QSPLOCS) of ``X = U + V``
+  (the U-step's result and the dual variable), with the dual update ``V = X - out`` and the
+  group norms of ``out`` in the same pass; X is never stored.
+
+The Laplacian step's counterpart, the sparse solve of ``U + V_D`` with the same dual update,
+is :meth:`~qcore.laplacian_solver.LaplacianSolver.step`.
 
 All arrays are C-contiguous float64 buffers of the same shape unless said otherwise.
 """
@@ -21,45 +24,38 @@ import numpy as np
 
 from .sparse_kernels import KERNEL_LOCK
 
-__all__ = ["combine", "offset", "shrink"]
+__all__ = ["combine", "shrink"]
 
 
 @numba.njit(parallel=True, fastmath=True, cache=True)
-def _combine4(a, b, c, d, out):  # pragma: no cover - compiled
+def _combine3(g, a, b, out):  # pragma: no cover - compiled
     for i in numba.prange(a.size):
-        out[i] = (a[i] - b[i]) + (c[i] - d[i])
+        out[i] = g[i] + (a[i] - b[i])
 
 
 @numba.njit(parallel=True, fastmath=True, cache=True)
-def _offset1(u, f, v, x):  # pragma: no cover - compiled
-    for i in numba.prange(u.size):
-        x[i] = u[i] + f[i] + v[i]
+def _combine5(g, a, b, c, d, out):  # pragma: no cover - compiled
+    for i in numba.prange(a.size):
+        out[i] = g[i] + (a[i] - b[i]) + (c[i] - d[i])
 
 
 @numba.njit(parallel=True, fastmath=True, cache=True)
-def _offset2(u, f, v, w, x, y):  # pragma: no cover - compiled
-    for i in numba.prange(u.size):
-        s = u[i] + f[i]
-        x[i] = s + v[i]
-        y[i] = s + w[i]
-
-
-@numba.njit(parallel=True, fastmath=True, cache=True)
-def _shrink(X, threshold, out, dual, norms):  # pragma: no cover - compiled
-    n, g, m = X.shape
+def _shrink(U, V, threshold, out, norms):  # pragma: no cover - compiled
+    n, g, m = U.shape
     for i in numba.prange(n):
         for j in range(m):
             s = 0.0
             for p in range(g):
-                s += X[i, p, j] * X[i, p, j]
+                x = U[i, p, j] + V[i, p, j]
+                s += x * x
             norm = np.sqrt(s)
             factor = 1.0 - threshold[i, j] / max(norm, 1e-300)  # a floor far below any group norm
             factor = max(factor, 0.0)
             for p in range(g):
-                x = X[i, p, j]
+                x = U[i, p, j] + V[i, p, j]  # the same sum again: no buffer shared by threads
                 v = x * factor
                 out[i, p, j] = v
-                dual[i, p, j] = x - v
+                V[i, p, j] = x - v
             norms[i, j] = factor * norm
 
 
@@ -71,36 +67,29 @@ def _flat(*arrays):
     return [a.reshape(-1) for a in arrays]
 
 
-def combine(D, VD, E=None, VE=None, out=None) -> np.ndarray:
-    """``D - VD`` (plain, 5.10), or ``D - VD + E - VE`` (with the Laplacian, 5.16/5.22), into ``out``."""
+def combine(G, D, VD, E=None, VE=None, out=None) -> np.ndarray:
+    """``G + D - VD`` (plain, 5.10), or ``G + D - VD + E - VE`` (with the Laplacian, 5.16/5.22), into ``out``."""
     out = np.empty_like(D) if out is None else out
-    if E is None:
-        return np.subtract(D, VD, out=out)
     with KERNEL_LOCK:
-        _combine4(*_flat(D, VD, E, VE, out))
+        if E is None:
+            _combine3(*_flat(G, D, VD, out))
+        else:
+            _combine5(*_flat(G, D, VD, E, VE, out))
     return out
 
 
-def offset(U, F, VD, X, VE=None, XE=None) -> None:
-    """``X = U + F + VD`` and, if VE is given, ``XE = U + F + VE``, in place."""
-    with KERNEL_LOCK:
-        if VE is None:
-            _offset1(*_flat(U, F, VD, X))
-        else:
-            _offset2(*_flat(U, F, VD, VE, X, XE))
-
-
-def shrink(X, threshold, out, dual) -> np.ndarray:
-    """Group soft-threshold of X (n, g, m) into ``out``, ``dual = X - out``; returns out's group norms (n, m).
+def shrink(U, V, threshold, out) -> np.ndarray:
+    """Group soft-threshold of ``X = U + V`` (n, g, m) into ``out``, then ``V = X - out``; returns
+    out's group norms (n, m).  X itself is never stored.
 
     ``threshold`` (n, m) is λ Λ_ij / ρ per group; a group whose norm is at most its threshold
     becomes zero, the others shrink towards zero by the threshold (the proximal operator of the
     l1/l2 norm of 5.4 and of the quaternion l1 norm of 5.7).
     """
-    _flat(X, out, dual)
-    if threshold.shape != (X.shape[0], X.shape[2]):
-        raise ValueError(f"threshold must have shape {(X.shape[0], X.shape[2])}, got {threshold.shape}")
+    _flat(U, V, out)
+    if threshold.shape != (U.shape[0], U.shape[2]):
+        raise ValueError(f"threshold must have shape {(U.shape[0], U.shape[2])}, got {threshold.shape}")
     norms = np.empty(threshold.shape)
     with KERNEL_LOCK:
-        _shrink(X, np.ascontiguousarray(threshold, dtype=float), out, dual, norms)
+        _shrink(U, V, np.ascontiguousarray(threshold, dtype=float), out, norms)
     return norms

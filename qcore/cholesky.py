@@ -58,9 +58,9 @@ class SparseCholesky:
         self._L = _strict_csr(lu.L, lower=True)  # unit diagonal implied
         self._U = _strict_csr(lu.U, lower=False)
         self._inv_pivots = 1.0 / pivots
-        # SuperLU: Pr A Pc = L U with (Pr b)[i] = b[argsort(perm_r)[i]], x[argsort(perm_c)[j]] = (U^-1 L^-1 Pr b)[j]
-        self._source = np.argsort(lu.perm_r).astype(np.int64)
-        self._target = np.argsort(lu.perm_c).astype(np.int64)
+        # SuperLU: Pr A Pc = L U with (Pr b)[i] = b[argsort(perm_r)[i]] and x[argsort(perm_c)[j]] =
+        # (U^-1 L^-1 Pr b)[j]; here perm_r == perm_c, so one order serves both
+        self._order = np.argsort(lu.perm_r).astype(np.int64)
         self.nnz = int(self._L.nnz + self._U.nnz + n)
 
     def solve(self, B, out: np.ndarray | None = None, scale: float = 1.0) -> np.ndarray:
@@ -73,10 +73,30 @@ class SparseCholesky:
         if out is None:
             result = np.empty(rhs.shape)
         else:
-            if out.shape != B.shape or out.dtype != np.float64 or not out.flags.c_contiguous:
-                raise ValueError(f"out must be a C-contiguous float64 array of shape {B.shape}, got {out.dtype} {out.shape}")
+            _check_buffer("out", out, B.shape)
             result = out.reshape(rhs.shape)
             if np.shares_memory(result, rhs):
                 rhs = rhs.copy()
-        sparse_kernels.lu_solve(self._L, self._U, self._inv_pivots, self._source, self._target, rhs, result, scale)
+        self._solve(rhs, result, scale)
         return result.reshape(B.shape) if out is None else out
+
+    def solve_sum(self, B: np.ndarray, V: np.ndarray, out: np.ndarray, scale: float = 1.0) -> None:
+        """``out = scale A^-1 R`` for ``R = B + V``, then ``V = R - out``, in one pass.
+
+        The ADMM step of (5.18) with its dual update, without storing R.  All three are
+        C-contiguous float64 (n, k) arrays; out must overlap neither B nor V.
+        """
+        shape = (self.shape[0], B.shape[1] if B.ndim == 2 else 0)
+        for name, a in (("B", B), ("V", V), ("out", out)):
+            _check_buffer(name, a, shape)
+        if np.shares_memory(out, B) or np.shares_memory(out, V):
+            raise ValueError("solve_sum: out must not overlap B or V")
+        self._solve(B, out, scale, V)
+
+    def _solve(self, B, out, scale, V=None):
+        sparse_kernels.lu_solve(self._L, self._U, self._inv_pivots, self._order, B, out, scale, V)
+
+
+def _check_buffer(name: str, a: np.ndarray, shape: tuple) -> None:
+    if a.shape != shape or a.dtype != np.float64 or not a.flags.c_contiguous:
+        raise ValueError(f"{name} must be a C-contiguous float64 array of shape {shape}, got {a.dtype} {a.shape}")

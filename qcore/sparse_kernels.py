@@ -23,25 +23,34 @@ import threading
 import numba
 import numpy as np
 import scipy.sparse as sp
+from numba import types
+from numba.core import cgutils
+from numba.extending import intrinsic
 
-__all__ = ["lu_solve", "quadratic_form", "csr64", "KERNEL_LOCK"]
+__all__ = ["lu_solve", "SymmetricForm", "csr64", "KERNEL_LOCK"]
 
 #: the parallel kernels (here and in admm_kernels) run on numba's default (workqueue) threading
 #: layer, which must not be entered by two Python threads at once (the service's worker thread
 #: and a caller's): they take turns
 KERNEL_LOCK = threading.Lock()
 
-#: the widest block of columns: wider blocks mean fewer passes over the factor, and n x 100
+#: the widest block of columns: wider blocks mean fewer passes over the factor, and n x 104
 #: doubles of a mesh with some ten thousand vertices (7 MB) still stay in the last-level cache
-MAX_BLOCK_COLUMNS = 100
+MAX_BLOCK_COLUMNS = 104
+
+#: block widths are rounded up to a multiple of this (one AVX-512 register of doubles), so that
+#: a handful of compiled widths serve every column count
+LANES = 8
 
 
 def block_width(k: int, threads: int) -> int:
-    """Columns per block for ``k`` right-hand sides: as few blocks as :data:`MAX_BLOCK_COLUMNS`
-    allows, in a multiple of the thread count so no thread waits on another's extra block
-    (150 columns as 2 x 75 measured 20-35 % faster than 5 blocks of 32 on horse-gallop)."""
+    """Columns per block for ``k`` right-hand sides, a multiple of :data:`LANES`: as few blocks as
+    :data:`MAX_BLOCK_COLUMNS` allows, in a multiple of the thread count so that no thread waits on
+    another's extra block (150 columns as 2 blocks of 75 measured 20-35 % faster than 5 of 32 on
+    horse-gallop; the block is padded to 80)."""
     blocks = threads * -(-k // (threads * MAX_BLOCK_COLUMNS))
-    return max(1, -(-k // blocks))
+    per_block = -(-k // blocks)
+    return LANES * -(-per_block // LANES)
 
 
 def csr64(M) -> sp.csr_matrix:
@@ -54,76 +63,132 @@ def csr64(M) -> sp.csr_matrix:
     return M
 
 
+@intrinsic
+def _stack_doubles(typingctx, size):  # pragma: no cover - compiled
+    """A pointer to ``size`` doubles on the calling thread's stack (a compile-time constant size):
+    unlike a heap array, the compiler may keep such a scratch row in vector registers."""
+
+    def codegen(context, builder, signature, args):
+        return cgutils.alloca_once(builder, context.get_value_type(types.float64), size=args[0])
+
+    return types.CPointer(types.float64)(types.intp), codegen
+
+
+def _make_lu_solve(width: int):
+    """The solve kernel for blocks of ``width`` columns, a compile-time constant.  The running sum
+    of a row, ``width`` doubles, then lives in vector registers for the whole row of the factor
+    instead of going through memory for every entry: 1.3-1.6 times faster on horse-gallop."""
+
+    @numba.njit(parallel=True, fastmath=True, cache=True)
+    def lu_solve_blocks(lp, li, lx, up, ui, ux, u_inv_diag, order, B, V, out, scale):  # pragma: no cover - compiled
+        """``out[order[i]] = scale x[i]`` with ``L U x = R[order]`` for every column, where
+        ``R = B``, or ``R = B + V`` if V has rows, and then ``V = R - out`` too.
+
+        ``L`` is unit lower triangular without its diagonal (``lp, li, lx``), ``U`` upper
+        triangular without its diagonal (``up, ui, ux``) and ``u_inv_diag`` the reciprocals of U's
+        diagonal.  Forward then back substitution, row by row, for one block of ``width``
+        columns per task; the block of unknowns ``y`` (n x width, padded with zero columns)
+        stays in cache while the factor streams past it.  With V, ``out`` holds R until its row
+        is solved.  B, V and out have the same shape; out overlaps neither.
+        """
+        n, k = B.shape
+        summed = V.shape[0] > 0
+        for block in numba.prange((k + width - 1) // width):
+            c0 = block * width
+            m = min(k, c0 + width) - c0
+            y = np.zeros((n, width))
+            acc = numba.carray(_stack_doubles(width), width)
+            for i in range(n):  # L z = R[order]
+                r = order[i]
+                for c in range(width):
+                    acc[c] = 0.0
+                if summed:
+                    for c in range(m):
+                        x = B[r, c0 + c] + V[r, c0 + c]
+                        acc[c] = x
+                        out[r, c0 + c] = x
+                else:
+                    for c in range(m):
+                        acc[c] = B[r, c0 + c]
+                for q in range(lp[i], lp[i + 1]):
+                    a = lx[q]
+                    j = li[q]
+                    for c in range(width):
+                        acc[c] -= a * y[j, c]
+                for c in range(width):
+                    y[i, c] = acc[c]
+            for i in range(n - 1, -1, -1):  # U x = z
+                for c in range(width):
+                    acc[c] = y[i, c]
+                for q in range(up[i], up[i + 1]):
+                    a = ux[q]
+                    j = ui[q]
+                    for c in range(width):
+                        acc[c] -= a * y[j, c]
+                d = u_inv_diag[i]
+                for c in range(width):
+                    y[i, c] = acc[c] * d
+                r = order[i]
+                if summed:
+                    for c in range(m):
+                        v = scale * y[i, c]
+                        V[r, c0 + c] = out[r, c0 + c] - v
+                        out[r, c0 + c] = v
+                else:
+                    for c in range(m):
+                        out[r, c0 + c] = scale * y[i, c]
+
+    return lu_solve_blocks
+
+
+_LU_SOLVE = {}  # width -> compiled kernel
+
+
 @numba.njit(parallel=True, fastmath=True, cache=True)
-def _lu_solve_columns(lp, li, lx, up, ui, ux, u_inv_diag, source, target, B, out, scale, width):  # pragma: no cover - compiled
-    """``out[target[i]] = scale x[i]`` with ``L U x = B[source]`` for every column of B.
-
-    ``L`` is unit lower triangular without its diagonal (``lp, li, lx``), ``U`` upper triangular
-    without its diagonal (``up, ui, ux``) and ``u_inv_diag`` the reciprocals of U's diagonal.
-    Forward substitution then back substitution, row by row, one block of ``width`` columns at a
-    time; B and out may not overlap.
-    """
-    n, k = B.shape
-    n_blocks = (k + width - 1) // width
-    for block in numba.prange(n_blocks):
-        c0 = block * width
-        m = min(k, c0 + width) - c0
-        y = np.empty((n, m))
-        acc = np.empty(m)
-        for i in range(n):  # L z = B[source]
-            r = source[i]
-            for c in range(m):
-                acc[c] = B[r, c0 + c]
-            for q in range(lp[i], lp[i + 1]):
-                a = lx[q]
-                j = li[q]
-                for c in range(m):
-                    acc[c] -= a * y[j, c]
-            for c in range(m):
-                y[i, c] = acc[c]
-        for i in range(n - 1, -1, -1):  # U x = z
-            for c in range(m):
-                acc[c] = y[i, c]
-            for q in range(up[i], up[i + 1]):
-                a = ux[q]
-                j = ui[q]
-                for c in range(m):
-                    acc[c] -= a * y[j, c]
-            d = u_inv_diag[i]
-            r = target[i]
-            for c in range(m):
-                v = acc[c] * d
-                y[i, c] = v
-                out[r, c0 + c] = scale * v
-
-
-@numba.njit(parallel=True, fastmath=True, cache=True)
-def _quadratic_form(ap, ai, ax, C):  # pragma: no cover - compiled
-    """``tr(C^T A C) = Σ_i Σ_j a_ij <c_i, c_j>`` for a sparse A (CSR) and dense rows c_i of C."""
+def _symmetric_quadratic_form(diagonal, up, ui, ux, C):  # pragma: no cover - compiled
+    """``Σ_i d_i |c_i|^2 + 2 Σ_{i<j} a_ij <c_i, c_j>`` for the strictly upper triangle (CSR)."""
     n, k = C.shape
     total = 0.0
     for i in numba.prange(n):
-        row = 0.0
-        for q in range(ap[i], ap[i + 1]):
-            j = ai[q]
+        own = 0.0
+        for c in range(k):
+            own += C[i, c] * C[i, c]
+        cross = 0.0
+        for q in range(up[i], up[i + 1]):
+            j = ui[q]
             dot = 0.0
             for c in range(k):
                 dot += C[i, c] * C[j, c]
-            row += ax[q] * dot
-        total += row
+            cross += ux[q] * dot
+        total += diagonal[i] * own + 2.0 * cross
     return total
 
 
-def lu_solve(L: sp.csr_matrix, U: sp.csr_matrix, inv_pivots, source, target, B: np.ndarray, out: np.ndarray,
-             scale: float = 1.0) -> None:
-    """``out[target] = scale U^-1 L^-1 B[source]`` (see :func:`_lu_solve_columns`); B and out C-contiguous, apart."""
+def lu_solve(L: sp.csr_matrix, U: sp.csr_matrix, inv_pivots, order, B: np.ndarray, out: np.ndarray,
+             scale: float = 1.0, V: np.ndarray | None = None) -> None:
+    """``out[order] = scale U^-1 L^-1 R[order]`` with ``R = B``, or ``R = B + V`` and then
+    ``V = R - out`` when V is given (see ``lu_solve_blocks``).  All arrays C-contiguous float64
+    of one shape; out overlaps neither B nor V."""
+    width = block_width(B.shape[1], numba.get_num_threads())
+    if width not in _LU_SOLVE:
+        _LU_SOLVE[width] = _make_lu_solve(width)
     with KERNEL_LOCK:
-        _lu_solve_columns(L.indptr, L.indices, L.data, U.indptr, U.indices, U.data, inv_pivots,
-                          source, target, B, out, float(scale),
-                          block_width(B.shape[1], numba.get_num_threads()))
+        _LU_SOLVE[width](L.indptr, L.indices, L.data, U.indptr, U.indices, U.data, inv_pivots, order,
+                         B, np.empty((0, 0)) if V is None else V, out, float(scale))
 
 
-def quadratic_form(A: sp.csr_matrix, C: np.ndarray) -> float:
-    """``tr(Cᵀ A C)`` for a sparse A (CSR, int64 indices) and a dense (n, k) C, without forming A C."""
-    with KERNEL_LOCK:
-        return float(_quadratic_form(A.indptr, A.indices, A.data, np.ascontiguousarray(C, dtype=float)))
+class SymmetricForm:
+    """The quadratic form ``C -> tr(Cᵀ A C)`` of a sparse symmetric A, from its diagonal and strictly
+    upper triangle: each off-diagonal pair is visited once, not twice."""
+
+    def __init__(self, A):
+        A = sp.csr_matrix(A, dtype=float)
+        self.diagonal = np.ascontiguousarray(A.diagonal())
+        self.upper = csr64(sp.triu(A, k=1))
+
+    def __call__(self, C: np.ndarray) -> float:
+        """``tr(Cᵀ A C)`` for a dense (n, k) C, without forming A C."""
+        U = self.upper
+        with KERNEL_LOCK:
+            return float(_symmetric_quadratic_form(self.diagonal, U.indptr, U.indices, U.data,
+                                                   np.ascontiguousarray(C, dtype=float)))

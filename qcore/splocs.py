@@ -258,12 +258,13 @@ class _SparseComponents:
         """Algorithm 4 (plain) or Algorithms 5/6 (Laplacian) on the components, W fixed.
 
         The K x K system (2 W W* + ρ I), or (2 W W* + 2ρ I) with the Laplacian, is factorized
-        once (a quaternion Cholesky for QSPLOCS) and its inverse applied in every U-step; the
-        constant part F = 2 Y W* (...)^-1 of the U-step is formed once.  U is only ever needed
-        as ``X = U + V_D`` (and ``X_E = U + V_E``), the arguments of the proximal and Laplacian
-        steps, and each dual update ``V = X - D`` comes out of the step that makes D.  The large
-        matrices live in preallocated buffers; every step is a GEMM, the sparse solve or one
-        fused pass of :mod:`~qcore.admm_kernels`; the GEMM's rows are split over two threads
+        once (a quaternion Cholesky for QSPLOCS) and its inverse S = ρ (...)^-1 applied in every
+        U-step, U = (G + D - V_D (+ E - V_E)) S with the constant G = (2/ρ) Y W*.  U is only
+        ever needed as ``X = U + V_D`` (and ``X_E = U + V_E``), the arguments of the proximal
+        and Laplacian steps, which read the two parts, never store X and make each dual update
+        ``V = X - D`` in the same pass.  The large matrices live in preallocated
+        buffers; every step is a GEMM, the sparse solve or one fused pass of
+        :mod:`~qcore.admm_kernels`; the GEMM's rows are split over two threads
         (:mod:`~qcore.row_threads`).
         """
         A = self._algebra
@@ -272,27 +273,25 @@ class _SparseComponents:
         K = W.shape[0]
         system = W @ A.adj(W) * 2.0 + A.eye(K) * (2.0 * rho if lap is not None else rho)
         inv = A.inv_spd(system)
-        fixed = A.rmul(state["ywt"] * 2.0, inv)
+        # (2 Y W* + ρ T)(...)^-1 = (T + G) S: the U-step is one GEMM of the combined iterate
+        G = state["ywt"] * (2.0 / rho)
         step = A.rmul_matrix(inv * rho)
         threshold = state["strength"] / rho
-        T, X, Ustep = np.empty_like(U), np.empty_like(U), np.empty_like(U)
+        T, Unew = np.empty_like(U), np.empty_like(U)
         D, VD = U.copy(), np.zeros_like(U)
         if lap is None:
             for _ in range(int(self.n_admm_iter)):
-                kernels.combine(D, VD, out=T)
-                row_product(T, step, out=Ustep)  # (5.10)
-                kernels.offset(Ustep, fixed, VD, X)
-                norms = kernels.shrink(A.groups(X), threshold, A.groups(D), A.groups(VD))  # (5.11) / l1-l2
+                kernels.combine(G, D, VD, out=T)
+                row_product(T, step, out=Unew)  # (5.10)
+                norms = kernels.shrink(A.groups(Unew), A.groups(VD), threshold, A.groups(D))  # (5.11) / l1-l2
                 self._record("admm", D, W, state, norms)
             return D
-        E, VE, XE = D.copy(), np.zeros_like(U), np.empty_like(U)
+        E, VE = D.copy(), np.zeros_like(U)
         for _ in range(int(self.n_admm_iter)):
-            kernels.combine(D, VD, E, VE, out=T)
-            row_product(T, step, out=Ustep)  # (5.16) / (5.22)
-            kernels.offset(Ustep, fixed, VD, X, VE, XE)
-            lap.solve(A.columns(X), out=A.columns(D))  # (5.18)
-            np.subtract(X, D, out=VD)
-            norms = kernels.shrink(A.groups(XE), threshold, A.groups(E), A.groups(VE))  # (5.19) / (5.23)
+            kernels.combine(G, D, VD, E, VE, out=T)
+            row_product(T, step, out=Unew)  # (5.16) / (5.22)
+            lap.step(A.columns(Unew), A.columns(VD), A.columns(D))  # (5.18)
+            norms = kernels.shrink(A.groups(Unew), A.groups(VE), threshold, A.groups(E))  # (5.19) / (5.23)
             self._record("admm", E, W, state, norms)
         return E
 

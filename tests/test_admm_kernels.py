@@ -13,27 +13,24 @@ def arrays():
     return [rng.standard_normal((12, 4, 7)) for _ in range(6)]
 
 
-def test_combine_and_offset(arrays):
-    D, VD, E, VE, U, F = arrays
-    np.testing.assert_allclose(kernels.combine(D, VD), D - VD, rtol=1e-15)
-    np.testing.assert_allclose(kernels.combine(D, VD, E, VE), D - VD + E - VE, rtol=1e-14, atol=1e-15)
-    X, XE = np.empty_like(U), np.empty_like(U)
-    kernels.offset(U, F, VD, X)
-    np.testing.assert_allclose(X, U + F + VD, rtol=1e-14, atol=1e-15)
-    kernels.offset(U, F, VD, X, VE, XE)
-    np.testing.assert_allclose(XE, U + F + VE, rtol=1e-14, atol=1e-15)
+def test_combine(arrays):
+    D, VD, E, VE, G, _ = arrays
+    np.testing.assert_allclose(kernels.combine(G, D, VD), G + D - VD, rtol=1e-14, atol=1e-15)
+    np.testing.assert_allclose(kernels.combine(G, D, VD, E, VE), G + D - VD + E - VE, rtol=1e-14, atol=1e-15)
 
 
 @pytest.mark.parametrize("group", [3, 4])
 def test_shrink_is_the_group_soft_threshold(group):
+    """out = prox(X) and V <- X - out for X = U + V, X never stored."""
     rng = np.random.default_rng(group)
-    X = rng.standard_normal((30, group, 5))
-    X[3, :, 2] = 0.0  # a zero group stays zero
+    U, V = (rng.standard_normal((30, group, 5)) for _ in range(2))
+    U[3, :, 2], V[3, :, 2] = 0.0, 0.0  # a zero group stays zero
+    X = U + V
     threshold = rng.uniform(0.0, 2.0, size=(30, 5))
     norms = np.linalg.norm(X, axis=1)
     expected = X * np.maximum(1.0 - threshold / np.maximum(norms, 1e-300), 0.0)[:, None, :]
-    out, dual = np.empty_like(X), np.empty_like(X)
-    got_norms = kernels.shrink(X, threshold, out, dual)
+    out, dual = np.empty_like(X), V.copy()
+    got_norms = kernels.shrink(U, dual, threshold, out)
     np.testing.assert_allclose(out, expected, rtol=1e-13, atol=1e-15)
     np.testing.assert_allclose(dual, X - expected, rtol=1e-13, atol=1e-15)
     np.testing.assert_allclose(got_norms, np.linalg.norm(expected, axis=1), rtol=1e-13, atol=1e-15)
@@ -61,6 +58,8 @@ def test_cross_product_matches_matmul(rows):
 def test_buffers_must_be_contiguous(arrays):
     D, VD, E, VE = arrays[:4]
     with pytest.raises(ValueError, match="C-contiguous"):
-        kernels.combine(D, VD, E, VE, out=np.empty((7, 4, 12)).T)
+        kernels.combine(D, VD, E, VE, D, out=np.empty((7, 4, 12)).T)
     with pytest.raises(ValueError, match="C-contiguous"):
-        kernels.offset(D, VD, D, np.empty((7, 4, 12)).T)
+        kernels.shrink(D, VD, np.zeros((12, 7)), np.empty((7, 4, 12)).T)
+    with pytest.raises(ValueError, match="threshold"):
+        kernels.shrink(D, VD, np.zeros((12, 4)), VE)

@@ -50,6 +50,23 @@ def test_solve_into_out_and_in_place():
         chol.solve(B, out=np.empty((B.shape[1], B.shape[0])).T)
 
 
+@pytest.mark.parametrize("k", [3, 75, 150, 230])
+def test_solve_sum_solves_the_sum_and_updates_the_dual(k):
+    """out = s A^-1 (B + V) and V <- B + V - out: the Laplacian step (5.18) and its dual update."""
+    A = _spd()
+    rng = np.random.default_rng(k)
+    B, V = (rng.standard_normal((A.shape[0], k)) for _ in range(2))
+    R = B + V
+    out, dual = np.empty_like(B), V.copy()
+    SparseCholesky(A).solve_sum(B, dual, out, scale=2.5)
+    np.testing.assert_allclose(out, 2.5 * sla.spsolve(A, R), rtol=1e-10, atol=1e-12)
+    np.testing.assert_allclose(dual, R - out, rtol=1e-12, atol=1e-12)
+    with pytest.raises(ValueError, match="overlap"):
+        SparseCholesky(A).solve_sum(B, dual, dual)
+    with pytest.raises(ValueError, match="C-contiguous float64"):
+        SparseCholesky(A).solve_sum(B, dual[:, :1], out)
+
+
 def test_rejects_matrices_that_are_not_spd():
     A = _spd()
     with pytest.raises(NotPositiveDefiniteError, match="not positive definite"):
@@ -65,9 +82,9 @@ def test_rejects_matrices_that_are_not_spd():
 
 
 def test_quadratic_form_is_the_trace():
-    A = sparse_kernels.csr64(_spd())
+    A = _spd()
     C = np.random.default_rng(2).standard_normal((A.shape[0], 9))
-    assert sparse_kernels.quadratic_form(A, C) == pytest.approx(float(np.vdot(C, A @ C)), rel=1e-12)
+    assert sparse_kernels.SymmetricForm(A)(C) == pytest.approx(float(np.vdot(C, A @ C)), rel=1e-12)
 
 
 def test_concurrent_solves_from_threads_are_correct():
@@ -90,6 +107,11 @@ def test_concurrent_solves_from_threads_are_correct():
         np.testing.assert_allclose(x, sla.spsolve(A, B), rtol=1e-10, atol=1e-12)
 
 
-@pytest.mark.parametrize("k, threads, width", [(1, 2, 1), (150, 2, 75), (200, 2, 100), (201, 2, 51), (150, 1, 75), (7, 4, 2)])
+@pytest.mark.parametrize("k, threads, width", [(1, 2, 8), (150, 2, 80), (200, 2, 104), (201, 2, 104), (150, 1, 80),
+                                              (300, 2, 80), (7, 4, 8)])
 def test_block_width_shares_the_columns_evenly(k, threads, width):
+    """Whole vector registers, as few blocks as fit, and then a multiple of the threads."""
     assert sparse_kernels.block_width(k, threads) == width
+    blocks = -(-k // width)
+    assert width % sparse_kernels.LANES == 0 and width <= sparse_kernels.MAX_BLOCK_COLUMNS
+    assert blocks % threads == 0 or k <= sparse_kernels.LANES * threads
