@@ -61,6 +61,7 @@ class SparseCholesky:
         # SuperLU: Pr A Pc = L U with (Pr b)[i] = b[argsort(perm_r)[i]] and x[argsort(perm_c)[j]] =
         # (U^-1 L^-1 Pr b)[j]; here perm_r == perm_c, so one order serves both
         self._order = np.argsort(lu.perm_r).astype(np.int64)
+        self._work = None
         self.nnz = int(self._L.nnz + self._U.nnz + n)
 
     def solve(self, B, out: np.ndarray | None = None, scale: float = 1.0) -> np.ndarray:
@@ -94,7 +95,11 @@ class SparseCholesky:
         self._solve(B, out, scale, V)
 
     def _solve(self, B, out, scale, V=None):
-        sparse_kernels.lu_solve(self._L, self._U, self._inv_pivots, self._order, B, out, scale, V)
+        shape = sparse_kernels.workspace_shape(*B.shape)
+        work = self._work  # scratch kept from the last solve of this shape (solves repeat)
+        if work is None or work.shape != shape:
+            work = self._work = np.empty(shape)
+        sparse_kernels.lu_solve(self._L, self._U, self._inv_pivots, self._order, B, out, scale, V, work)
 
 
 def _check_buffer(name: str, a: np.ndarray, shape: tuple) -> None:

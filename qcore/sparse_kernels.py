@@ -27,7 +27,7 @@ from numba import types
 from numba.core import cgutils
 from numba.extending import intrinsic
 
-__all__ = ["lu_solve", "SymmetricForm", "csr64", "KERNEL_LOCK"]
+__all__ = ["lu_solve", "workspace_shape", "SymmetricForm", "csr64", "KERNEL_LOCK"]
 
 #: the parallel kernels (here and in admm_kernels) run on numba's default (workqueue) threading
 #: layer, which must not be entered by two Python threads at once (the service's worker thread
@@ -75,41 +75,54 @@ def _stack_doubles(typingctx, size):  # pragma: no cover - compiled
 
 
 def _make_lu_solve(width: int):
-    """The solve kernel for blocks of ``width`` columns, a compile-time constant.  The running sum
-    of a row, ``width`` doubles, then lives in vector registers for the whole row of the factor
-    instead of going through memory for every entry: 1.3-1.6 times faster on horse-gallop."""
+    """The three kernels of a solve for blocks of ``width`` columns, a compile-time constant.
+
+    Each task of a kernel is one block of columns, ``work[block]`` (n x width) its unknowns:
+
+    1. ``gather``: ``y = R[order]`` for the block's columns, with ``R = B`` or ``R = B + V``;
+       the columns past k are zero;
+    2. ``substitute``: ``y <- U^-1 L^-1 y`` in place, forward then back substitution row by row.
+       The running sum of a row, ``width`` doubles on the stack, stays in vector registers for
+       the whole row of the factor (1.3-1.6 times faster on horse-gallop than a run-time width
+       in memory), and no loop has a run-time length;
+    3. ``scatter``: ``out[order] = scale y``.
+
+    Gathering and scattering apart from the substitution measured 25 % faster with V than doing
+    them on the fly (``benchmarks/bench_splocs.py --solver``).  Unsigned flat indices spare the
+    copies numba's checks for negative indices.
+    """
+    wide = np.uint64(width)
 
     @numba.njit(parallel=True, fastmath=True, cache=True)
-    def lu_solve_blocks(lp, li, lx, up, ui, ux, u_inv_diag, order, B, V, out, scale):  # pragma: no cover - compiled
-        """``out[order[i]] = scale x[i]`` with ``L U x = R[order]`` for every column, where
-        ``R = B``, or ``R = B + V`` if V has rows, and then ``V = R - out`` too.
-
-        ``L`` is unit lower triangular without its diagonal (``lp, li, lx``), ``U`` upper
-        triangular without its diagonal (``up, ui, ux``) and ``u_inv_diag`` the reciprocals of U's
-        diagonal.  Forward then back substitution, row by row, for one block of ``width``
-        columns per task; the block of unknowns ``y`` (n x width, padded with zero columns)
-        stays in cache while the factor streams past it.  With V, ``out`` holds R until its row
-        is solved.  B, V and out have the same shape; out overlaps neither.
-        """
+    def gather(order, B, V, work):  # pragma: no cover - compiled
         n, k = B.shape
         summed = V.shape[0] > 0
-        for block in numba.prange((k + width - 1) // width):
+        b, v = B.reshape(-1), V.reshape(-1)
+        for block in numba.prange(work.shape[0]):
             c0 = block * width
-            m = min(k, c0 + width) - c0
-            y = np.zeros((n, width))
-            acc = numba.carray(_stack_doubles(width), width)
-            for i in range(n):  # L z = R[order]
-                r = order[i]
-                for c in range(width):
-                    acc[c] = 0.0
+            m = np.uint64(min(k, c0 + width) - c0)
+            y = work[block].reshape(-1)
+            for i in range(n):
+                src = np.uint64(order[i]) * np.uint64(k) + np.uint64(c0)
+                dst = np.uint64(i) * wide
                 if summed:
                     for c in range(m):
-                        x = B[r, c0 + c] + V[r, c0 + c]
-                        acc[c] = x
-                        out[r, c0 + c] = x
+                        y[dst + c] = b[src + c] + v[src + c]
                 else:
                     for c in range(m):
-                        acc[c] = B[r, c0 + c]
+                        y[dst + c] = b[src + c]
+                for c in range(m, wide):
+                    y[dst + c] = 0.0
+
+    @numba.njit(parallel=True, fastmath=True, cache=True)
+    def substitute(lp, li, lx, up, ui, ux, u_inv_diag, work):  # pragma: no cover - compiled
+        n = work.shape[1]
+        for block in numba.prange(work.shape[0]):
+            y = work[block]
+            acc = numba.carray(_stack_doubles(width), width)
+            for i in range(n):  # L z = y
+                for c in range(width):
+                    acc[c] = y[i, c]
                 for q in range(lp[i], lp[i + 1]):
                     a = lx[q]
                     j = li[q]
@@ -128,20 +141,32 @@ def _make_lu_solve(width: int):
                 d = u_inv_diag[i]
                 for c in range(width):
                     y[i, c] = acc[c] * d
-                r = order[i]
-                if summed:
-                    for c in range(m):
-                        v = scale * y[i, c]
-                        V[r, c0 + c] = out[r, c0 + c] - v
-                        out[r, c0 + c] = v
-                else:
-                    for c in range(m):
-                        out[r, c0 + c] = scale * y[i, c]
 
-    return lu_solve_blocks
+    @numba.njit(parallel=True, fastmath=True, cache=True)
+    def scatter(order, out, work, scale):  # pragma: no cover - compiled
+        n, k = out.shape
+        o = out.reshape(-1)
+        for block in numba.prange(work.shape[0]):
+            c0 = block * width
+            m = np.uint64(min(k, c0 + width) - c0)
+            y = work[block].reshape(-1)
+            for i in range(n):
+                dst = np.uint64(order[i]) * np.uint64(k) + np.uint64(c0)
+                src = np.uint64(i) * wide
+                for c in range(m):
+                    o[dst + c] = scale * y[src + c]
+
+    return gather, substitute, scatter
 
 
-_LU_SOLVE = {}  # width -> compiled kernel
+_LU_SOLVE = {}  # width -> its three compiled kernels
+
+
+@numba.njit(parallel=True, fastmath=True, cache=True)
+def _residual(b, v, out):  # pragma: no cover - compiled
+    """``v <- b + v - out`` over flat arrays."""
+    for i in numba.prange(v.size):
+        v[i] = (b[i] + v[i]) - out[i]
 
 
 @numba.njit(parallel=True, fastmath=True, cache=True)
@@ -164,17 +189,31 @@ def _symmetric_quadratic_form(diagonal, up, ui, ux, C):  # pragma: no cover - co
     return total
 
 
+def workspace_shape(n: int, k: int) -> tuple[int, int, int]:
+    """The scratch space of a solve with k right-hand sides of length n: (blocks, n, width)."""
+    width = block_width(k, numba.get_num_threads())
+    return -(-k // width), n, width
+
+
 def lu_solve(L: sp.csr_matrix, U: sp.csr_matrix, inv_pivots, order, B: np.ndarray, out: np.ndarray,
-             scale: float = 1.0, V: np.ndarray | None = None) -> None:
+             scale: float = 1.0, V: np.ndarray | None = None, work: np.ndarray | None = None) -> None:
     """``out[order] = scale U^-1 L^-1 R[order]`` with ``R = B``, or ``R = B + V`` and then
-    ``V = R - out`` when V is given (see ``lu_solve_blocks``).  All arrays C-contiguous float64
-    of one shape; out overlaps neither B nor V."""
+    ``V = R - out`` when V is given (see :func:`_make_lu_solve`).  All arrays C-contiguous float64
+    of one shape; out overlaps neither B nor V.  ``work``, of :func:`workspace_shape`, is scratch
+    space to reuse between calls (allocated if missing or of another shape)."""
     width = block_width(B.shape[1], numba.get_num_threads())
     if width not in _LU_SOLVE:
         _LU_SOLVE[width] = _make_lu_solve(width)
+    if work is None or work.shape != workspace_shape(*B.shape):
+        work = np.empty(workspace_shape(*B.shape))
+    gather, substitute, scatter = _LU_SOLVE[width]
+    V = np.empty((0, 0)) if V is None else V
     with KERNEL_LOCK:
-        _LU_SOLVE[width](L.indptr, L.indices, L.data, U.indptr, U.indices, U.data, inv_pivots, order,
-                         B, np.empty((0, 0)) if V is None else V, out, float(scale))
+        gather(order, B, V, work)
+        substitute(L.indptr, L.indices, L.data, U.indptr, U.indices, U.data, inv_pivots, work)
+        scatter(order, out, work, float(scale))
+        if V.shape[0]:  # in order of memory, not of the factor: twice as fast as in the scatter
+            _residual(B.reshape(-1), V.reshape(-1), out.reshape(-1))
 
 
 class SymmetricForm:
