@@ -47,6 +47,16 @@ def _support_strengths(distances: np.ndarray, d_min: float, d_max: float, lam: f
     return lam * np.clip((distances.T - d_min) / (d_max - d_min), 0.0, 1.0)
 
 
+def _buffers(state: dict, like: np.ndarray, *names: str) -> list[np.ndarray]:
+    """The fit's ADMM buffers of these names, shaped like ``like``: made on first use, then the
+    same memory in every ADMM run of the fit."""
+    buffers = state.setdefault("admm_buffers", {})
+    for name in names:
+        if name not in buffers:
+            buffers[name] = np.empty_like(like)
+    return [buffers[name] for name in names]
+
+
 class _DistanceFields:
     """Geodesic distance fields from centre vertices (5.5), each solved once per fit.
 
@@ -262,10 +272,10 @@ class _SparseComponents:
         U-step, U = (G + D - V_D (+ E - V_E)) S with the constant G = (2/ρ) Y W*.  U is only
         ever needed as ``X = U + V_D`` (and ``X_E = U + V_E``), the arguments of the proximal
         and Laplacian steps, which read the two parts, never store X and make each dual update
-        ``V = X - D`` in the same pass.  The large matrices live in preallocated
-        buffers; every step is a GEMM, the sparse solve or one fused pass of
-        :mod:`~qcore.admm_kernels`; the GEMM's rows are split over two threads
-        (:mod:`~qcore.row_threads`).
+        ``V = X - D`` in the same pass.  The large matrices live in buffers allocated once per
+        fit (fresh pages cost a fault each on first touch); every step is a GEMM, the sparse
+        solve or one fused pass of :mod:`~qcore.admm_kernels`; the GEMM's rows are split over
+        two threads (:mod:`~qcore.row_threads`).
         """
         A = self._algebra
         rho = float(self.rho)
@@ -277,8 +287,10 @@ class _SparseComponents:
         G = state["ywt"] * (2.0 / rho)
         step = A.rmul_matrix(inv * rho)
         threshold = state["strength"] / rho
-        T, Unew = np.empty_like(U), np.empty_like(U)
-        D, VD = U.copy(), np.zeros_like(U)
+        T, Unew, D, VD = _buffers(state, U, "T", "U", "D", "VD")
+        if D is not U:  # U may be the last run's result, which lives in D (plain) or E (Laplacian)
+            np.copyto(D, U)
+        VD.fill(0.0)
         if lap is None:
             for _ in range(int(self.n_admm_iter)):
                 kernels.combine(G, D, VD, out=T)
@@ -286,7 +298,10 @@ class _SparseComponents:
                 norms = kernels.shrink(A.groups(Unew), A.groups(VD), threshold, A.groups(D))  # (5.11) / l1-l2
                 self._record("admm", D, W, state, norms)
             return D
-        E, VE = D.copy(), np.zeros_like(U)
+        E, VE = _buffers(state, U, "E", "VE")
+        if E is not U:
+            np.copyto(E, U)
+        VE.fill(0.0)
         for _ in range(int(self.n_admm_iter)):
             kernels.combine(G, D, VD, E, VE, out=T)
             row_product(T, step, out=Unew)  # (5.16) / (5.22)
