@@ -9,7 +9,8 @@ against its plain counterpart (target <= 1.3).
 
 ``--solver`` times only the Laplacian step (5.18), ρ (λ1 L + ρ I)^-1 X with 3K and 4K columns,
 with :class:`~qcore.cholesky.SparseCholesky` against SciPy's SuperLU solve of the same factor
-(and CHOLMOD through ``cholespy`` when that is installed), interleaved, median of 15.
+(and CHOLMOD through ``cholespy`` when that is installed), interleaved, median of 15: the solve
+alone, and the whole step of an iteration (X = U + V_D, the solve, V_D = X - D).
 
     .venv/bin/python benchmarks/bench_splocs.py [--repeats 3] [-k 50] [--solver]
 """
@@ -48,7 +49,14 @@ def bench_solver(vertices, faces, k: int):
     A = sp.csc_matrix(n / 250 * cotangent_laplacian(rest, faces) + CONFIG["rho"] * sp.identity(n))
     ours = SparseCholesky(A)
     superlu = sla.splu(A, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0, options={"SymmetricMode": True})
-    solvers = {"SparseCholesky": lambda B: ours.solve(B), "SuperLU.solve": superlu.solve}
+    outputs = {}  # one output buffer per solver and shape, as in a fit: fresh pages would be timed too
+
+    def buffer(name, B):
+        if outputs.get(name) is None or outputs[name].shape != B.shape:
+            outputs[name] = np.empty_like(B)
+        return outputs[name]
+
+    solvers = {"SparseCholesky": lambda B: ours.solve(B, out=buffer("ours", B)), "SuperLU.solve": superlu.solve}
     try:
         from cholespy import CholeskySolverD, MatrixType
 
@@ -56,7 +64,7 @@ def bench_solver(vertices, faces, k: int):
         chol = CholeskySolverD(n, coo.row.astype(np.int32), coo.col.astype(np.int32), coo.data, MatrixType.COO)
 
         def cholmod(B):
-            x = np.empty_like(B)
+            x = buffer("cholmod", B)
             chol.solve(np.ascontiguousarray(B), x)
             return x
 
@@ -75,7 +83,33 @@ def bench_solver(vertices, faces, k: int):
                 times[name].append(time.perf_counter() - t0)
                 assert np.abs(x - ref).max() <= 1e-10 * np.abs(ref).max()
         line = "  ".join(f"{name} {np.median(t) * 1e3:6.1f}" for name, t in times.items())
-        print(f"  {cols:4d} columns: {line}")
+        print(f"  {cols:4d} columns, solve: {line}")
+        # the whole step of an ADMM iteration: X = U + V, D = ρ A^-1 X, V = X - D
+        U, V = B, np.random.default_rng(1).standard_normal((n, cols))
+        D, dual = np.empty_like(U), V.copy()
+        ours.solve_sum(U, dual, D, scale=CONFIG["rho"])
+        X = U + V
+        assert np.abs(D - CONFIG["rho"] * solvers["SuperLU.solve"](X)).max() <= 1e-9 * np.abs(D).max()
+        assert np.abs(dual - (X - D)).max() <= 1e-9 * np.abs(D).max()
+        steps = {"SparseCholesky.solve_sum": lambda: ours.solve_sum(U, dual, D, scale=CONFIG["rho"])}
+        for name, solve in solvers.items():
+            if name != "SparseCholesky":
+                steps[f"{name} + numpy"] = (lambda solve: lambda: _numpy_step(solve, U, dual, CONFIG["rho"]))(solve)
+        times = {name: [] for name in steps}
+        for _ in range(15):
+            for name, step in steps.items():
+                t0 = time.perf_counter()
+                step()
+                times[name].append(time.perf_counter() - t0)
+        line = "  ".join(f"{name} {np.median(t) * 1e3:6.1f}" for name, t in times.items())
+        print(f"  {cols:4d} columns, step:  {line}")
+
+
+def _numpy_step(solve, U, V, rho):
+    X = U + V
+    D = rho * solve(X)
+    np.subtract(X, D, out=V)
+    return D
 
 
 def main():
@@ -87,7 +121,10 @@ def main():
     with np.load(DATASETS / "horse-gallop.npz") as d:
         vertices, faces = d["vertices"], d["faces"]
     if args.solver:
-        bench_solver(vertices, faces, args.k)
+        from threadpoolctl import threadpool_limits
+
+        with threadpool_limits(limits=1, user_api="blas"):  # as in a fit: idle BLAS threads spin
+            bench_solver(vertices, faces, args.k)
         return
     best = {name: np.inf for name in NAMES}
     models = {}

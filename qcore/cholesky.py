@@ -8,8 +8,8 @@ The factorization is SciPy's SuperLU in its symmetric mode: a minimum-degree ord
 ``A + Aᵀ`` applied to rows and columns alike and no pivoting off the diagonal, so that
 ``P A Pᵀ = L U`` with ``U = D Lᵀ``; for a positive-definite matrix every pivot is positive, which
 is checked.  The solves run through :func:`~qcore.sparse_kernels.lu_solve`, which goes
-through the right-hand sides in cache-sized blocks of columns in parallel threads (1.4 to 2.4
-times faster than CHOLMOD's solve for 150 columns on horse-gallop).
+through the right-hand sides in cache-sized blocks of columns in parallel threads (3.7-3.9
+times faster than CHOLMOD's solve for 150-200 columns on horse-gallop).
 """
 
 from __future__ import annotations

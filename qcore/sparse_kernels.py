@@ -3,12 +3,12 @@
 The sparse methods apply one fixed sparse operator to 3K (SPLOCS) or 4K (QSPLOCS) columns in
 every ADMM iteration: the Laplacian step (5.18) solves with the factor of ``λ1 L + ρ I``, and the
 recorded objective needs the Laplacian energy (5.12)/(5.20) of the iterate.  With 150-200 columns
-the work is bound by memory traffic, not by flops, so the loops below go through the columns in
-blocks of up to a hundred: a block of the unknowns, ``n x width`` doubles, stays in cache while
-the whole factor streams past it, and the blocks run in parallel threads.  On horse-gallop
-(n = 8431, 150 columns) this measured 1.4-2.4 times faster than CHOLMOD's solve (through
-cholespy) and 3-6 times faster than SuperLU's, depending on the machine's load
-(``benchmarks/bench_splocs.py --solver``).
+the work is bound by memory traffic, not by flops, so the solve goes through the columns in
+blocks of up to a hundred, one block per thread: the block of unknowns, ``n x width`` doubles,
+stays in cache while the whole factor streams past it, and the running sum of a row stays in
+vector registers (see :func:`_make_lu_solve`).  On horse-gallop (n = 8431, 150 and 200 columns)
+this measured 3.7-3.9 times faster than CHOLMOD's solve (through cholespy) and 7-9 times faster
+than SuperLU's, with single-threaded BLAS as in a fit (``benchmarks/bench_splocs.py --solver``).
 
 The kernels are compiled on first use and cached on disk (``NUMBA_CACHE_DIR`` to move the cache).
 
