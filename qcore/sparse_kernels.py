@@ -65,13 +65,17 @@ def csr64(M) -> sp.csr_matrix:
 
 @intrinsic
 def _stack_doubles(typingctx, size):  # pragma: no cover - compiled
-    """A pointer to ``size`` doubles on the calling thread's stack (a compile-time constant size):
-    unlike a heap array, the compiler may keep such a scratch row in vector registers."""
+    """A pointer to ``size`` doubles on the calling thread's stack; ``size`` must be a compile-time
+    constant.  Unlike a heap array, the compiler may keep such a scratch row in vector registers."""
+    if not isinstance(size, types.IntegerLiteral):
+        raise numba.core.errors.TypingError("_stack_doubles needs a compile-time constant size")
+    count = size.literal_value
 
     def codegen(context, builder, signature, args):
-        return cgutils.alloca_once(builder, context.get_value_type(types.float64), size=args[0])
+        return cgutils.alloca_once(builder, context.get_value_type(types.float64),
+                                   size=context.get_constant(types.intp, count))
 
-    return types.CPointer(types.float64)(types.intp), codegen
+    return types.CPointer(types.float64)(size), codegen
 
 
 def _make_lu_solve(width: int):
