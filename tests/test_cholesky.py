@@ -35,6 +35,16 @@ def test_solve_matches_scipy(k):
     assert np.abs(A @ x - B).max() < 1e-10 * np.abs(B).max()
 
 
+def test_one_factor_solves_any_column_counts_in_turn():
+    """The scratch space kept between solves follows the column count (and the block width)."""
+    A = _spd()
+    chol = SparseCholesky(A)
+    rng = np.random.default_rng(3)
+    for k in (150, 5, 200, 150, 1):
+        B = rng.standard_normal((A.shape[0], k))
+        np.testing.assert_allclose(chol.solve(B), sla.spsolve(A, B).reshape(B.shape), rtol=1e-10, atol=1e-12)
+
+
 def test_solve_into_out_and_in_place():
     A = _spd()
     B = np.random.default_rng(1).standard_normal((A.shape[0], 40))
