@@ -78,6 +78,25 @@ def _stack_doubles(typingctx, size):  # pragma: no cover - compiled
     return types.CPointer(types.float64)(size), codegen
 
 
+@numba.njit(inline="always")
+def _block_columns(k, block, width):  # pragma: no cover - compiled
+    """First column and number of columns of block ``block`` (of ``width`` columns) out of k, unsigned."""
+    c0 = block * width
+    return np.uint64(c0), np.uint64(min(k, c0 + width) - c0)
+
+
+@numba.njit(inline="always")
+def _subtract_row_products(acc, y, i, columns, values, width):  # pragma: no cover - compiled
+    """``acc = y[i] - Σ_q values[q] y[columns[q]]``: one row of a triangular solve."""
+    for c in range(width):
+        acc[c] = y[i, c]
+    for q in range(columns.shape[0]):
+        a = values[q]
+        j = columns[q]
+        for c in range(width):
+            acc[c] -= a * y[j, c]
+
+
 def _make_lu_solve(width: int):
     """The three kernels of a solve for blocks of ``width`` columns, a compile-time constant.
 
@@ -103,12 +122,10 @@ def _make_lu_solve(width: int):
         summed = V.shape[0] > 0
         b, v = B.reshape(-1), V.reshape(-1)
         for block in numba.prange(work.shape[0]):
-            c0 = block * width
-            m = np.uint64(min(k, c0 + width) - c0)
+            c0, m = _block_columns(k, block, width)
             y = work[block].reshape(-1)
             for i in range(n):
-                src = np.uint64(order[i]) * np.uint64(k) + np.uint64(c0)
-                dst = np.uint64(i) * wide
+                src, dst = np.uint64(order[i]) * np.uint64(k) + c0, np.uint64(i) * wide
                 if summed:
                     for c in range(m):
                         y[dst + c] = b[src + c] + v[src + c]
@@ -125,23 +142,11 @@ def _make_lu_solve(width: int):
             y = work[block]
             acc = numba.carray(_stack_doubles(width), width)
             for i in range(n):  # L z = y
-                for c in range(width):
-                    acc[c] = y[i, c]
-                for q in range(lp[i], lp[i + 1]):
-                    a = lx[q]
-                    j = li[q]
-                    for c in range(width):
-                        acc[c] -= a * y[j, c]
+                _subtract_row_products(acc, y, i, li[lp[i]:lp[i + 1]], lx[lp[i]:lp[i + 1]], width)
                 for c in range(width):
                     y[i, c] = acc[c]
             for i in range(n - 1, -1, -1):  # U x = z
-                for c in range(width):
-                    acc[c] = y[i, c]
-                for q in range(up[i], up[i + 1]):
-                    a = ux[q]
-                    j = ui[q]
-                    for c in range(width):
-                        acc[c] -= a * y[j, c]
+                _subtract_row_products(acc, y, i, ui[up[i]:up[i + 1]], ux[up[i]:up[i + 1]], width)
                 d = u_inv_diag[i]
                 for c in range(width):
                     y[i, c] = acc[c] * d
@@ -151,12 +156,10 @@ def _make_lu_solve(width: int):
         n, k = out.shape
         o = out.reshape(-1)
         for block in numba.prange(work.shape[0]):
-            c0 = block * width
-            m = np.uint64(min(k, c0 + width) - c0)
+            c0, m = _block_columns(k, block, width)
             y = work[block].reshape(-1)
             for i in range(n):
-                dst = np.uint64(order[i]) * np.uint64(k) + np.uint64(c0)
-                src = np.uint64(i) * wide
+                dst, src = np.uint64(order[i]) * np.uint64(k) + c0, np.uint64(i) * wide
                 for c in range(m):
                     o[dst + c] = scale * y[src + c]
 
