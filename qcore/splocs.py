@@ -275,7 +275,8 @@ class _SparseComponents:
         ``V = X - D`` in the same pass.  The large matrices live in buffers allocated once per
         fit (fresh pages cost a fault each on first touch); every step is a GEMM, the sparse
         solve or one fused pass of :mod:`~qcore.admm_kernels`; the GEMM's rows are split over
-        two threads (:mod:`~qcore.row_threads`).
+        two threads (:mod:`~qcore.row_threads`).  With the Laplacian, the result is E, so the last
+        iteration skips the D-step: nothing would read its D or V_D.
         """
         A = self._algebra
         rho = float(self.rho)
@@ -302,10 +303,12 @@ class _SparseComponents:
         if E is not U:
             np.copyto(E, U)
         VE.fill(0.0)
-        for _ in range(int(self.n_admm_iter)):
+        last = int(self.n_admm_iter) - 1
+        for it in range(last + 1):
             kernels.combine(G, D, VD, E, VE, out=T)
             row_product(T, step, out=Unew)  # (5.16) / (5.22)
-            lap.step(A.columns(Unew), A.columns(VD), A.columns(D))  # (5.18)
+            if it < last:  # the last D and V_D would only feed an iteration that does not come
+                lap.step(A.columns(Unew), A.columns(VD), A.columns(D))  # (5.18)
             norms = kernels.shrink(A.groups(Unew), A.groups(VE), threshold, A.groups(E))  # (5.19) / (5.23)
             self._record("admm", E, W, state, norms)
         return E
