@@ -191,3 +191,104 @@ def test_error_curve_from_small_matrices_matches_reconstructions(fitted, planted
     m = fitted[name]
     direct = np.array([e_rms(v, rec) for rec in m.reconstructions_by_rank(v)])
     np.testing.assert_allclose(error_curve(m, v), direct, rtol=1e-8)
+
+
+@pytest.mark.parametrize("laplacian", [None, 2.5])
+def test_admm_matches_a_direct_transcription_of_algorithms_4_and_5(planted, laplacian):
+    """The fused, buffered ADMM on the components gives what Algorithm 4 (plain) or 5 (with the
+    Laplacian) give written out step by step with numpy and SciPy's sparse solve."""
+    import scipy.sparse as sp
+    import scipy.sparse.linalg as sla
+
+    from qcore.laplacian_solver import LaplacianSolver
+
+    v, faces, _ = planted
+    f, n, _ = v.shape
+    K, rho, iterations = 3, 7.0, 6
+    rng = np.random.default_rng(4)
+    Y = (v - v[0]).reshape(f, -1).T.copy()  # (3n, f), rows vertex-major xyz
+    U0, W = rng.standard_normal((3 * n, K)), rng.uniform(-1, 1, (K, f))
+    strength = rng.uniform(0.5, 2.0, (n, K))
+    L = cotangent_laplacian(v[0], faces)
+
+    model = SPLOCS(K, rho=rho, n_admm_iter=iterations, laplacian=laplacian)
+    model.history_ = []
+    state = {"Y": Y, "yy": float(np.vdot(Y, Y)), "progress": None, "outer": 1, "total_steps": 1,
+             "strength": strength, "ywt": Y @ W.T, "wwt": W @ W.T,
+             "lap_solver": None if laplacian is None else LaplacianSolver(L, laplacian, rho)}
+    got = model._admm(U0.copy(), W, state).copy()
+    again = model._admm(U0.copy(), W, state)  # a second run in the same (reused) buffers
+    np.testing.assert_array_equal(again, got)
+
+    def prox(X):  # (5.4)/(5.19): group soft-threshold with threshold λ Λ / ρ per vertex and component
+        G = X.reshape(n, 3, K)
+        norm = np.linalg.norm(G, axis=1, keepdims=True)
+        return (G * np.maximum(1 - strength[:, None, :] / rho / np.maximum(norm, 1e-300), 0)).reshape(X.shape)
+
+    D, VD = U0.copy(), np.zeros_like(U0)
+    E, VE = U0.copy(), np.zeros_like(U0)
+    A_lap = None if laplacian is None else sp.csc_matrix(laplacian * L + rho * sp.identity(n))
+    for _ in range(iterations):
+        if A_lap is None:  # Algorithm 4: (5.10), (5.11), dual update
+            U = (2 * Y @ W.T + rho * (D - VD)) @ np.linalg.inv(2 * W @ W.T + rho * np.eye(K))
+            D = prox(U + VD)
+            VD = VD + U - D
+        else:  # Algorithm 5: (5.16), (5.18), (5.19), dual updates
+            U = (2 * Y @ W.T + rho * (D - VD + E - VE)) @ np.linalg.inv(2 * W @ W.T + 2 * rho * np.eye(K))
+            D = (rho * sla.spsolve(A_lap, (U + VD).reshape(n, 3 * K))).reshape(3 * n, K)
+            E = prox(U + VE)
+            VD, VE = VD + U - D, VE + U - E
+    expected = D if A_lap is None else E
+    np.testing.assert_allclose(got, expected, rtol=1e-9, atol=1e-11 * np.abs(expected).max())
+
+
+def test_quaternion_admm_matches_a_direct_transcription_of_algorithm_6(planted):
+    """QSPLOCS_lap's ADMM on the components against Algorithm 6 written with quaternion matrices
+    (QArray products, the inverse through the complex adjoint) and SciPy's sparse solve."""
+    import scipy.sparse as sp
+    import scipy.sparse.linalg as sla
+
+    from qcore.laplacian_solver import LaplacianSolver
+    from qcore.quaternion import complex_adjoint, random_unit_quaternions
+
+    v, faces, _ = planted
+    f, n, _ = v.shape
+    K, rho, lam1, iterations = 3, 7.0, 2.5, 6
+    rng = np.random.default_rng(5)
+    Yq = pure((v - v[0]).transpose(1, 0, 2))  # (n, f) pure quaternions
+    Wq = random_unit_quaternions((K, f), rng)
+    Uq = QArray.from_components(*rng.standard_normal((4, n, K)))
+    strength = rng.uniform(0.5, 2.0, (n, K))
+    L = cotangent_laplacian(v[0], faces)
+
+    def real(q):  # the estimator's (n, 4K) layout: the four parts side by side
+        return np.concatenate([q.w, q.x, q.y, q.z], axis=1)
+
+    def quaternion(X):
+        return QArray.from_components(*np.split(X, 4, axis=1))
+
+    model = QSPLOCS(K, rho=rho, n_admm_iter=iterations, laplacian=lam1, support_maps=False)
+    model.history_ = []
+    Y = real(Yq)
+    state = {"Y": Y, "yy": float(np.vdot(Y, Y)), "progress": None, "outer": 1, "total_steps": 1,
+             "strength": strength, "ywt": real(Yq @ Wq.H), "wwt": Wq @ Wq.H,
+             "lap_solver": LaplacianSolver(L, lam1, rho)}
+    got = quaternion(model._admm(real(Uq), Wq, state))
+
+    chi = complex_adjoint(Wq @ Wq.H * 2.0 + QArray(2 * rho * np.eye(K, dtype=complex)))
+    inv = np.linalg.inv(chi)
+    system_inverse = QArray(inv[:K, :K], inv[:K, K:])
+    A_lap = sp.csc_matrix(lam1 * L + rho * sp.identity(n))
+
+    def prox(X):  # (5.11)/(5.23): the quaternion soft-threshold on each entry's modulus
+        factor = np.maximum(1 - strength / rho / np.maximum(abs(X), 1e-300), 0)
+        return X * factor
+
+    D, E = Uq.copy(), Uq.copy()
+    VD, VE = QArray(np.zeros((n, K), complex)), QArray(np.zeros((n, K), complex))
+    for _ in range(iterations):
+        U = (Yq @ Wq.H * 2.0 + (D - VD + E - VE) * rho) @ system_inverse  # (5.22)
+        D = quaternion(rho * sla.spsolve(A_lap, real(U + VD)))  # (5.18), the four parts at once
+        E = prox(U + VE)
+        VD, VE = VD + U - D, VE + U - E
+    np.testing.assert_allclose(real(got), real(E), rtol=1e-9, atol=1e-11 * np.abs(real(E)).max())
