@@ -43,14 +43,21 @@ MAX_BLOCK_COLUMNS = 104
 LANES = 8
 
 
+#: compiled block widths from 17 to 47 columns run 2-3 times slower per column than 16 or 48 and
+#: more (LLVM splits the short running sum into scalars), so such blocks are widened to this
+NARROWEST_WIDE_BLOCK = 48
+
+
 def block_width(k: int, threads: int) -> int:
     """Columns per block for ``k`` right-hand sides, a multiple of :data:`LANES`: as few blocks as
     :data:`MAX_BLOCK_COLUMNS` allows, in a multiple of the thread count so that no thread waits on
     another's extra block (150 columns as 2 blocks of 75 measured 20-35 % faster than 5 of 32 on
-    horse-gallop; the block is padded to 80)."""
+    horse-gallop; the block is padded to 80).  A width between 16 and 48 becomes 48: 50 columns
+    (the support maps' geodesics) then take 2.3 ms as 48 + 2 instead of 3.8 ms as 2 x 25."""
     blocks = threads * -(-k // (threads * MAX_BLOCK_COLUMNS))
     per_block = -(-k // blocks)
-    return LANES * -(-per_block // LANES)
+    width = LANES * -(-per_block // LANES)
+    return NARROWEST_WIDE_BLOCK if 2 * LANES < width < NARROWEST_WIDE_BLOCK else width
 
 
 def csr64(M) -> sp.csr_matrix:

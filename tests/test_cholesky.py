@@ -118,10 +118,12 @@ def test_concurrent_solves_from_threads_are_correct():
 
 
 @pytest.mark.parametrize("k, threads, width", [(1, 2, 8), (150, 2, 80), (200, 2, 104), (201, 2, 104), (150, 1, 80),
-                                              (300, 2, 80), (7, 4, 8)])
+                                              (300, 2, 80), (7, 4, 8), (25, 2, 16), (50, 2, 48), (36, 2, 48)])
 def test_block_width_shares_the_columns_evenly(k, threads, width):
-    """Whole vector registers, as few blocks as fit, and then a multiple of the threads."""
+    """Whole vector registers, as few blocks as fit, then a multiple of the threads; no width
+    in the slow range between 16 and 48."""
     assert sparse_kernels.block_width(k, threads) == width
     blocks = -(-k // width)
     assert width % sparse_kernels.LANES == 0 and width <= sparse_kernels.MAX_BLOCK_COLUMNS
-    assert blocks % threads == 0 or k <= sparse_kernels.LANES * threads
+    assert not 2 * sparse_kernels.LANES < width < sparse_kernels.NARROWEST_WIDE_BLOCK
+    assert blocks % threads == 0 or width in (sparse_kernels.LANES, sparse_kernels.NARROWEST_WIDE_BLOCK)
