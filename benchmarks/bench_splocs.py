@@ -10,7 +10,7 @@ against its plain counterpart (target <= 1.3).
 ``--solver`` times only the Laplacian step (5.18), ρ (λ1 L + ρ I)^-1 X with 3K and 4K columns,
 with :class:`~qcore.cholesky.SparseCholesky` against SciPy's SuperLU solve of the same factor
 (and CHOLMOD through ``cholespy`` when that is installed), interleaved, median of 15: the solve
-alone, and the whole step of an iteration (X = U + V_D, the solve, V_D = X - D).
+alone, and the whole step of an iteration (X = U + V_D, the solve, V_D = X - D, D - V_D).
 
     .venv/bin/python benchmarks/bench_splocs.py [--repeats 3] [-k 50] [--solver]
 """
@@ -84,17 +84,16 @@ def bench_solver(vertices, faces, k: int):
                 assert np.abs(x - ref).max() <= 1e-10 * np.abs(ref).max()
         line = "  ".join(f"{name} {np.median(t) * 1e3:6.1f}" for name, t in times.items())
         print(f"  {cols:4d} columns, solve: {line}")
-        # the whole step of an ADMM iteration: X = U + V, D = ρ A^-1 X, V = X - D
+        # the whole step of an ADMM iteration: X = U + V, D = ρ A^-1 X, V = X - D, and D - V
         U, V = B, np.random.default_rng(1).standard_normal((n, cols))
-        D, dual = np.empty_like(U), V.copy()
-        ours.solve_sum(U, dual, D, scale=CONFIG["rho"])
-        X = U + V
-        assert np.abs(D - CONFIG["rho"] * solvers["SuperLU.solve"](X)).max() <= 1e-9 * np.abs(D).max()
-        assert np.abs(dual - (X - D)).max() <= 1e-9 * np.abs(D).max()
-        steps = {"SparseCholesky.solve_sum": lambda: ours.solve_sum(U, dual, D, scale=CONFIG["rho"])}
+        P, dual = np.empty_like(U), ours.dual_variable(cols)
+        ours.admm_step(U, dual, P, scale=CONFIG["rho"])  # V = 0: P = D - (U - D)
+        D = CONFIG["rho"] * solvers["SuperLU.solve"](U)
+        assert np.abs(P - (2 * D - U)).max() <= 1e-9 * np.abs(D).max()
+        steps = {"SparseCholesky.admm_step": lambda: ours.admm_step(U, dual, P, scale=CONFIG["rho"])}
         for name, solve in solvers.items():
             if name != "SparseCholesky":
-                steps[f"{name} + numpy"] = (lambda solve: lambda: _numpy_step(solve, U, dual, CONFIG["rho"]))(solve)
+                steps[f"{name} + numpy"] = (lambda solve: lambda: _numpy_step(solve, U, V, CONFIG["rho"]))(solve)
         times = {name: [] for name in steps}
         for _ in range(15):
             for name, step in steps.items():
@@ -109,7 +108,7 @@ def _numpy_step(solve, U, V, rho):
     X = U + V
     D = rho * solve(X)
     np.subtract(X, D, out=V)
-    return D
+    return D - V
 
 
 def main():

@@ -5,14 +5,14 @@ ADMM iteration only adds, subtracts and shrinks n x K matrices.  Done with one n
 operation, each of them is a pass through memory; here each group of operations is one pass:
 
 * :func:`combine` -- the U-step's argument ``G + D - V_D (+ E - V_E)`` of (5.10)/(5.16), with
-  G = (2/ρ) Y W* its constant part;
+  G = (2/ρ) Y W* its constant part (with the Laplacian, ``D - V_D`` comes whole from its step);
 * :func:`shrink` -- the group soft-threshold of (5.11)/(5.19)/(5.23), ``out = (1 - t/|x|)_+ x``
   over each group (the xyz triplet of SPLOCS, the quaternion of QSPLOCS) of ``X = U + V``
   (the U-step's result and the dual variable), with the dual update ``V = X - out`` and the
   group norms of ``out`` in the same pass; X is never stored.
 
 The Laplacian step's counterpart, the sparse solve of ``U + V_D`` with the same dual update,
-is :meth:`~qcore.laplacian_solver.LaplacianSolver.step`.
+is :meth:`~qcore.laplacian_solver.LaplacianSolver.step`; it keeps V_D itself and gives D - V_D.
 
 All arrays are C-contiguous float64 buffers of the same shape unless said otherwise.
 """
@@ -34,9 +34,9 @@ def _combine3(g, a, b, out):  # pragma: no cover - compiled
 
 
 @numba.njit(parallel=True, fastmath=True, cache=True)
-def _combine5(g, a, b, c, d, out):  # pragma: no cover - compiled
+def _combine4(g, p, a, b, out):  # pragma: no cover - compiled
     for i in numba.prange(a.size):
-        out[i] = g[i] + (a[i] - b[i]) + (c[i] - d[i])
+        out[i] = g[i] + p[i] + (a[i] - b[i])
 
 
 @numba.njit(parallel=True, fastmath=True, cache=True)
@@ -67,14 +67,15 @@ def _flat(*arrays):
     return [a.reshape(-1) for a in arrays]
 
 
-def combine(G, D, VD, E=None, VE=None, out=None) -> np.ndarray:
-    """``G + D - VD`` (plain, 5.10), or ``G + D - VD + E - VE`` (with the Laplacian, 5.16/5.22), into ``out``."""
-    out = np.empty_like(D) if out is None else out
+def combine(G, X, V, P=None, out=None) -> np.ndarray:
+    """``G + X - V`` (plain, 5.10: X = D), or ``G + P + X - V`` (with the Laplacian, 5.16/5.22:
+    X = E, V = V_E and P = D - V_D from the Laplacian step), into ``out``."""
+    out = np.empty_like(X) if out is None else out
     with KERNEL_LOCK:
-        if E is None:
-            _combine3(*_flat(G, D, VD, out))
+        if P is None:
+            _combine3(*_flat(G, X, V, out))
         else:
-            _combine5(*_flat(G, D, VD, E, VE, out))
+            _combine4(*_flat(G, P, X, V, out))
     return out
 
 

@@ -81,25 +81,31 @@ class SparseCholesky:
         self._solve(rhs, result, scale)
         return result.reshape(B.shape) if out is None else out
 
-    def solve_sum(self, B: np.ndarray, V: np.ndarray, out: np.ndarray, scale: float = 1.0) -> None:
-        """``out = scale A^-1 R`` for ``R = B + V``, then ``V = R - out``, in one pass.
+    def dual_variable(self, k: int) -> np.ndarray:
+        """A zero dual variable V for :meth:`admm_step` with k columns, kept in this factor's
+        order and block layout (see :func:`~qcore.sparse_kernels.workspace_shape`)."""
+        return np.zeros(sparse_kernels.workspace_shape(self.shape[0], k))
 
-        The ADMM step of (5.18) with its dual update, without storing R.  All three are
-        C-contiguous float64 (n, k) arrays; out must overlap neither B nor V.
+    def admm_step(self, B: np.ndarray, dual: np.ndarray, out: np.ndarray, scale: float = 1.0) -> None:
+        """The ADMM step ``D = scale A^-1 (B + V)``, ``V <- B + V - D``, ``out = D - V`` in one pass.
+
+        The Laplacian step (5.18) with its dual update, giving what the next U-step (5.16) needs.
+        V is ``dual``, from :meth:`dual_variable`; B and out are C-contiguous float64 (n, k)
+        arrays that do not overlap.
         """
         shape = (self.shape[0], B.shape[1] if B.ndim == 2 else 0)
-        for name, a in (("B", B), ("V", V), ("out", out)):
-            _check_buffer(name, a, shape)
-        if np.shares_memory(out, B) or np.shares_memory(out, V):
-            raise ValueError("solve_sum: out must not overlap B or V")
-        self._solve(B, out, scale, V)
+        _check_buffer("B", B, shape)
+        _check_buffer("out", out, shape)
+        if np.shares_memory(out, B):
+            raise ValueError("admm_step: out must not overlap B")
+        self._solve(B, out, scale, dual)
 
-    def _solve(self, B, out, scale, V=None):
+    def _solve(self, B, out, scale, dual=None):
         shape = sparse_kernels.workspace_shape(*B.shape)
         work = self._work  # scratch kept from the last solve of this shape (solves repeat)
         if work is None or work.shape != shape:
             work = self._work = np.empty(shape)
-        sparse_kernels.lu_solve(self._L, self._U, self._inv_pivots, self._order, B, out, scale, V, work)
+        sparse_kernels.lu_solve(self._L, self._U, self._inv_pivots, self._order, B, out, scale, dual, work)
 
 
 def _check_buffer(name: str, a: np.ndarray, shape: tuple) -> None:

@@ -26,15 +26,27 @@ class LaplacianSolver:
         self.rho = float(rho)
         self._cholesky = SparseCholesky(weighted + self.rho * sp.identity(n, format="csr"))
         self._energy = sparse_kernels.SymmetricForm(weighted)
+        self._dual = None
 
     def solve(self, X: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
         """ρ (λ1 L + ρ I)^-1 X for a real (n, k) array X (into ``out`` if given)."""
         return self._cholesky.solve(X, out=out, scale=self.rho)
 
-    def step(self, U: np.ndarray, V: np.ndarray, out: np.ndarray) -> None:
-        """The ADMM Laplacian step (5.18) with its dual update: ``out = ρ (λ1 L + ρ I)^-1 X`` for
-        ``X = U + V``, then ``V = X - out``; real (n, k) C-contiguous buffers, X never stored."""
-        self._cholesky.solve_sum(U, V, out, scale=self.rho)
+    def reset(self, k: int) -> None:
+        """Start an ADMM run on (n, k) columns: the dual variable V_D of (5.18) becomes zero."""
+        if self._dual is None or self._dual.shape != sparse_kernels.workspace_shape(self._cholesky.shape[0], k):
+            self._dual = self._cholesky.dual_variable(k)
+        else:
+            self._dual.fill(0.0)
+
+    def step(self, U: np.ndarray, out: np.ndarray) -> None:
+        """The ADMM Laplacian step (5.18) with its dual update: ``D = ρ (λ1 L + ρ I)^-1 (U + V_D)``,
+        ``V_D <- U + V_D - D``, and ``out = D - V_D``, the part of the next U-step (5.16) that
+        comes from D.  V_D stays here, in the factor's order (:meth:`reset` zeroes it); U and out
+        are real (n, k) C-contiguous buffers."""
+        if self._dual is None:
+            raise RuntimeError("LaplacianSolver.step before reset(k)")
+        self._cholesky.admm_step(U, self._dual, out, scale=self.rho)
 
     def energy(self, C: np.ndarray) -> float:
         """(λ1 / 2) tr(C^T L C) for real columns C (n, k): the Laplacian term of (5.12)/(5.20)."""

@@ -109,33 +109,38 @@ def _make_lu_solve(width: int):
 
     Each task of a kernel is one block of columns, ``work[block]`` (n x width) its unknowns:
 
-    1. ``gather``: ``y = R[order]`` for the block's columns, with ``R = B`` or ``R = B + V``;
-       the columns past k are zero;
+    1. ``gather``: ``y = R[order]`` for the block's columns, with ``R = B``, or ``R = B[order] +
+       dual`` for an ADMM step, which also keeps R in ``dual``; the columns past k are zero;
     2. ``substitute``: ``y <- U^-1 L^-1 y`` in place, forward then back substitution row by row.
        The running sum of a row, ``width`` doubles on the stack, stays in vector registers for
        the whole row of the factor (1.3-1.6 times faster on horse-gallop than a run-time width
        in memory), and no loop has a run-time length;
-    3. ``scatter``: ``out[order] = scale y``.
+    3. ``scatter``: ``out[order] = x`` with ``x = scale y``; for an ADMM step ``dual <- R - x``
+       (the dual update) and ``out[order] = x - dual``.
 
-    Gathering and scattering apart from the substitution measured 25 % faster with V than doing
-    them on the fly (``benchmarks/bench_splocs.py --solver``).  Unsigned flat indices spare the
-    copies numba's checks for negative indices.
+    ``dual``, of :func:`workspace_shape`, holds an ADMM step's dual variable in the factor's
+    order and the blocks' layout, so that it is only ever read and written in order of memory.
+    Gathering and scattering apart from the substitution measured 25 % faster than doing them
+    on the fly.  Unsigned flat indices spare the copies numba's checks for negative indices.
     """
     wide = np.uint64(width)
 
     @numba.njit(parallel=True, fastmath=True, cache=True)
-    def gather(order, B, V, work):  # pragma: no cover - compiled
+    def gather(order, B, dual, work):  # pragma: no cover - compiled
         n, k = B.shape
-        summed = V.shape[0] > 0
-        b, v = B.reshape(-1), V.reshape(-1)
+        admm = dual.shape[0] > 0
+        b = B.reshape(-1)
         for block in numba.prange(work.shape[0]):
             c0, m = _block_columns(k, block, width)
             y = work[block].reshape(-1)
+            v = dual[block].reshape(-1) if admm else y
             for i in range(n):
                 src, dst = np.uint64(order[i]) * np.uint64(k) + c0, np.uint64(i) * wide
-                if summed:
+                if admm:
                     for c in range(m):
-                        y[dst + c] = b[src + c] + v[src + c]
+                        r = b[src + c] + v[dst + c]
+                        y[dst + c] = r
+                        v[dst + c] = r
                 else:
                     for c in range(m):
                         y[dst + c] = b[src + c]
@@ -159,28 +164,30 @@ def _make_lu_solve(width: int):
                     y[i, c] = acc[c] * d
 
     @numba.njit(parallel=True, fastmath=True, cache=True)
-    def scatter(order, out, work, scale):  # pragma: no cover - compiled
+    def scatter(order, out, work, scale, dual):  # pragma: no cover - compiled
         n, k = out.shape
+        admm = dual.shape[0] > 0
         o = out.reshape(-1)
         for block in numba.prange(work.shape[0]):
             c0, m = _block_columns(k, block, width)
             y = work[block].reshape(-1)
+            v = dual[block].reshape(-1) if admm else y
             for i in range(n):
                 dst, src = np.uint64(order[i]) * np.uint64(k) + c0, np.uint64(i) * wide
-                for c in range(m):
-                    o[dst + c] = scale * y[src + c]
+                if admm:
+                    for c in range(m):
+                        x = scale * y[src + c]
+                        r = v[src + c] - x
+                        v[src + c] = r
+                        o[dst + c] = x - r
+                else:
+                    for c in range(m):
+                        o[dst + c] = scale * y[src + c]
 
     return gather, substitute, scatter
 
 
 _LU_SOLVE = {}  # width -> its three compiled kernels
-
-
-@numba.njit(parallel=True, fastmath=True, cache=True)
-def _residual(b, v, out):  # pragma: no cover - compiled
-    """``v <- b + v - out`` over flat arrays."""
-    for i in numba.prange(v.size):
-        v[i] = (b[i] + v[i]) - out[i]
 
 
 @numba.njit(parallel=True, fastmath=True, cache=True)
@@ -210,24 +217,26 @@ def workspace_shape(n: int, k: int) -> tuple[int, int, int]:
 
 
 def lu_solve(L: sp.csr_matrix, U: sp.csr_matrix, inv_pivots, order, B: np.ndarray, out: np.ndarray,
-             scale: float = 1.0, V: np.ndarray | None = None, work: np.ndarray | None = None) -> None:
-    """``out[order] = scale U^-1 L^-1 R[order]`` with ``R = B``, or ``R = B + V`` and then
-    ``V = R - out`` when V is given (see :func:`_make_lu_solve`).  All arrays C-contiguous float64
-    of one shape; out overlaps neither B nor V.  ``work``, of :func:`workspace_shape`, is scratch
-    space to reuse between calls (allocated if missing or of another shape)."""
+             scale: float = 1.0, dual: np.ndarray | None = None, work: np.ndarray | None = None) -> None:
+    """``out[order] = scale U^-1 L^-1 B[order]``; with ``dual`` (V, of :func:`workspace_shape`),
+    the ADMM step ``D = scale A^-1 (B + V)``, ``V <- B + V - D``, ``out = D - V`` instead (see
+    :func:`_make_lu_solve`).  B and out C-contiguous float64 of one shape, apart.  ``work``, of
+    :func:`workspace_shape`, is scratch space to reuse between calls (allocated if missing or
+    of another shape)."""
     width = block_width(B.shape[1], numba.get_num_threads())
     if width not in _LU_SOLVE:
         _LU_SOLVE[width] = _make_lu_solve(width)
-    if work is None or work.shape != workspace_shape(*B.shape):
-        work = np.empty(workspace_shape(*B.shape))
+    shape = workspace_shape(*B.shape)
+    if work is None or work.shape != shape:
+        work = np.empty(shape)
+    if dual is not None and dual.shape != shape:
+        raise ValueError(f"the dual variable has shape {dual.shape}, not the workspace's {shape}")
     gather, substitute, scatter = _LU_SOLVE[width]
-    V = np.empty((0, 0)) if V is None else V
+    dual = np.empty((0, 0, 0)) if dual is None else dual
     with KERNEL_LOCK:
-        gather(order, B, V, work)
+        gather(order, B, dual, work)
         substitute(L.indptr, L.indices, L.data, U.indptr, U.indices, U.data, inv_pivots, work)
-        scatter(order, out, work, float(scale))
-        if V.shape[0]:  # in order of memory, not of the factor: twice as fast as in the scatter
-            _residual(B.reshape(-1), V.reshape(-1), out.reshape(-1))
+        scatter(order, out, work, float(scale), dual)
 
 
 class SymmetricForm:

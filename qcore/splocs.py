@@ -272,11 +272,13 @@ class _SparseComponents:
         U-step, U = (G + D - V_D (+ E - V_E)) S with the constant G = (2/ρ) Y W*.  U is only
         ever needed as ``X = U + V_D`` (and ``X_E = U + V_E``), the arguments of the proximal
         and Laplacian steps, which read the two parts, never store X and make each dual update
-        ``V = X - D`` in the same pass.  The large matrices live in buffers allocated once per
-        fit (fresh pages cost a fault each on first touch); every step is a GEMM, the sparse
-        solve or one fused pass of :mod:`~qcore.admm_kernels`; the GEMM's rows are split over
-        two threads (:mod:`~qcore.row_threads`).  With the Laplacian, the result is E, so the last
-        iteration skips the D-step: nothing would read its D or V_D.
+        ``V = X - D`` in the same pass.  With the Laplacian, D and V_D only enter the U-step as
+        D - V_D, which the Laplacian step gives whole; V_D stays inside it, in its factor's
+        order.  The large matrices live in buffers allocated once per fit (fresh pages cost a
+        fault each on first touch); every step is a GEMM, the sparse solve or one fused pass of
+        :mod:`~qcore.admm_kernels`; the GEMM's rows are split over two threads
+        (:mod:`~qcore.row_threads`).  With the Laplacian, the result is E, so the last iteration
+        skips the D-step: nothing would read its D or V_D.
         """
         A = self._algebra
         rho = float(self.rho)
@@ -288,27 +290,29 @@ class _SparseComponents:
         G = state["ywt"] * (2.0 / rho)
         step = A.rmul_matrix(inv * rho)
         threshold = state["strength"] / rho
-        T, Unew, D, VD = _buffers(state, U, "T", "U", "D", "VD")
-        if D is not U:  # U may be the last run's result, which lives in D (plain) or E (Laplacian)
-            np.copyto(D, U)
-        VD.fill(0.0)
         if lap is None:
+            T, Unew, D, VD = _buffers(state, U, "T", "U", "D", "VD")
+            if D is not U:  # U may be the last run's result, which lives in D
+                np.copyto(D, U)
+            VD.fill(0.0)
             for _ in range(int(self.n_admm_iter)):
                 kernels.combine(G, D, VD, out=T)
                 row_product(T, step, out=Unew)  # (5.10)
                 norms = kernels.shrink(A.groups(Unew), A.groups(VD), threshold, A.groups(D))  # (5.11) / l1-l2
                 self._record("admm", D, W, state, norms)
             return D
-        E, VE = _buffers(state, U, "E", "VE")
-        if E is not U:
+        T, Unew, P, E, VE = _buffers(state, U, "T", "U", "P", "E", "VE")
+        np.copyto(P, U)  # D - V_D, with D = U and V_D = 0 (kept by the Laplacian step)
+        lap.reset(A.columns(U).shape[1])
+        if E is not U:  # U may be the last run's result, which lives in E
             np.copyto(E, U)
         VE.fill(0.0)
         last = int(self.n_admm_iter) - 1
         for it in range(last + 1):
-            kernels.combine(G, D, VD, E, VE, out=T)
+            kernels.combine(G, E, VE, P, out=T)
             row_product(T, step, out=Unew)  # (5.16) / (5.22)
             if it < last:  # the last D and V_D would only feed an iteration that does not come
-                lap.step(A.columns(Unew), A.columns(VD), A.columns(D))  # (5.18)
+                lap.step(A.columns(Unew), out=A.columns(P))  # (5.18) and V_D's update
             norms = kernels.shrink(A.groups(Unew), A.groups(VE), threshold, A.groups(E))  # (5.19) / (5.23)
             self._record("admm", E, W, state, norms)
         return E

@@ -16,7 +16,8 @@ def arrays():
 def test_combine(arrays):
     D, VD, E, VE, G, _ = arrays
     np.testing.assert_allclose(kernels.combine(G, D, VD), G + D - VD, rtol=1e-14, atol=1e-15)
-    np.testing.assert_allclose(kernels.combine(G, D, VD, E, VE), G + D - VD + E - VE, rtol=1e-14, atol=1e-15)
+    P = D - VD  # with the Laplacian, D - V_D comes whole from its step
+    np.testing.assert_allclose(kernels.combine(G, E, VE, P), G + P + E - VE, rtol=1e-14, atol=1e-15)
 
 
 @pytest.mark.parametrize("group", [3, 4])
@@ -58,7 +59,7 @@ def test_cross_product_matches_matmul(rows):
 def test_buffers_must_be_contiguous(arrays):
     D, VD, E, VE = arrays[:4]
     with pytest.raises(ValueError, match="C-contiguous"):
-        kernels.combine(D, VD, E, VE, D, out=np.empty((7, 4, 12)).T)
+        kernels.combine(D, VD, E, VE, out=np.empty((7, 4, 12)).T)
     with pytest.raises(ValueError, match="C-contiguous"):
         kernels.shrink(D, VD, np.zeros((12, 7)), np.empty((7, 4, 12)).T)
     with pytest.raises(ValueError, match="threshold"):

@@ -61,20 +61,26 @@ def test_solve_into_out_and_in_place():
 
 
 @pytest.mark.parametrize("k", [3, 75, 150, 230])
-def test_solve_sum_solves_the_sum_and_updates_the_dual(k):
-    """out = s A^-1 (B + V) and V <- B + V - out: the Laplacian step (5.18) and its dual update."""
+def test_admm_step_solves_updates_the_dual_and_gives_d_minus_v(k):
+    """Two ADMM steps D = s A^-1 (B + V), V <- B + V - D, out = D - V (the Laplacian step 5.18),
+    the dual V kept by the factor between them, against spsolve."""
     A = _spd()
+    chol = SparseCholesky(A)
     rng = np.random.default_rng(k)
-    B, V = (rng.standard_normal((A.shape[0], k)) for _ in range(2))
-    R = B + V
-    out, dual = np.empty_like(B), V.copy()
-    SparseCholesky(A).solve_sum(B, dual, out, scale=2.5)
-    np.testing.assert_allclose(out, 2.5 * sla.spsolve(A, R), rtol=1e-10, atol=1e-12)
-    np.testing.assert_allclose(dual, R - out, rtol=1e-12, atol=1e-12)
+    V, out = chol.dual_variable(k), np.empty((A.shape[0], k))
+    expected_V = np.zeros((A.shape[0], k))
+    for _ in range(2):
+        B = rng.standard_normal((A.shape[0], k))
+        chol.admm_step(B, V, out, scale=2.5)
+        D = 2.5 * sla.spsolve(A, B + expected_V).reshape(B.shape)
+        expected_V = B + expected_V - D
+        np.testing.assert_allclose(out, D - expected_V, rtol=1e-9, atol=1e-11)
     with pytest.raises(ValueError, match="overlap"):
-        SparseCholesky(A).solve_sum(B, dual, dual)
+        chol.admm_step(out, V, out)
     with pytest.raises(ValueError, match="C-contiguous float64"):
-        SparseCholesky(A).solve_sum(B, dual[:, :1], out)
+        chol.admm_step(B, V, out[:, :1])
+    with pytest.raises(ValueError, match="dual variable"):
+        chol.admm_step(B, np.zeros((1, 2, 3)), out)
 
 
 def test_rejects_matrices_that_are_not_spd():
