@@ -87,7 +87,7 @@ class SparseCholesky:
         return np.zeros(sparse_kernels.workspace_shape(self.shape[0], k))
 
     def admm_step(self, B: np.ndarray, dual: np.ndarray, out: np.ndarray, scale: float = 1.0) -> None:
-        """The ADMM step ``D = scale A^-1 (B + V)``, ``V <- B + V - D``, ``out = D - V`` in one pass.
+        """The ADMM step ``D = scale A^-1 (B + V)``, ``V <- B + V - D``, ``out = D - V``, R = B + V never stored.
 
         The Laplacian step (5.18) with its dual update, giving what the next U-step (5.16) needs.
         V is ``dual``, from :meth:`dual_variable`; B and out are C-contiguous float64 (n, k)

@@ -18,7 +18,7 @@ __all__ = ["LaplacianSolver"]
 
 
 class LaplacianSolver:
-    """Factorization of ``λ1 L + ρ I`` for repeated solves ``ρ (λ1 L + ρ I)^-1 X``."""
+    """Factorization of ``λ1 L + ρ I`` for the repeated ADMM steps ``D = ρ (λ1 L + ρ I)^-1 (U + V_D)``."""
 
     def __init__(self, L, laplacian_weight: float, rho: float):
         n = L.shape[0]
@@ -27,10 +27,6 @@ class LaplacianSolver:
         self._cholesky = SparseCholesky(weighted + self.rho * sp.identity(n, format="csr"))
         self._energy = sparse_kernels.SymmetricForm(weighted)
         self._dual = None
-
-    def solve(self, X: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
-        """ρ (λ1 L + ρ I)^-1 X for a real (n, k) array X (into ``out`` if given)."""
-        return self._cholesky.solve(X, out=out, scale=self.rho)
 
     def reset(self, k: int) -> None:
         """Start an ADMM run on (n, k) columns: the dual variable V_D of (5.18) becomes zero."""

@@ -138,10 +138,6 @@ class RealAlgebra(_GroupOperations):
         return X.reshape(X.shape[0] // 3, -1)
 
     @staticmethod
-    def from_columns(C, m: int) -> np.ndarray:
-        return C.reshape(-1, m)
-
-    @staticmethod
     def components_array(X) -> np.ndarray:
         """(3n, K) -> (K, n, 3)."""
         return X.reshape(X.shape[0] // 3, 3, X.shape[1]).transpose(2, 0, 1).copy()
@@ -311,10 +307,6 @@ class QuaternionAlgebra(_GroupOperations):
     def columns(X) -> np.ndarray:
         """The (n, 4m) array is already one real column per part and component."""
         return X
-
-    @staticmethod
-    def from_columns(C, m: int) -> np.ndarray:
-        return C
 
     @staticmethod
     def components_array(X) -> np.ndarray:

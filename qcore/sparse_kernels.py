@@ -93,6 +93,13 @@ def _block_columns(k, block, width):  # pragma: no cover - compiled
 
 
 @numba.njit(inline="always")
+def _row_offsets(order, i, k, c0, width):  # pragma: no cover - compiled
+    """Where row ``i`` of a block starts: in the (n, k) array (row ``order[i]``, column c0) and
+    in the block's (n, width) scratch (row i), as unsigned flat offsets."""
+    return np.uint64(order[i]) * np.uint64(k) + c0, np.uint64(i) * np.uint64(width)
+
+
+@numba.njit(inline="always")
 def _subtract_row_products(acc, y, i, columns, values, width):  # pragma: no cover - compiled
     """``acc = y[i] - Σ_q values[q] y[columns[q]]``: one row of a triangular solve."""
     for c in range(width):
@@ -123,7 +130,6 @@ def _make_lu_solve(width: int):
     Gathering and scattering apart from the substitution measured 25 % faster than doing them
     on the fly.  Unsigned flat indices spare the copies numba's checks for negative indices.
     """
-    wide = np.uint64(width)
 
     @numba.njit(parallel=True, fastmath=True, cache=True)
     def gather(order, B, dual, work):  # pragma: no cover - compiled
@@ -135,7 +141,7 @@ def _make_lu_solve(width: int):
             y = work[block].reshape(-1)
             v = dual[block].reshape(-1) if admm else y
             for i in range(n):
-                src, dst = np.uint64(order[i]) * np.uint64(k) + c0, np.uint64(i) * wide
+                src, dst = _row_offsets(order, i, k, c0, width)
                 if admm:
                     for c in range(m):
                         r = b[src + c] + v[dst + c]
@@ -144,7 +150,7 @@ def _make_lu_solve(width: int):
                 else:
                     for c in range(m):
                         y[dst + c] = b[src + c]
-                for c in range(m, wide):
+                for c in range(m, np.uint64(width)):
                     y[dst + c] = 0.0
 
     @numba.njit(parallel=True, fastmath=True, cache=True)
@@ -173,7 +179,7 @@ def _make_lu_solve(width: int):
             y = work[block].reshape(-1)
             v = dual[block].reshape(-1) if admm else y
             for i in range(n):
-                dst, src = np.uint64(order[i]) * np.uint64(k) + c0, np.uint64(i) * wide
+                dst, src = _row_offsets(order, i, k, c0, width)
                 if admm:
                     for c in range(m):
                         x = scale * y[src + c]
@@ -223,10 +229,10 @@ def lu_solve(L: sp.csr_matrix, U: sp.csr_matrix, inv_pivots, order, B: np.ndarra
     :func:`_make_lu_solve`).  B and out C-contiguous float64 of one shape, apart.  ``work``, of
     :func:`workspace_shape`, is scratch space to reuse between calls (allocated if missing or
     of another shape)."""
-    width = block_width(B.shape[1], numba.get_num_threads())
+    shape = workspace_shape(*B.shape)
+    width = shape[2]
     if width not in _LU_SOLVE:
         _LU_SOLVE[width] = _make_lu_solve(width)
-    shape = workspace_shape(*B.shape)
     if work is None or work.shape != shape:
         work = np.empty(shape)
     if dual is not None and dual.shape != shape:
