@@ -8,8 +8,12 @@ operation, each of them is a pass through memory; here each group of operations 
   G = (2/ρ) Y W* its constant part (with the Laplacian, ``D - V_D`` comes whole from its step);
 * :func:`shrink` -- the group soft-threshold of (5.11)/(5.19)/(5.23), ``out = (1 - t/|x|)_+ x``
   over each group (the xyz triplet of SPLOCS, the quaternion of QSPLOCS) of ``X = U + V``
-  (the U-step's result and the dual variable), with the dual update ``V = X - out`` and the
-  group norms of ``out`` in the same pass; X is never stored.
+  (the U-step's result and the dual variable), with the dual update ``V = X - out`` in the
+  same pass, X never stored; and, while each row is at hand, the sums that give the recorded
+  objective at ``out`` (data and sparsity terms) without a Gram matrix: with the products
+  ``Y W*`` and ``M = W W*`` of the weight update,
+  ``||Y - X W||^2 = ||Y||^2 - 2 <X, Y W*> + Σ_i <x_i, x_i M>``, and ``x_i M`` (row i times M)
+  sums over the row's nonzero groups only: on horse-gallop with K = 50, 16-36 % of them.
 
 The Laplacian step's counterpart, the sparse solve of ``U + V_D`` with the same dual update,
 is :meth:`~qcore.laplacian_solver.LaplacianSolver.step`; it keeps V_D itself and gives D - V_D.
@@ -39,24 +43,77 @@ def _combine4(g, p, a, b, out):  # pragma: no cover - compiled
         out[i] = g[i] + p[i] + (a[i] - b[i])
 
 
-@numba.njit(parallel=True, fastmath=True, cache=True)
-def _shrink(U, V, threshold, out, norms):  # pragma: no cover - compiled
-    n, g, m = U.shape
-    for i in numba.prange(n):
-        for j in range(m):
-            s = 0.0
-            for p in range(g):
-                x = U[i, p, j] + V[i, p, j]
-                s += x * x
-            norm = np.sqrt(s)
-            factor = 1.0 - threshold[i, j] / max(norm, 1e-300)  # a floor far below any group norm
-            factor = max(factor, 0.0)
-            for p in range(g):
-                x = U[i, p, j] + V[i, p, j]  # the same sum again: no buffer shared by threads
-                v = x * factor
-                out[i, p, j] = v
-                V[i, p, j] = x - v
-            norms[i, j] = factor * norm
+_CHUNKS = 64  # row ranges of the shrink handed to the threads, each with its own scratch row
+
+
+@numba.njit(inline="always")
+def _add_real_product(t, X, i, k, M):  # pragma: no cover - compiled
+    """``t += x_ik M[k]`` for the xyz triplet x_ik and the real (1, K, K) M."""
+    a0, a1, a2 = X[i, 0, k], X[i, 1, k], X[i, 2, k]
+    m = M[0, k]
+    for l in range(m.shape[0]):
+        t[0, l] += a0 * m[l]
+        t[1, l] += a1 * m[l]
+        t[2, l] += a2 * m[l]
+
+
+@numba.njit(inline="always")
+def _add_quaternion_product(t, X, i, k, M):  # pragma: no cover - compiled
+    """``t += a M[k]`` for the quaternion a = x_ik and row k of the quaternion M, parts (4, K, K):
+    (a m)_w = a_w m_w - a_x m_x - a_y m_y - a_z m_z,  (a m)_x = a_w m_x + a_x m_w + a_y m_z - a_z m_y,
+    (a m)_y = a_w m_y - a_x m_z + a_y m_w + a_z m_x,  (a m)_z = a_w m_z + a_x m_y - a_y m_x + a_z m_w."""
+    aw, ax, ay, az = X[i, 0, k], X[i, 1, k], X[i, 2, k], X[i, 3, k]
+    mw, mx, my, mz = M[0, k], M[1, k], M[2, k], M[3, k]
+    for l in range(mw.shape[0]):
+        t[0, l] += aw * mw[l] - ax * mx[l] - ay * my[l] - az * mz[l]
+        t[1, l] += aw * mx[l] + ax * mw[l] + ay * mz[l] - az * my[l]
+        t[2, l] += aw * my[l] - ax * mz[l] + ay * mw[l] + az * mx[l]
+        t[3, l] += aw * mz[l] + ax * my[l] - ay * mx[l] + az * mw[l]
+
+
+def _make_shrink(add_product):
+    """The shrink kernel for one algebra, ``add_product(t, X, i, k, M)`` adding x_ik M[k] to t."""
+
+    @numba.njit(parallel=True, fastmath=True, cache=True)
+    def kernel(U, V, threshold, out, M, YW):  # pragma: no cover - compiled
+        n, g, m = U.shape
+        quadratic, cross, weighted = 0.0, 0.0, 0.0
+        per_chunk = -(-n // _CHUNKS)
+        for chunk in numba.prange(_CHUNKS):
+            t = np.empty((g, m))  # t = x_i M for the row being shrunk
+            q_sum, c_sum, w_sum = 0.0, 0.0, 0.0
+            for i in range(chunk * per_chunk, min(n, (chunk + 1) * per_chunk)):
+                t[:] = 0.0
+                for j in range(m):
+                    s = 0.0
+                    for p in range(g):
+                        x = U[i, p, j] + V[i, p, j]
+                        s += x * x
+                    norm = np.sqrt(s)
+                    factor = 1.0 - threshold[i, j] / max(norm, 1e-300)  # a floor far below any group norm
+                    factor = max(factor, 0.0)
+                    for p in range(g):
+                        x = U[i, p, j] + V[i, p, j]
+                        v = x * factor
+                        out[i, p, j] = v
+                        V[i, p, j] = x - v
+                    if factor > 0.0:  # the objective's sums skip the zero groups
+                        w_sum += threshold[i, j] * factor * norm
+                        add_product(t, out, i, j, M)
+                for p in range(g):
+                    for l in range(m):
+                        q_sum += t[p, l] * out[i, p, l]
+                        c_sum += YW[i, p, l] * out[i, p, l]
+            quadratic += q_sum
+            cross += c_sum
+            weighted += w_sum
+        return quadratic, cross, weighted
+
+    return kernel
+
+
+#: (parts of a group, parts of the small matrix) -> the shrink of that algebra
+_SHRINK = {(3, 1): _make_shrink(_add_real_product), (4, 4): _make_shrink(_add_quaternion_product)}
 
 
 def _flat(*arrays):
@@ -79,18 +136,24 @@ def combine(G, X, V, P=None, out=None) -> np.ndarray:
     return out
 
 
-def shrink(U, V, threshold, out) -> np.ndarray:
-    """Group soft-threshold of ``X = U + V`` (n, g, m) into ``out``, then ``V = X - out``; returns
-    out's group norms (n, m).  X itself is never stored.
+def shrink(U, V, threshold, out, M, YW) -> tuple[float, float, float]:
+    """Group soft-threshold of ``X = U + V`` (n, g, m) into ``out``, then ``V = X - out``; X is
+    never stored.  Returns, at the result ``out``, the three sums the recorded objective needs:
+    ``<out* out, M>``, ``<out, YW>`` and ``Σ_ij threshold_ij ||out_ij||``.
 
     ``threshold`` (n, m) is λ Λ_ij / ρ per group; a group whose norm is at most its threshold
     becomes zero, the others shrink towards zero by the threshold (the proximal operator of the
-    l1/l2 norm of 5.4 and of the quaternion l1 norm of 5.7).
+    l1/l2 norm of 5.4 and of the quaternion l1 norm of 5.7).  ``M`` is the small matrix W W*:
+    (1, m, m) real with xyz groups (g = 3), the (4, m, m) parts of a quaternion matrix with
+    quaternion groups (g = 4); ``YW`` = Y W*, shaped like U.  The quadratic sum is
+    ``Σ_i <out_i, out_i M>`` over the rows, each product over the row's nonzero groups only.
     """
-    _flat(U, V, out)
+    _flat(U, V, out, YW)
     if threshold.shape != (U.shape[0], U.shape[2]):
         raise ValueError(f"threshold must have shape {(U.shape[0], U.shape[2])}, got {threshold.shape}")
-    norms = np.empty(threshold.shape)
+    kernel = _SHRINK.get((U.shape[1], M.shape[0]))
+    if kernel is None or M.shape[1:] != (U.shape[2],) * 2:
+        raise ValueError(f"groups {U.shape} and small matrix parts {M.shape} are neither real nor quaternion")
     with KERNEL_LOCK:
-        _shrink(U, V, np.ascontiguousarray(threshold, dtype=float), out, norms)
-    return norms
+        sums = kernel(U, V, np.ascontiguousarray(threshold, dtype=float), out, np.ascontiguousarray(M, dtype=float), YW)
+    return tuple(float(v) for v in sums)

@@ -26,7 +26,7 @@ from scipy.linalg import blas
 
 from .qfactor import qcho_solve, qcholesky
 from .quaternion import QArray, identity, random_unit_quaternions
-from .row_threads import cross_product
+from .row_threads import cross_product, row_product
 
 __all__ = ["RealAlgebra", "QuaternionAlgebra", "right_representation"]
 
@@ -69,13 +69,13 @@ class RealAlgebra(_GroupOperations):
 
     @staticmethod
     def rmul(X, S):
-        """X S for a big X and a small S."""
-        return X @ S
+        """X S for a big X and a small S (the row halves on two threads)."""
+        return row_product(X, S, np.empty((X.shape[0], S.shape[1])))
 
-    @staticmethod
-    def cross(X, W):
+    @classmethod
+    def cross(cls, X, W):
         """X W^T: (3n, f) x (K, f) -> (3n, K)."""
-        return X @ W.T
+        return cls.rmul(X, W.T)
 
     @staticmethod
     def gram(X, Z=None):
@@ -161,6 +161,11 @@ class RealAlgebra(_GroupOperations):
         return S.T
 
     @staticmethod
+    def small_parts(S) -> np.ndarray:
+        """A small matrix as (1, k, m) real parts, the form :mod:`~qcore.objective_kernels` takes."""
+        return np.ascontiguousarray(S, dtype=float)[None]
+
+    @staticmethod
     def eye(k: int) -> np.ndarray:
         return np.eye(k)
 
@@ -230,8 +235,10 @@ class QuaternionAlgebra(_GroupOperations):
 
     @staticmethod
     def rmul(X, S: QArray):
-        """X S for a big X (n, 4k) and a small quaternion S (k, m): one real GEMM."""
-        return X @ right_representation(S)
+        """X S for a big X (n, 4k) and a small quaternion S (k, m): one real GEMM (the row halves on
+        two threads)."""
+        rho = right_representation(S)
+        return row_product(X, rho, np.empty((X.shape[0], rho.shape[1])))
 
     @classmethod
     def cross(cls, X, W: QArray):
@@ -330,6 +337,11 @@ class QuaternionAlgebra(_GroupOperations):
     @staticmethod
     def adj(S):
         return S.H
+
+    @staticmethod
+    def small_parts(S: QArray) -> np.ndarray:
+        """A small quaternion matrix as its (4, k, m) real parts (w, x, y, z)."""
+        return np.ascontiguousarray(np.stack([S.w, S.x, S.y, S.z]))
 
     @staticmethod
     def eye(k: int) -> QArray:

@@ -43,8 +43,9 @@ INITS = ("greedy", "random")
 
 
 def _support_strengths(distances: np.ndarray, d_min: float, d_max: float, lam: float) -> np.ndarray:
-    """Λ_ij of (5.5) from geodesic distances (K, n): λ · clip((d - d_min) / (d_max - d_min), 0, 1), as (n, K)."""
-    return lam * np.clip((distances.T - d_min) / (d_max - d_min), 0.0, 1.0)
+    """Λ_ij of (5.5) from geodesic distances (K, n): λ · clip((d - d_min) / (d_max - d_min), 0, 1), as a
+    C-contiguous (n, K) array, the layout of the group norms it weighs in every ADMM iteration."""
+    return np.ascontiguousarray(lam * np.clip((distances.T - d_min) / (d_max - d_min), 0.0, 1.0))
 
 
 def _buffers(state: dict, like: np.ndarray, *names: str) -> list[np.ndarray]:
@@ -165,26 +166,36 @@ class _SparseComponents:
         return v[self.rest_shape].astype(float)
 
     # ------------------------------------------------------------------ objective
-    def _terms(self, X, state, norms=None) -> dict:
-        """Data, sparsity and Laplacian terms of the objective at components X (weights in state).
+    def _terms(self, X, W, state, sums=None, products=None) -> dict:
+        """Data, sparsity and Laplacian terms of the objective at components X and weights W.
 
         The data term ||Y - X W||^2 = ||Y||^2 - 2 <X, Y W*> + <X* X, W W*> uses the products
-        Y W* and W W* made once per weight update; ``norms`` are X's group norms if known.
+        Y W* and W W* made once per weight update.  ``sums`` are ``(<X* X, W W*>, <X, Y W*>,
+        Σ Λ_ij ||x_ij|| / ρ)`` when the shrink that made X gave them (:func:`~qcore.admm_kernels.shrink`);
+        ``products`` are ``(X* X, X* Y)`` when the weight update made them, and then
+        ``<X, Y W*> = <X* Y, W>`` needs no big product either.
         """
         A = self._algebra
-        data = state["yy"] - 2.0 * A.inner(X, state["ywt"]) + A.inner(A.gram(X), state["wwt"])
-        norms = A.norms(X) if norms is None else norms
-        sparsity = float(np.vdot(state["strength"], norms))
+        if sums is not None:
+            quadratic, cross, sparsity = sums[0], sums[1], sums[2] * float(self.rho)
+        else:
+            if products is not None:
+                quadratic, cross = A.inner(products[0], state["wwt"]), A.inner(products[1], W)
+            else:
+                quadratic, cross = A.inner(A.gram(X), state["wwt"]), A.inner(X, state["ywt"])
+            sparsity = float(np.vdot(state["strength"], A.norms(X)))
+        data = state["yy"] - 2.0 * cross + quadratic
         lap = state["lap_solver"].energy(A.columns(X)) if state["lap_solver"] is not None else 0.0
         return {"data": max(float(data), 0.0), "sparsity": sparsity, "laplacian": lap}
 
-    def _record(self, phase: str, X, W, state, norms=None):
-        """Append the objective at (X, W) to ``history_`` and report progress."""
+    def _record(self, phase: str, X, W, state, sums=None, products=None):
+        """Append the objective at (X, W) to ``history_`` and report progress (``sums`` and
+        ``products`` as for :meth:`_terms`)."""
         A = self._algebra
         if phase != "admm":  # a new W: refresh the products the data term needs
             state["ywt"] = A.cross(state["Y"], W)
             state["wwt"] = W @ A.adj(W)
-        t = self._terms(X, state, norms)
+        t = self._terms(X, W, state, sums, products)
         t["total"] = t["data"] + t["sparsity"] + t["laplacian"]
         t["iteration"] = len(self.history_)
         t["outer"] = state["outer"]
@@ -230,7 +241,8 @@ class _SparseComponents:
     def _update_weights(self, Y, U, W):
         """Block-coordinate descent on the rows of W (least squares) with max|w_k| = 1 (5.2).
 
-        Uses G = U* U and P = U* Y, so one sweep costs O(K^2 f) after two products.
+        Uses G = U* U and P = U* Y, so one sweep costs O(K^2 f) after two products; returns the
+        new W and (G, P), which also give the data term at (U, W).
         """
         A = self._algebra
         G = A.gram(U)
@@ -245,7 +257,7 @@ class _SparseComponents:
             w = (P[k : k + 1] - G[k : k + 1] @ W + W[k : k + 1] * gkk) / gkk
             peak = float(A.modulus(w).max())
             W[k : k + 1] = w / peak if peak > 0 else w
-        return W
+        return W, (G, P)
 
     def _final_weights(self, Y, U):
         """Least-squares weights (5.26) for the final components, each row scaled to max|w_k| = 1
@@ -290,6 +302,7 @@ class _SparseComponents:
         G = state["ywt"] * (2.0 / rho)
         step = A.rmul_matrix(inv * rho)
         threshold = state["strength"] / rho
+        objective = (A.small_parts(state["wwt"]), A.groups(state["ywt"]))  # for the recorded objective's sums
         if lap is None:
             T, Unew, D, VD = _buffers(state, U, "T", "U", "D", "VD")
             if D is not U:  # U may be the last run's result, which lives in D
@@ -298,8 +311,8 @@ class _SparseComponents:
             for _ in range(int(self.n_admm_iter)):
                 kernels.combine(G, D, VD, out=T)
                 row_product(T, step, out=Unew)  # (5.10)
-                norms = kernels.shrink(A.groups(Unew), A.groups(VD), threshold, A.groups(D))  # (5.11) / l1-l2
-                self._record("admm", D, W, state, norms)
+                sums = kernels.shrink(A.groups(Unew), A.groups(VD), threshold, A.groups(D), *objective)  # (5.11) / l1-l2
+                self._record("admm", D, W, state, sums)
             return D
         T, Unew, P, E, VE = _buffers(state, U, "T", "U", "P", "E", "VE")
         np.copyto(P, U)  # D - V_D, with D = U and V_D = 0 (kept by the Laplacian step)
@@ -313,8 +326,8 @@ class _SparseComponents:
             row_product(T, step, out=Unew)  # (5.16) / (5.22)
             if it < last:  # the last D and V_D would only feed an iteration that does not come
                 lap.step(A.columns(Unew), out=A.columns(P))  # (5.18) and V_D's update
-            norms = kernels.shrink(A.groups(Unew), A.groups(VE), threshold, A.groups(E))  # (5.19) / (5.23)
-            self._record("admm", E, W, state, norms)
+            sums = kernels.shrink(A.groups(Unew), A.groups(VE), threshold, A.groups(E), *objective)  # (5.19) / (5.23)
+            self._record("admm", E, W, state, sums)
         return E
 
     # ------------------------------------------------------------------ fit
@@ -390,10 +403,10 @@ class _SparseComponents:
         self._record("init", U, W, state)
         for it in range(int(self.n_iter)):
             state["outer"] = it + 1
-            W = self._update_weights(Y, U, W)
+            W, products = self._update_weights(Y, U, W)
             if self.support_maps:
                 centres = self._update_strengths(U, geo, state, centres)
-            self._record("weights", U, W, state)
+            self._record("weights", U, W, state, products=products)
             U = self._admm(U, W, state)
         U, W = self._final_weights(Y, U)
         self._record("final", U, W, state)

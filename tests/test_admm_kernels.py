@@ -5,6 +5,7 @@ import pytest
 
 from qcore import admm_kernels as kernels
 from qcore.row_threads import cross_product, row_product
+from qcore.sparse_algebra import QuaternionAlgebra, RealAlgebra
 
 
 @pytest.fixture
@@ -20,6 +21,15 @@ def test_combine(arrays):
     np.testing.assert_allclose(kernels.combine(G, E, VE, P), G + P + E - VE, rtol=1e-14, atol=1e-15)
 
 
+def _objective_inputs(group, n, m, rng):
+    """W W* as the shrink takes it, Y W*, and the algebra that gives the reference sums."""
+    A = RealAlgebra() if group == 3 else QuaternionAlgebra()
+    W = A.small_random(m, 6, rng)
+    Y = A.random(n, 6, rng)
+    M = W @ A.adj(W)
+    return A, M, A.small_parts(M), A.groups(A.cross(Y, W)).copy()
+
+
 @pytest.mark.parametrize("group", [3, 4])
 def test_shrink_is_the_group_soft_threshold(group):
     """out = prox(X) and V <- X - out for X = U + V, X never stored."""
@@ -31,13 +41,31 @@ def test_shrink_is_the_group_soft_threshold(group):
     norms = np.linalg.norm(X, axis=1)
     expected = X * np.maximum(1.0 - threshold / np.maximum(norms, 1e-300), 0.0)[:, None, :]
     out, dual = np.empty_like(X), V.copy()
-    got_norms = kernels.shrink(U, dual, threshold, out)
+    kernels.shrink(U, dual, threshold, out, *_objective_inputs(group, 30, 5, rng)[2:])
     np.testing.assert_allclose(out, expected, rtol=1e-13, atol=1e-15)
     np.testing.assert_allclose(dual, X - expected, rtol=1e-13, atol=1e-15)
-    np.testing.assert_allclose(got_norms, np.linalg.norm(expected, axis=1), rtol=1e-13, atol=1e-15)
     small = norms <= threshold
     assert np.all(out.transpose(0, 2, 1)[small] == 0.0)
     assert np.all(out.transpose(0, 2, 1)[~small] != 0.0)
+
+
+@pytest.mark.parametrize("group", [3, 4])
+@pytest.mark.parametrize("rows", [1, 30, 1000])
+def test_shrink_gives_the_objective_sums_at_its_result(group, rows):
+    """<X* X, W W*>, <X, Y W*> and Σ t_ij ||x_ij|| at the shrunk X, against the Gram matrix of
+    the algebra: the quadratic sum goes over each row's nonzero groups only."""
+    rng = np.random.default_rng(rows + group)
+    m = 7
+    U, V = (rng.standard_normal((rows, group, m)) for _ in range(2))
+    threshold = rng.uniform(0.0, 2.5, size=(rows, m))  # most groups become zero, not all
+    A, M, parts, YW = _objective_inputs(group, rows, m, rng)
+    out = np.empty_like(U)
+    quadratic, cross, weighted = kernels.shrink(U, V, threshold, out, parts, YW)
+    X = out.reshape(-1, m) if group == 3 else out.reshape(rows, group * m)  # the algebra's layout
+    assert 0 < np.count_nonzero(A.norms(X)) < A.norms(X).size or rows == 1
+    np.testing.assert_allclose(quadratic, A.inner(A.gram(X), M), rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(cross, float(np.vdot(out, YW)), rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(weighted, float(np.vdot(threshold, A.norms(X))), rtol=1e-12, atol=1e-12)
 
 
 @pytest.mark.parametrize("rows", [1, 2, 3, 101, 200_001])
@@ -61,6 +89,8 @@ def test_buffers_must_be_contiguous(arrays):
     with pytest.raises(ValueError, match="C-contiguous"):
         kernels.combine(D, VD, E, VE, out=np.empty((7, 4, 12)).T)
     with pytest.raises(ValueError, match="C-contiguous"):
-        kernels.shrink(D, VD, np.zeros((12, 7)), np.empty((7, 4, 12)).T)
+        kernels.shrink(D, VD, np.zeros((12, 7)), np.empty((7, 4, 12)).T, np.zeros((4, 7, 7)), E)
     with pytest.raises(ValueError, match="threshold"):
-        kernels.shrink(D, VD, np.zeros((12, 4)), VE)
+        kernels.shrink(D, VD, np.zeros((12, 4)), VE, np.zeros((4, 7, 7)), E)
+    with pytest.raises(ValueError, match="neither real nor quaternion"):
+        kernels.shrink(D, VD, np.zeros((12, 7)), VE, np.zeros((1, 7, 7)), E)

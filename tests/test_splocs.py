@@ -208,7 +208,7 @@ def test_admm_matches_a_direct_transcription_of_algorithms_4_and_5(planted, lapl
     rng = np.random.default_rng(4)
     Y = (v - v[0]).reshape(f, -1).T.copy()  # (3n, f), rows vertex-major xyz
     U0, W = rng.standard_normal((3 * n, K)), rng.uniform(-1, 1, (K, f))
-    strength = rng.uniform(0.5, 2.0, (n, K))
+    strength = rng.uniform(0.02, 0.2, (n, K))  # groups of several components at a vertex survive the prox
     L = cotangent_laplacian(v[0], faces)
 
     model = SPLOCS(K, rho=rho, n_admm_iter=iterations, laplacian=laplacian)
@@ -240,6 +240,16 @@ def test_admm_matches_a_direct_transcription_of_algorithms_4_and_5(planted, lapl
             VD, VE = VD + U - D, VE + U - E
     expected = D if A_lap is None else E
     np.testing.assert_allclose(got, expected, rtol=1e-9, atol=1e-11 * np.abs(expected).max())
+    # the history records the objective at the iterate, from the shrink's sums
+    norms = np.linalg.norm(expected.reshape(n, 3, K), axis=1)
+    C = expected.reshape(n, 3 * K)
+    lap = 0.0 if A_lap is None else 0.5 * laplacian * float(np.vdot(C, L @ C))
+    objective = [((Y - expected @ W) ** 2).sum(), (strength * norms).sum(), lap]
+    last = model.history_[-1]
+    assert last["phase"] == "admm"
+    np.testing.assert_allclose([last["data"], last["sparsity"], last["laplacian"]], objective, rtol=1e-9)
+    explained = state["yy"] - objective[0]  # 2 <X, Y W*> - <X* X, W W*>, small next to ||Y||^2 here
+    np.testing.assert_allclose(state["yy"] - last["data"], explained, rtol=1e-8)
 
 
 def test_quaternion_admm_matches_a_direct_transcription_of_algorithm_6(planted):
@@ -258,7 +268,7 @@ def test_quaternion_admm_matches_a_direct_transcription_of_algorithm_6(planted):
     Yq = pure((v - v[0]).transpose(1, 0, 2))  # (n, f) pure quaternions
     Wq = random_unit_quaternions((K, f), rng)
     Uq = QArray.from_components(*rng.standard_normal((4, n, K)))
-    strength = rng.uniform(0.5, 2.0, (n, K))
+    strength = rng.uniform(0.02, 0.2, (n, K))  # groups of several components at a vertex survive the prox
     L = cotangent_laplacian(v[0], faces)
 
     def real(q):  # the estimator's (n, 4K) layout: the four parts side by side
@@ -292,3 +302,34 @@ def test_quaternion_admm_matches_a_direct_transcription_of_algorithm_6(planted):
         E = prox(U + VE)
         VD, VE = VD + U - D, VE + U - E
     np.testing.assert_allclose(real(got), real(E), rtol=1e-9, atol=1e-11 * np.abs(real(E)).max())
+    # the history records the objective at the iterate, from the shrink's sums
+    C = real(E)
+    objective = [(Yq - E @ Wq).norm2().sum(), (strength * abs(E)).sum(), 0.5 * lam1 * float(np.vdot(C, L @ C))]
+    last = model.history_[-1]
+    assert last["phase"] == "admm"
+    np.testing.assert_allclose([last["data"], last["sparsity"], last["laplacian"]], objective, rtol=1e-9)
+    explained = state["yy"] - objective[0]  # 2 <X, Y W*> - <X* X, W W*>, small next to ||Y||^2 here
+    np.testing.assert_allclose(state["yy"] - last["data"], explained, rtol=1e-8)
+
+
+@pytest.mark.parametrize("cls", [SPLOCS, QSPLOCS])
+def test_weight_update_products_give_the_same_objective(planted, cls):
+    """After a weight update the data term comes from its U* U and U* Y (<U, Y W*> = <U* Y, W>),
+    not from products of the big matrices: both ways agree."""
+    v, faces, _ = planted
+    model = cls(3, random_state=1)
+    A = model._algebra
+    rng = np.random.default_rng(2)
+    n = v.shape[1]
+    Y = A.data((v - v[0]) * 3.0)
+    U, W = A.random(n, 3, rng), A.small_random(3, v.shape[0], rng)
+    state = {"Y": Y, "yy": A.inner(Y, Y), "progress": None, "outer": 1, "total_steps": 1,
+             "strength": rng.uniform(0.5, 2.0, (n, 3)), "lap_solver": None}
+    model.history_ = []
+    W, products = model._update_weights(Y, U, W)
+    model._record("weights", U, W, state, products=products)
+    model._record("weights", U, W, state)
+    with_products, direct = model.history_
+    for term in ("data", "sparsity", "total"):
+        np.testing.assert_allclose(with_products[term], direct[term], rtol=1e-10)
+    assert direct["data"] > 0.01 * state["yy"]  # a real fit residual, not a cancellation
