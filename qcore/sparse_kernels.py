@@ -53,7 +53,11 @@ def block_width(k: int, threads: int) -> int:
     :data:`MAX_BLOCK_COLUMNS` allows, in a multiple of the thread count so that no thread waits on
     another's extra block (150 columns as 2 blocks of 75 measured 20-35 % faster than 5 of 32 on
     horse-gallop; the block is padded to 80).  A width between 16 and 48 becomes 48: 50 columns
-    (the support maps' geodesics) then take 2.3 ms as 48 + 2 instead of 3.8 ms as 2 x 25."""
+    (the support maps' geodesics) then take 2.3 ms as 48 + 2 instead of 3.8 ms as 2 x 25.  A
+    single column is a block of its own width, 1: 0.35 ms instead of 0.85 ms padded to 8 (the
+    greedy initialization's geodesics, one centre at a time)."""
+    if k == 1:
+        return 1
     blocks = threads * -(-k // (threads * MAX_BLOCK_COLUMNS))
     per_block = -(-k // blocks)
     width = LANES * -(-per_block // LANES)

@@ -123,13 +123,13 @@ def test_concurrent_solves_from_threads_are_correct():
         np.testing.assert_allclose(x, sla.spsolve(A, B), rtol=1e-10, atol=1e-12)
 
 
-@pytest.mark.parametrize("k, threads, width", [(1, 2, 8), (150, 2, 80), (200, 2, 104), (201, 2, 104), (150, 1, 80),
+@pytest.mark.parametrize("k, threads, width", [(1, 2, 1), (2, 2, 8), (150, 2, 80), (200, 2, 104), (201, 2, 104), (150, 1, 80),
                                               (300, 2, 80), (7, 4, 8), (25, 2, 16), (50, 2, 48), (36, 2, 48)])
 def test_block_width_shares_the_columns_evenly(k, threads, width):
     """Whole vector registers, as few blocks as fit, then a multiple of the threads; no width
-    in the slow range between 16 and 48."""
+    in the slow range between 16 and 48; one column alone is a block of width 1."""
     assert sparse_kernels.block_width(k, threads) == width
     blocks = -(-k // width)
-    assert width % sparse_kernels.LANES == 0 and width <= sparse_kernels.MAX_BLOCK_COLUMNS
+    assert (width % sparse_kernels.LANES == 0 or k == width == 1) and width <= sparse_kernels.MAX_BLOCK_COLUMNS
     assert not 2 * sparse_kernels.LANES < width < sparse_kernels.NARROWEST_WIDE_BLOCK
-    assert blocks % threads == 0 or width in (sparse_kernels.LANES, sparse_kernels.NARROWEST_WIDE_BLOCK)
+    assert blocks % threads == 0 or width in (1, sparse_kernels.LANES, sparse_kernels.NARROWEST_WIDE_BLOCK)
