@@ -43,6 +43,10 @@ def _combine4(g, p, a, b, out):  # pragma: no cover - compiled
         out[i] = g[i] + p[i] + (a[i] - b[i])
 
 
+#: above this fraction of nonzero groups the Gram matrix (two GEMMs) gives <X* X, W W*> faster
+#: than the shrink's products over the nonzero groups (on horse-gallop with K = 50)
+MAX_SPARSE_FRACTION = 0.4
+
 _CHUNKS = 64  # row ranges of the shrink handed to the threads, each with its own scratch row
 
 
@@ -75,13 +79,13 @@ def _make_shrink(add_product):
     """The shrink kernel for one algebra, ``add_product(t, X, i, k, M)`` adding x_ik M[k] to t."""
 
     @numba.njit(parallel=True, fastmath=True, cache=True)
-    def kernel(U, V, threshold, out, M, YW):  # pragma: no cover - compiled
+    def kernel(U, V, threshold, out, M, YW, with_quadratic):  # pragma: no cover - compiled
         n, g, m = U.shape
-        quadratic, cross, weighted = 0.0, 0.0, 0.0
+        quadratic, cross, weighted, nonzero = 0.0, 0.0, 0.0, 0
         per_chunk = -(-n // _CHUNKS)
         for chunk in numba.prange(_CHUNKS):
             t = np.empty((g, m))  # t = x_i M for the row being shrunk
-            q_sum, c_sum, w_sum = 0.0, 0.0, 0.0
+            q_sum, c_sum, w_sum, nz = 0.0, 0.0, 0.0, 0
             for i in range(chunk * per_chunk, min(n, (chunk + 1) * per_chunk)):
                 t[:] = 0.0
                 for j in range(m):
@@ -98,8 +102,10 @@ def _make_shrink(add_product):
                         out[i, p, j] = v
                         V[i, p, j] = x - v
                     if factor > 0.0:  # the objective's sums skip the zero groups
+                        nz += 1
                         w_sum += threshold[i, j] * factor * norm
-                        add_product(t, out, i, j, M)
+                        if with_quadratic:
+                            add_product(t, out, i, j, M)
                 for p in range(g):
                     for l in range(m):
                         q_sum += t[p, l] * out[i, p, l]
@@ -107,7 +113,8 @@ def _make_shrink(add_product):
             quadratic += q_sum
             cross += c_sum
             weighted += w_sum
-        return quadratic, cross, weighted
+            nonzero += nz
+        return quadratic, cross, weighted, nonzero
 
     return kernel
 
@@ -136,17 +143,20 @@ def combine(G, X, V, P=None, out=None) -> np.ndarray:
     return out
 
 
-def shrink(U, V, threshold, out, M, YW) -> tuple[float, float, float]:
+def shrink(U, V, threshold, out, M, YW, quadratic=True) -> tuple[float, float, float, float]:
     """Group soft-threshold of ``X = U + V`` (n, g, m) into ``out``, then ``V = X - out``; X is
-    never stored.  Returns, at the result ``out``, the three sums the recorded objective needs:
-    ``<out* out, M>``, ``<out, YW>`` and ``Σ_ij threshold_ij ||out_ij||``.
+    never stored.  Returns, at the result ``out``, the sums the recorded objective needs,
+    ``<out* out, M>`` (NaN when ``quadratic`` is false), ``<out, YW>`` and
+    ``Σ_ij threshold_ij ||out_ij||``, and the fraction of out's groups that are nonzero.
 
     ``threshold`` (n, m) is λ Λ_ij / ρ per group; a group whose norm is at most its threshold
     becomes zero, the others shrink towards zero by the threshold (the proximal operator of the
     l1/l2 norm of 5.4 and of the quaternion l1 norm of 5.7).  ``M`` is the small matrix W W*:
     (1, m, m) real with xyz groups (g = 3), the (4, m, m) parts of a quaternion matrix with
     quaternion groups (g = 4); ``YW`` = Y W*, shaped like U.  The quadratic sum is
-    ``Σ_i <out_i, out_i M>`` over the rows, each product over the row's nonzero groups only.
+    ``Σ_i <out_i, out_i M>`` over the rows, each product over the row's nonzero groups only;
+    with more than :data:`MAX_SPARSE_FRACTION` of the groups nonzero, the Gram matrix of out
+    (two GEMMs) is the faster way to it, and ``quadratic=False`` skips it here.
     """
     _flat(U, V, out, YW)
     if threshold.shape != (U.shape[0], U.shape[2]):
@@ -155,5 +165,6 @@ def shrink(U, V, threshold, out, M, YW) -> tuple[float, float, float]:
     if kernel is None or M.shape[1:] != (U.shape[2],) * 2:
         raise ValueError(f"groups {U.shape} and small matrix parts {M.shape} are neither real nor quaternion")
     with KERNEL_LOCK:
-        sums = kernel(U, V, np.ascontiguousarray(threshold, dtype=float), out, np.ascontiguousarray(M, dtype=float), YW)
-    return tuple(float(v) for v in sums)
+        q, cross, weighted, nonzero = kernel(U, V, np.ascontiguousarray(threshold, dtype=float), out,
+                                             np.ascontiguousarray(M, dtype=float), YW, bool(quadratic))
+    return (float(q) if quadratic else float("nan")), float(cross), float(weighted), nonzero / max(threshold.size, 1)

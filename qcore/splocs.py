@@ -172,12 +172,15 @@ class _SparseComponents:
         The data term ||Y - X W||^2 = ||Y||^2 - 2 <X, Y W*> + <X* X, W W*> uses the products
         Y W* and W W* made once per weight update.  ``sums`` are ``(<X* X, W W*>, <X, Y W*>,
         Σ Λ_ij ||x_ij|| / ρ)`` when the shrink that made X gave them (:func:`~qcore.admm_kernels.shrink`);
+        the first is NaN when the shrink left it to the Gram matrix (too few zero groups).
         ``products`` are ``(X* X, X* Y)`` when the weight update made them, and then
         ``<X, Y W*> = <X* Y, W>`` needs no big product either.
         """
         A = self._algebra
         if sums is not None:
             quadratic, cross, sparsity = sums[0], sums[1], sums[2] * float(self.rho)
+            if np.isnan(quadratic):
+                quadratic = A.inner(A.gram(X), state["wwt"])
         else:
             if products is not None:
                 quadratic, cross = A.inner(products[0], state["wwt"]), A.inner(products[1], W)
@@ -311,7 +314,9 @@ class _SparseComponents:
             for _ in range(int(self.n_admm_iter)):
                 kernels.combine(G, D, VD, out=T)
                 row_product(T, step, out=Unew)  # (5.10)
-                sums = kernels.shrink(A.groups(Unew), A.groups(VD), threshold, A.groups(D), *objective)  # (5.11) / l1-l2
+                sums = kernels.shrink(A.groups(Unew), A.groups(VD), threshold, A.groups(D), *objective,
+                                      quadratic=state["sparse_objective"])  # (5.11) / l1-l2
+                state["sparse_objective"] = sums[3] <= kernels.MAX_SPARSE_FRACTION
                 self._record("admm", D, W, state, sums)
             return D
         T, Unew, P, E, VE = _buffers(state, U, "T", "U", "P", "E", "VE")
@@ -326,7 +331,9 @@ class _SparseComponents:
             row_product(T, step, out=Unew)  # (5.16) / (5.22)
             if it < last:  # the last D and V_D would only feed an iteration that does not come
                 lap.step(A.columns(Unew), out=A.columns(P))  # (5.18) and V_D's update
-            sums = kernels.shrink(A.groups(Unew), A.groups(VE), threshold, A.groups(E), *objective)  # (5.19) / (5.23)
+            sums = kernels.shrink(A.groups(Unew), A.groups(VE), threshold, A.groups(E), *objective,
+                                  quadratic=state["sparse_objective"])  # (5.19) / (5.23)
+            state["sparse_objective"] = sums[3] <= kernels.MAX_SPARSE_FRACTION
             self._record("admm", E, W, state, sums)
         return E
 
@@ -365,6 +372,7 @@ class _SparseComponents:
         state = {
             "Y": Y, "yy": A.inner(Y, Y), "progress": progress, "outer": 0,
             "lap_solver": None,
+            "sparse_objective": True,  # the shrink's results are sparse enough for its own products
             "strength": np.full((n, K), float(self.sparsity)),
             "total_steps": int(self.n_iter) * (int(self.n_admm_iter) + 1) + 2,
         }

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from qcore import QArray
+from qcore import QArray, admm_kernels
 from qcore.evaluation import error_curve
 from qcore.methods import SPARSE_METHODS, make_estimator
 from qcore.operators import cotangent_laplacian
@@ -194,7 +194,7 @@ def test_error_curve_from_small_matrices_matches_reconstructions(fitted, planted
 
 
 @pytest.mark.parametrize("laplacian", [None, 2.5])
-def test_admm_matches_a_direct_transcription_of_algorithms_4_and_5(planted, laplacian):
+def test_admm_matches_a_direct_transcription_of_algorithms_4_and_5(planted, laplacian, monkeypatch):
     """The fused, buffered ADMM on the components gives what Algorithm 4 (plain) or 5 (with the
     Laplacian) give written out step by step with numpy and SciPy's sparse solve."""
     import scipy.sparse as sp
@@ -215,7 +215,7 @@ def test_admm_matches_a_direct_transcription_of_algorithms_4_and_5(planted, lapl
     model.history_ = []
     state = {"Y": Y, "yy": float(np.vdot(Y, Y)), "progress": None, "outer": 1, "total_steps": 1,
              "strength": strength, "ywt": Y @ W.T, "wwt": W @ W.T,
-             "lap_solver": None if laplacian is None else LaplacianSolver(L, laplacian, rho)}
+             "lap_solver": None if laplacian is None else LaplacianSolver(L, laplacian, rho), "sparse_objective": True}
     got = model._admm(U0.copy(), W, state).copy()
     again = model._admm(U0.copy(), W, state)  # a second run in the same (reused) buffers
     np.testing.assert_array_equal(again, got)
@@ -250,6 +250,13 @@ def test_admm_matches_a_direct_transcription_of_algorithms_4_and_5(planted, lapl
     np.testing.assert_allclose([last["data"], last["sparsity"], last["laplacian"]], objective, rtol=1e-9)
     explained = state["yy"] - objective[0]  # 2 <X, Y W*> - <X* X, W W*>, small next to ||Y||^2 here
     np.testing.assert_allclose(state["yy"] - last["data"], explained, rtol=1e-8)
+    # with too few zero groups the quadratic term comes from the Gram matrix instead: the same
+    monkeypatch.setattr(admm_kernels, "MAX_SPARSE_FRACTION", -1.0)  # every shrink's result counts as dense
+    state["sparse_objective"] = False
+    model._admm(U0.copy(), W, state)
+    assert state["sparse_objective"] is False
+    dense = model.history_[-1]
+    np.testing.assert_allclose(state["yy"] - dense["data"], explained, rtol=1e-8)
 
 
 def test_quaternion_admm_matches_a_direct_transcription_of_algorithm_6(planted):
@@ -282,7 +289,7 @@ def test_quaternion_admm_matches_a_direct_transcription_of_algorithm_6(planted):
     Y = real(Yq)
     state = {"Y": Y, "yy": float(np.vdot(Y, Y)), "progress": None, "outer": 1, "total_steps": 1,
              "strength": strength, "ywt": real(Yq @ Wq.H), "wwt": Wq @ Wq.H,
-             "lap_solver": LaplacianSolver(L, lam1, rho)}
+             "lap_solver": LaplacianSolver(L, lam1, rho), "sparse_objective": True}
     got = quaternion(model._admm(real(Uq), Wq, state))
 
     chi = complex_adjoint(Wq @ Wq.H * 2.0 + QArray(2 * rho * np.eye(K, dtype=complex)))
@@ -324,7 +331,7 @@ def test_weight_update_products_give_the_same_objective(planted, cls):
     Y = A.data((v - v[0]) * 3.0)
     U, W = A.random(n, 3, rng), A.small_random(3, v.shape[0], rng)
     state = {"Y": Y, "yy": A.inner(Y, Y), "progress": None, "outer": 1, "total_steps": 1,
-             "strength": rng.uniform(0.5, 2.0, (n, 3)), "lap_solver": None}
+             "strength": rng.uniform(0.5, 2.0, (n, 3)), "lap_solver": None, "sparse_objective": True}
     model.history_ = []
     W, products = model._update_weights(Y, U, W)
     model._record("weights", U, W, state, products=products)
