@@ -25,6 +25,7 @@ import numpy as np
 import scipy.sparse as sp
 from numba import types
 from numba.core import cgutils
+from llvmlite import ir
 from numba.extending import intrinsic
 
 __all__ = ["lu_solve", "workspace_shape", "SymmetricForm", "csr64", "KERNEL_LOCK"]
@@ -89,6 +90,27 @@ def _stack_doubles(typingctx, size):  # pragma: no cover - compiled
     return types.CPointer(types.float64)(size), codegen
 
 
+#: rows ahead of the one being written that the scatter asks the cache for
+PREFETCH_ROWS = 8
+
+
+@intrinsic
+def _prefetch_for_write(typingctx, array, offset):  # pragma: no cover - compiled
+    """Ask the cache for the line holding flat element ``offset`` of ``array``, to be written soon
+    (``llvm.prefetch``, write, high locality): no effect on results."""
+
+    def codegen(context, builder, signature, args):
+        data = context.make_array(signature.args[0])(context, builder, value=args[0]).data
+        byte_pointer = ir.IntType(8).as_pointer()
+        prefetch = cgutils.get_or_insert_function(
+            builder.module, ir.FunctionType(ir.VoidType(), [byte_pointer] + [ir.IntType(32)] * 3), "llvm.prefetch.p0i8")
+        flags = [ir.Constant(ir.IntType(32), v) for v in (1, 3, 1)]  # write, keep in all levels, data
+        builder.call(prefetch, [builder.bitcast(builder.gep(data, [args[1]]), byte_pointer)] + flags)
+        return context.get_dummy_value()
+
+    return types.void(array, offset), codegen
+
+
 @numba.njit(inline="always")
 def _block_columns(k, block, width):  # pragma: no cover - compiled
     """First column and number of columns of block ``block`` (of ``width`` columns) out of k, unsigned."""
@@ -132,7 +154,10 @@ def _make_lu_solve(width: int):
     ``dual``, of :func:`workspace_shape`, holds an ADMM step's dual variable in the factor's
     order and the blocks' layout, so that it is only ever read and written in order of memory.
     Gathering and scattering apart from the substitution measured 25 % faster than doing them
-    on the fly.  Unsigned flat indices spare the copies numba's checks for negative indices.
+    on the fly.  The scatter asks the cache for the rows of ``out`` it will write
+    :data:`PREFETCH_ROWS` rows ahead: they come in the factor's order, scattered over ``out``
+    (150 columns: 0.9 instead of 1.3 ms).  Unsigned flat indices spare the copies numba's checks
+    for negative indices.
     """
 
     @numba.njit(parallel=True, fastmath=True, cache=True)
@@ -184,6 +209,10 @@ def _make_lu_solve(width: int):
             v = dual[block].reshape(-1) if admm else y
             for i in range(n):
                 dst, src = _row_offsets(order, i, k, c0, width)
+                if i + PREFETCH_ROWS < n:  # the rows of out are written in the factor's order, scattered
+                    ahead = np.uint64(order[i + PREFETCH_ROWS]) * np.uint64(k) + c0
+                    for c in range(0, m, np.uint64(LANES)):
+                        _prefetch_for_write(o, ahead + c)
                 if admm:
                     for c in range(m):
                         x = scale * y[src + c]
