@@ -287,7 +287,8 @@ class _SparseComponents:
         U-step, U = (G + D - V_D (+ E - V_E)) S with the constant G = (2/ρ) Y W*.  U is only
         ever needed as ``X = U + V_D`` (and ``X_E = U + V_E``), the arguments of the proximal
         and Laplacian steps, which read the two parts, never store X and make each dual update
-        ``V = X - D`` in the same pass.  With the Laplacian, D and V_D only enter the U-step as
+        ``V = X - D`` in the same pass, and the shrink also gives the sums of the recorded
+        objective at its result.  With the Laplacian, D and V_D only enter the U-step as
         D - V_D, which the Laplacian step gives whole; V_D stays inside it, in its factor's
         order.  The large matrices live in buffers allocated once per fit (fresh pages cost a
         fault each on first touch); every step is a GEMM, the sparse solve or one fused pass of
@@ -314,9 +315,7 @@ class _SparseComponents:
             for _ in range(int(self.n_admm_iter)):
                 kernels.combine(G, D, VD, out=T)
                 row_product(T, step, out=Unew)  # (5.10)
-                sums = kernels.shrink(A.groups(Unew), A.groups(VD), threshold, A.groups(D), *objective,
-                                      quadratic=state["sparse_objective"])  # (5.11) / l1-l2
-                state["sparse_objective"] = sums[3] <= kernels.MAX_SPARSE_FRACTION
+                sums = self._shrink(Unew, VD, threshold, D, objective, state)  # (5.11) / l1-l2
                 self._record("admm", D, W, state, sums)
             return D
         T, Unew, P, E, VE = _buffers(state, U, "T", "U", "P", "E", "VE")
@@ -331,11 +330,20 @@ class _SparseComponents:
             row_product(T, step, out=Unew)  # (5.16) / (5.22)
             if it < last:  # the last D and V_D would only feed an iteration that does not come
                 lap.step(A.columns(Unew), out=A.columns(P))  # (5.18) and V_D's update
-            sums = kernels.shrink(A.groups(Unew), A.groups(VE), threshold, A.groups(E), *objective,
-                                  quadratic=state["sparse_objective"])  # (5.19) / (5.23)
-            state["sparse_objective"] = sums[3] <= kernels.MAX_SPARSE_FRACTION
+            sums = self._shrink(Unew, VE, threshold, E, objective, state)  # (5.19) / (5.23)
             self._record("admm", E, W, state, sums)
         return E
+
+    def _shrink(self, U, V, threshold, out, objective, state):
+        """The proximal step of (5.11)/(5.19)/(5.23) on U + V into ``out``, with V's update, and the
+        recorded objective's sums at its result (:func:`~qcore.admm_kernels.shrink`).  Its own
+        products give <X* X, W W*> while its results stay sparse; after a result with too few
+        zero groups the next one leaves that term to the Gram matrix."""
+        A = self._algebra
+        sums = kernels.shrink(A.groups(U), A.groups(V), threshold, A.groups(out), *objective,
+                              quadratic=state["sparse_objective"])
+        state["sparse_objective"] = sums[3] <= kernels.MAX_SPARSE_FRACTION
+        return sums
 
     # ------------------------------------------------------------------ fit
     def fit(self, vertices, faces, progress=None):
