@@ -13,7 +13,9 @@ operation, each of them is a pass through memory; here each group of operations 
   objective at ``out`` (data and sparsity terms) without a Gram matrix: with the products
   ``Y W*`` and ``M = W W*`` of the weight update,
   ``||Y - X W||^2 = ||Y||^2 - 2 <X, Y W*> + Σ_i <x_i, x_i M>``, and ``x_i M`` (row i times M)
-  sums over the row's nonzero groups only: on horse-gallop with K = 50, 16-36 % of them.
+  sums over the row's nonzero groups only: on horse-gallop with K = 50, 16-36 % of them.  When
+  more than :data:`MAX_SPARSE_FRACTION` of the groups are nonzero, the Gram matrix is faster
+  and the caller asks for the other sums only.
 
 The Laplacian step's counterpart, the sparse solve of ``U + V_D`` with the same dual update,
 is :meth:`~qcore.laplacian_solver.LaplacianSolver.step`; it keeps V_D itself and gives D - V_D.
@@ -23,12 +25,14 @@ All arrays are C-contiguous float64 buffers of the same shape unless said otherw
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import numba
 import numpy as np
 
 from .sparse_kernels import KERNEL_LOCK
 
-__all__ = ["combine", "shrink"]
+__all__ = ["combine", "shrink", "ShrinkSums", "MAX_SPARSE_FRACTION"]
 
 
 @numba.njit(parallel=True, fastmath=True, cache=True)
@@ -47,7 +51,7 @@ def _combine4(g, p, a, b, out):  # pragma: no cover - compiled
 #: than the shrink's products over the nonzero groups (on horse-gallop with K = 50)
 MAX_SPARSE_FRACTION = 0.4
 
-_CHUNKS = 64  # row ranges of the shrink handed to the threads, each with its own scratch row
+_CHUNKS = 64  # row ranges of the shrink, shared out among the threads (each has its own scratch)
 
 
 @numba.njit(inline="always")
@@ -75,18 +79,19 @@ def _add_quaternion_product(t, X, i, k, M):  # pragma: no cover - compiled
         t[3, l] += aw * mz[l] + ax * my[l] - ay * mx[l] + az * mw[l]
 
 
-def _make_shrink(add_product):
-    """The shrink kernel for one algebra, ``add_product(t, X, i, k, M)`` adding x_ik M[k] to t."""
+def _make_shrink(quaternion: bool):
+    """The shrink kernel of one algebra: xyz groups and a real M, or quaternion groups and the
+    parts of a quaternion M.  (A compile-time constant: numba's disk cache keys on it, as it
+    could not on a compiled helper passed in.)"""
 
     @numba.njit(parallel=True, fastmath=True, cache=True)
     def kernel(U, V, threshold, out, M, YW, with_quadratic):  # pragma: no cover - compiled
         n, g, m = U.shape
         quadratic, cross, weighted, nonzero = 0.0, 0.0, 0.0, 0
-        per_chunk = -(-n // _CHUNKS)
         for chunk in numba.prange(_CHUNKS):
             t = np.empty((g, m))  # t = x_i M for the row being shrunk
             q_sum, c_sum, w_sum, nz = 0.0, 0.0, 0.0, 0
-            for i in range(chunk * per_chunk, min(n, (chunk + 1) * per_chunk)):
+            for i in range(chunk * n // _CHUNKS, (chunk + 1) * n // _CHUNKS):
                 t[:] = 0.0
                 for j in range(m):
                     s = 0.0
@@ -101,11 +106,14 @@ def _make_shrink(add_product):
                         v = x * factor
                         out[i, p, j] = v
                         V[i, p, j] = x - v
-                    if factor > 0.0:  # the objective's sums skip the zero groups
+                    if factor > 0.0 and norm > 0.0:  # the objective's sums skip the zero groups
                         nz += 1
                         w_sum += threshold[i, j] * factor * norm
                         if with_quadratic:
-                            add_product(t, out, i, j, M)
+                            if quaternion:
+                                _add_quaternion_product(t, out, i, j, M)
+                            else:
+                                _add_real_product(t, out, i, j, M)
                 for p in range(g):
                     for l in range(m):
                         q_sum += t[p, l] * out[i, p, l]
@@ -120,7 +128,7 @@ def _make_shrink(add_product):
 
 
 #: (parts of a group, parts of the small matrix) -> the shrink of that algebra
-_SHRINK = {(3, 1): _make_shrink(_add_real_product), (4, 4): _make_shrink(_add_quaternion_product)}
+_SHRINK = {(3, 1): _make_shrink(quaternion=False), (4, 4): _make_shrink(quaternion=True)}
 
 
 def _flat(*arrays):
@@ -143,20 +151,27 @@ def combine(G, X, V, P=None, out=None) -> np.ndarray:
     return out
 
 
-def shrink(U, V, threshold, out, M, YW, quadratic=True) -> tuple[float, float, float, float]:
-    """Group soft-threshold of ``X = U + V`` (n, g, m) into ``out``, then ``V = X - out``; X is
-    never stored.  Returns, at the result ``out``, the sums the recorded objective needs,
-    ``<out* out, M>`` (NaN when ``quadratic`` is false), ``<out, YW>`` and
-    ``Σ_ij threshold_ij ||out_ij||``, and the fraction of out's groups that are nonzero.
+class ShrinkSums(NamedTuple):
+    """What :func:`shrink` measures at its result X, for the recorded objective."""
 
-    ``threshold`` (n, m) is λ Λ_ij / ρ per group; a group whose norm is at most its threshold
-    becomes zero, the others shrink towards zero by the threshold (the proximal operator of the
-    l1/l2 norm of 5.4 and of the quaternion l1 norm of 5.7).  ``M`` is the small matrix W W*:
-    (1, m, m) real with xyz groups (g = 3), the (4, m, m) parts of a quaternion matrix with
-    quaternion groups (g = 4); ``YW`` = Y W*, shaped like U.  The quadratic sum is
-    ``Σ_i <out_i, out_i M>`` over the rows, each product over the row's nonzero groups only;
-    with more than :data:`MAX_SPARSE_FRACTION` of the groups nonzero, the Gram matrix of out
-    (two GEMMs) is the faster way to it, and ``quadratic=False`` skips it here.
+    quadratic: float | None  #: <X* X, W W*>, or None when skipped
+    cross: float  #: <X, Y W*>
+    weighted_norms: float  #: Σ_ij threshold_ij ||x_ij||, the sparsity term over ρ
+    nonzero_fraction: float  #: the share of X's groups that are not zero
+
+
+def shrink(U, V, threshold, out, M, YW, with_quadratic=True) -> ShrinkSums:
+    """Group soft-threshold of ``X = U + V`` (n, g, m) into ``out``, then ``V = X - out``; X is
+    never stored.  Returns the sums of the recorded objective at the result (:class:`ShrinkSums`).
+
+    ``threshold`` (n, m) is Λ_ij / ρ per group (Λ of 5.5, λ included); a group whose norm is at
+    most its threshold becomes zero, the others shrink towards zero by the threshold (the
+    proximal operator of the l1/l2 norm of 5.4 and of the quaternion l1 norm of 5.7).  ``M`` is
+    the small matrix W W*: (1, m, m) real with xyz groups (g = 3), the (4, m, m) parts of a
+    quaternion matrix with quaternion groups (g = 4); ``YW`` = Y W*, shaped like U.  The
+    quadratic sum is ``Σ_i <out_i, out_i M>`` over the rows, each product over the row's
+    nonzero groups only; with more than :data:`MAX_SPARSE_FRACTION` of the groups nonzero, the
+    Gram matrix of out (two GEMMs) is the faster way to it, and ``with_quadratic=False`` skips it.
     """
     _flat(U, V, out, YW)
     if threshold.shape != (U.shape[0], U.shape[2]):
@@ -165,6 +180,7 @@ def shrink(U, V, threshold, out, M, YW, quadratic=True) -> tuple[float, float, f
     if kernel is None or M.shape[1:] != (U.shape[2],) * 2:
         raise ValueError(f"groups {U.shape} and small matrix parts {M.shape} are neither real nor quaternion")
     with KERNEL_LOCK:
-        q, cross, weighted, nonzero = kernel(U, V, np.ascontiguousarray(threshold, dtype=float), out,
-                                             np.ascontiguousarray(M, dtype=float), YW, bool(quadratic))
-    return (float(q) if quadratic else float("nan")), float(cross), float(weighted), nonzero / max(threshold.size, 1)
+        quadratic, cross, weighted, nonzero = kernel(U, V, np.ascontiguousarray(threshold, dtype=float), out,
+                                                     np.ascontiguousarray(M, dtype=float), YW, bool(with_quadratic))
+    return ShrinkSums(float(quadratic) if with_quadratic else None, float(cross), float(weighted),
+                      nonzero / max(threshold.size, 1))

@@ -26,7 +26,7 @@ from scipy.linalg import blas
 
 from .qfactor import qcho_solve, qcholesky
 from .quaternion import QArray, identity, random_unit_quaternions
-from .row_threads import cross_product, row_product
+from .row_threads import cross_product
 
 __all__ = ["RealAlgebra", "QuaternionAlgebra", "right_representation"]
 
@@ -69,13 +69,13 @@ class RealAlgebra(_GroupOperations):
 
     @staticmethod
     def rmul(X, S):
-        """X S for a big X and a small S (the row halves on two threads)."""
-        return row_product(X, S, np.empty((X.shape[0], S.shape[1])))
+        """X S for a big X and a small S."""
+        return X @ S
 
-    @classmethod
-    def cross(cls, X, W):
+    @staticmethod
+    def cross(X, W):
         """X W^T: (3n, f) x (K, f) -> (3n, K)."""
-        return cls.rmul(X, W.T)
+        return X @ W.T
 
     @staticmethod
     def gram(X, Z=None):
@@ -162,7 +162,7 @@ class RealAlgebra(_GroupOperations):
 
     @staticmethod
     def small_parts(S) -> np.ndarray:
-        """A small matrix as (1, k, m) real parts, the form :mod:`~qcore.objective_kernels` takes."""
+        """A small matrix as (1, k, m) real parts, the form :func:`~qcore.admm_kernels.shrink` takes."""
         return np.ascontiguousarray(S, dtype=float)[None]
 
     @staticmethod
@@ -235,10 +235,8 @@ class QuaternionAlgebra(_GroupOperations):
 
     @staticmethod
     def rmul(X, S: QArray):
-        """X S for a big X (n, 4k) and a small quaternion S (k, m): one real GEMM (the row halves on
-        two threads)."""
-        rho = right_representation(S)
-        return row_product(X, rho, np.empty((X.shape[0], rho.shape[1])))
+        """X S for a big X (n, 4k) and a small quaternion S (k, m): one real GEMM."""
+        return X @ right_representation(S)
 
     @classmethod
     def cross(cls, X, W: QArray):

@@ -40,7 +40,7 @@ KERNEL_LOCK = threading.Lock()
 MAX_BLOCK_COLUMNS = 104
 
 #: block widths are rounded up to a multiple of this (one AVX-512 register of doubles), so that
-#: a handful of compiled widths serve every column count
+#: a handful of compiled widths serve every column count (one column alone is a block of width 1)
 LANES = 8
 
 
@@ -50,7 +50,7 @@ NARROWEST_WIDE_BLOCK = 48
 
 
 def block_width(k: int, threads: int) -> int:
-    """Columns per block for ``k`` right-hand sides, a multiple of :data:`LANES`: as few blocks as
+    """Columns per block for ``k > 1`` right-hand sides, a multiple of :data:`LANES`: as few blocks as
     :data:`MAX_BLOCK_COLUMNS` allows, in a multiple of the thread count so that no thread waits on
     another's extra block (150 columns as 2 blocks of 75 measured 20-35 % faster than 5 of 32 on
     horse-gallop; the block is padded to 80).  A width between 16 and 48 becomes 48: 50 columns
@@ -92,6 +92,9 @@ def _stack_doubles(typingctx, size):  # pragma: no cover - compiled
 
 #: rows ahead of the one being written that the scatter asks the cache for
 PREFETCH_ROWS = 8
+
+#: doubles in a 64-byte cache line, the step of those requests
+CACHE_LINE_DOUBLES = 8
 
 
 @intrinsic
@@ -211,8 +214,9 @@ def _make_lu_solve(width: int):
                 dst, src = _row_offsets(order, i, k, c0, width)
                 if i + PREFETCH_ROWS < n:  # the rows of out are written in the factor's order, scattered
                     ahead = np.uint64(order[i + PREFETCH_ROWS]) * np.uint64(k) + c0
-                    for c in range(0, m, np.uint64(LANES)):
+                    for c in range(0, m, np.uint64(CACHE_LINE_DOUBLES)):
                         _prefetch_for_write(o, ahead + c)
+                    _prefetch_for_write(o, ahead + m - 1)  # the row need not start on a line
                 if admm:
                     for c in range(m):
                         x = scale * y[src + c]

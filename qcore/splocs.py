@@ -44,7 +44,8 @@ INITS = ("greedy", "random")
 
 def _support_strengths(distances: np.ndarray, d_min: float, d_max: float, lam: float) -> np.ndarray:
     """Λ_ij of (5.5) from geodesic distances (K, n): λ · clip((d - d_min) / (d_max - d_min), 0, 1), as a
-    C-contiguous (n, K) array, the layout of the group norms it weighs in every ADMM iteration."""
+    C-contiguous (n, K) array, the layout in which the shrink reads it (as thresholds) in every
+    ADMM iteration."""
     return np.ascontiguousarray(lam * np.clip((distances.T - d_min) / (d_max - d_min), 0.0, 1.0))
 
 
@@ -170,16 +171,16 @@ class _SparseComponents:
         """Data, sparsity and Laplacian terms of the objective at components X and weights W.
 
         The data term ||Y - X W||^2 = ||Y||^2 - 2 <X, Y W*> + <X* X, W W*> uses the products
-        Y W* and W W* made once per weight update.  ``sums`` are ``(<X* X, W W*>, <X, Y W*>,
-        Σ Λ_ij ||x_ij|| / ρ)`` when the shrink that made X gave them (:func:`~qcore.admm_kernels.shrink`);
-        the first is NaN when the shrink left it to the Gram matrix (too few zero groups).
+        Y W* and W W* made once per weight update.  ``sums`` are the
+        :class:`~qcore.admm_kernels.ShrinkSums` of the shrink that made X (its quadratic sum is
+        None when it was left to the Gram matrix: too few zero groups).
         ``products`` are ``(X* X, X* Y)`` when the weight update made them, and then
         ``<X, Y W*> = <X* Y, W>`` needs no big product either.
         """
         A = self._algebra
         if sums is not None:
-            quadratic, cross, sparsity = sums[0], sums[1], sums[2] * float(self.rho)
-            if np.isnan(quadratic):
+            quadratic, cross, sparsity = sums.quadratic, sums.cross, sums.weighted_norms * float(self.rho)
+            if quadratic is None:
                 quadratic = A.inner(A.gram(X), state["wwt"])
         else:
             if products is not None:
@@ -196,7 +197,8 @@ class _SparseComponents:
         ``products`` as for :meth:`_terms`)."""
         A = self._algebra
         if phase != "admm":  # a new W: refresh the products the data term needs
-            state["ywt"] = A.cross(state["Y"], W)
+            right = A.rmul_matrix(A.adj(W))  # Y W* = Y @ right, its row halves on two threads
+            state["ywt"] = row_product(state["Y"], right, np.empty((state["Y"].shape[0], right.shape[1])))
             state["wwt"] = W @ A.adj(W)
         t = self._terms(X, W, state, sums, products)
         t["total"] = t["data"] + t["sparsity"] + t["laplacian"]
@@ -306,7 +308,7 @@ class _SparseComponents:
         G = state["ywt"] * (2.0 / rho)
         step = A.rmul_matrix(inv * rho)
         threshold = state["strength"] / rho
-        objective = (A.small_parts(state["wwt"]), A.groups(state["ywt"]))  # for the recorded objective's sums
+        objective_products = (A.small_parts(state["wwt"]), A.groups(state["ywt"]))  # W W* and Y W*, for the shrink's sums
         if lap is None:
             T, Unew, D, VD = _buffers(state, U, "T", "U", "D", "VD")
             if D is not U:  # U may be the last run's result, which lives in D
@@ -315,7 +317,7 @@ class _SparseComponents:
             for _ in range(int(self.n_admm_iter)):
                 kernels.combine(G, D, VD, out=T)
                 row_product(T, step, out=Unew)  # (5.10)
-                sums = self._shrink(Unew, VD, threshold, D, objective, state)  # (5.11) / l1-l2
+                sums = self._shrink(Unew, VD, threshold, D, objective_products, state)  # (5.11) / l1-l2
                 self._record("admm", D, W, state, sums)
             return D
         T, Unew, P, E, VE = _buffers(state, U, "T", "U", "P", "E", "VE")
@@ -330,19 +332,19 @@ class _SparseComponents:
             row_product(T, step, out=Unew)  # (5.16) / (5.22)
             if it < last:  # the last D and V_D would only feed an iteration that does not come
                 lap.step(A.columns(Unew), out=A.columns(P))  # (5.18) and V_D's update
-            sums = self._shrink(Unew, VE, threshold, E, objective, state)  # (5.19) / (5.23)
+            sums = self._shrink(Unew, VE, threshold, E, objective_products, state)  # (5.19) / (5.23)
             self._record("admm", E, W, state, sums)
         return E
 
-    def _shrink(self, U, V, threshold, out, objective, state):
+    def _shrink(self, U, V, threshold, out, objective_products, state):
         """The proximal step of (5.11)/(5.19)/(5.23) on U + V into ``out``, with V's update, and the
         recorded objective's sums at its result (:func:`~qcore.admm_kernels.shrink`).  Its own
         products give <X* X, W W*> while its results stay sparse; after a result with too few
         zero groups the next one leaves that term to the Gram matrix."""
         A = self._algebra
-        sums = kernels.shrink(A.groups(U), A.groups(V), threshold, A.groups(out), *objective,
-                              quadratic=state["sparse_objective"])
-        state["sparse_objective"] = sums[3] <= kernels.MAX_SPARSE_FRACTION
+        sums = kernels.shrink(A.groups(U), A.groups(V), threshold, A.groups(out), *objective_products,
+                              with_quadratic=state["shrink_quadratic"])
+        state["shrink_quadratic"] = sums.nonzero_fraction <= kernels.MAX_SPARSE_FRACTION
         return sums
 
     # ------------------------------------------------------------------ fit
@@ -380,7 +382,7 @@ class _SparseComponents:
         state = {
             "Y": Y, "yy": A.inner(Y, Y), "progress": progress, "outer": 0,
             "lap_solver": None,
-            "sparse_objective": True,  # the shrink's results are sparse enough for its own products
+            "shrink_quadratic": True,  # the shrink's results are sparse enough for its own products
             "strength": np.full((n, K), float(self.sparsity)),
             "total_steps": int(self.n_iter) * (int(self.n_admm_iter) + 1) + 2,
         }

@@ -65,8 +65,8 @@ def test_shrink_gives_the_objective_sums_at_its_result(group, rows):
     X = out.reshape(-1, m) if group == 3 else out.reshape(rows, group * m)  # the algebra's layout
     assert 0 < np.count_nonzero(A.norms(X)) < A.norms(X).size or rows == 1
     assert fraction == np.count_nonzero(A.norms(X)) / A.norms(X).size
-    skipped = kernels.shrink(U2, V2, threshold, np.empty_like(out), parts, YW, quadratic=False)
-    assert np.isnan(skipped[0]) and skipped[1:] == (cross, weighted, fraction)
+    skipped = kernels.shrink(U2, V2, threshold, np.empty_like(out), parts, YW, with_quadratic=False)
+    assert skipped.quadratic is None and skipped[1:] == (cross, weighted, fraction)
     np.testing.assert_allclose(quadratic, A.inner(A.gram(X), M), rtol=1e-12, atol=1e-12)
     np.testing.assert_allclose(cross, float(np.vdot(out, YW)), rtol=1e-12, atol=1e-12)
     np.testing.assert_allclose(weighted, float(np.vdot(threshold, A.norms(X))), rtol=1e-12, atol=1e-12)

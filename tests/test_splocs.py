@@ -215,7 +215,16 @@ def test_admm_matches_a_direct_transcription_of_algorithms_4_and_5(planted, lapl
     model.history_ = []
     state = {"Y": Y, "yy": float(np.vdot(Y, Y)), "progress": None, "outer": 1, "total_steps": 1,
              "strength": strength, "ywt": Y @ W.T, "wwt": W @ W.T,
-             "lap_solver": None if laplacian is None else LaplacianSolver(L, laplacian, rho), "sparse_objective": True}
+             "lap_solver": None if laplacian is None else LaplacianSolver(L, laplacian, rho), "shrink_quadratic": True}
+    sparse_sums = []  # per shrink: did it give the quadratic sum itself (else the Gram matrix did)
+    real_shrink = admm_kernels.shrink
+
+    def recording_shrink(*args, **kwargs):
+        sums = real_shrink(*args, **kwargs)
+        sparse_sums.append(sums.quadratic is not None)
+        return sums
+
+    monkeypatch.setattr(admm_kernels, "shrink", recording_shrink)
     got = model._admm(U0.copy(), W, state).copy()
     again = model._admm(U0.copy(), W, state)  # a second run in the same (reused) buffers
     np.testing.assert_array_equal(again, got)
@@ -240,7 +249,9 @@ def test_admm_matches_a_direct_transcription_of_algorithms_4_and_5(planted, lapl
             VD, VE = VD + U - D, VE + U - E
     expected = D if A_lap is None else E
     np.testing.assert_allclose(got, expected, rtol=1e-9, atol=1e-11 * np.abs(expected).max())
-    # the history records the objective at the iterate, from the shrink's sums
+    # the history records the objective at the iterate: here the last shrink's result is sparse
+    # (its own products) without the Laplacian, dense (the Gram matrix) with it
+    assert sparse_sums[-1] == (laplacian is None)
     norms = np.linalg.norm(expected.reshape(n, 3, K), axis=1)
     C = expected.reshape(n, 3 * K)
     lap = 0.0 if A_lap is None else 0.5 * laplacian * float(np.vdot(C, L @ C))
@@ -250,16 +261,17 @@ def test_admm_matches_a_direct_transcription_of_algorithms_4_and_5(planted, lapl
     np.testing.assert_allclose([last["data"], last["sparsity"], last["laplacian"]], objective, rtol=1e-9)
     explained = state["yy"] - objective[0]  # 2 <X, Y W*> - <X* X, W W*>, small next to ||Y||^2 here
     np.testing.assert_allclose(state["yy"] - last["data"], explained, rtol=1e-8)
-    # with too few zero groups the quadratic term comes from the Gram matrix instead: the same
-    monkeypatch.setattr(admm_kernels, "MAX_SPARSE_FRACTION", -1.0)  # every shrink's result counts as dense
-    state["sparse_objective"] = False
+    # with every result counted as dense, the Gram matrix gives each quadratic term: the same
+    monkeypatch.setattr(admm_kernels, "MAX_SPARSE_FRACTION", -1.0)
+    state["shrink_quadratic"] = False
+    del sparse_sums[:]
     model._admm(U0.copy(), W, state)
-    assert state["sparse_objective"] is False
+    assert not any(sparse_sums)
     dense = model.history_[-1]
     np.testing.assert_allclose(state["yy"] - dense["data"], explained, rtol=1e-8)
 
 
-def test_quaternion_admm_matches_a_direct_transcription_of_algorithm_6(planted):
+def test_quaternion_admm_matches_a_direct_transcription_of_algorithm_6(planted, monkeypatch):
     """QSPLOCS_lap's ADMM on the components against Algorithm 6 written with quaternion matrices
     (QArray products, the inverse through the complex adjoint) and SciPy's sparse solve."""
     import scipy.sparse as sp
@@ -289,8 +301,18 @@ def test_quaternion_admm_matches_a_direct_transcription_of_algorithm_6(planted):
     Y = real(Yq)
     state = {"Y": Y, "yy": float(np.vdot(Y, Y)), "progress": None, "outer": 1, "total_steps": 1,
              "strength": strength, "ywt": real(Yq @ Wq.H), "wwt": Wq @ Wq.H,
-             "lap_solver": LaplacianSolver(L, lam1, rho), "sparse_objective": True}
+             "lap_solver": LaplacianSolver(L, lam1, rho), "shrink_quadratic": True}
+    sparse_sums = []  # per shrink: did it give the quadratic sum itself (else the Gram matrix did)
+    real_shrink = admm_kernels.shrink
+
+    def recording_shrink(*args, **kwargs):
+        sums = real_shrink(*args, **kwargs)
+        sparse_sums.append(sums.quadratic is not None)
+        return sums
+
+    monkeypatch.setattr(admm_kernels, "shrink", recording_shrink)
     got = quaternion(model._admm(real(Uq), Wq, state))
+    assert sparse_sums[-1]  # the last result is sparse: the history's quadratic term is the shrink's
 
     chi = complex_adjoint(Wq @ Wq.H * 2.0 + QArray(2 * rho * np.eye(K, dtype=complex)))
     inv = np.linalg.inv(chi)
@@ -309,7 +331,7 @@ def test_quaternion_admm_matches_a_direct_transcription_of_algorithm_6(planted):
         E = prox(U + VE)
         VD, VE = VD + U - D, VE + U - E
     np.testing.assert_allclose(real(got), real(E), rtol=1e-9, atol=1e-11 * np.abs(real(E)).max())
-    # the history records the objective at the iterate, from the shrink's sums
+    # the history records the objective at the iterate
     C = real(E)
     objective = [(Yq - E @ Wq).norm2().sum(), (strength * abs(E)).sum(), 0.5 * lam1 * float(np.vdot(C, L @ C))]
     last = model.history_[-1]
@@ -331,7 +353,7 @@ def test_weight_update_products_give_the_same_objective(planted, cls):
     Y = A.data((v - v[0]) * 3.0)
     U, W = A.random(n, 3, rng), A.small_random(3, v.shape[0], rng)
     state = {"Y": Y, "yy": A.inner(Y, Y), "progress": None, "outer": 1, "total_steps": 1,
-             "strength": rng.uniform(0.5, 2.0, (n, 3)), "lap_solver": None, "sparse_objective": True}
+             "strength": rng.uniform(0.5, 2.0, (n, 3)), "lap_solver": None, "shrink_quadratic": True}
     model.history_ = []
     W, products = model._update_weights(Y, U, W)
     model._record("weights", U, W, state, products=products)
