@@ -193,8 +193,24 @@ def test_error_curve_from_small_matrices_matches_reconstructions(fitted, planted
     np.testing.assert_allclose(error_curve(m, v), direct, rtol=1e-8)
 
 
+@pytest.fixture
+def sparse_sums(monkeypatch):
+    """Per shrink of the ADMM, in order: did it give the quadratic sum of the recorded objective
+    itself (True), or leave it to the Gram matrix (False)."""
+    paths = []
+    real_shrink = admm_kernels.shrink
+
+    def recording_shrink(*args, **kwargs):
+        sums = real_shrink(*args, **kwargs)
+        paths.append(sums.quadratic is not None)
+        return sums
+
+    monkeypatch.setattr(admm_kernels, "shrink", recording_shrink)
+    return paths
+
+
 @pytest.mark.parametrize("laplacian", [None, 2.5])
-def test_admm_matches_a_direct_transcription_of_algorithms_4_and_5(planted, laplacian, monkeypatch):
+def test_admm_matches_a_direct_transcription_of_algorithms_4_and_5(planted, laplacian, monkeypatch, sparse_sums):
     """The fused, buffered ADMM on the components gives what Algorithm 4 (plain) or 5 (with the
     Laplacian) give written out step by step with numpy and SciPy's sparse solve."""
     import scipy.sparse as sp
@@ -216,15 +232,6 @@ def test_admm_matches_a_direct_transcription_of_algorithms_4_and_5(planted, lapl
     state = {"Y": Y, "yy": float(np.vdot(Y, Y)), "progress": None, "outer": 1, "total_steps": 1,
              "strength": strength, "ywt": Y @ W.T, "wwt": W @ W.T,
              "lap_solver": None if laplacian is None else LaplacianSolver(L, laplacian, rho), "shrink_quadratic": True}
-    sparse_sums = []  # per shrink: did it give the quadratic sum itself (else the Gram matrix did)
-    real_shrink = admm_kernels.shrink
-
-    def recording_shrink(*args, **kwargs):
-        sums = real_shrink(*args, **kwargs)
-        sparse_sums.append(sums.quadratic is not None)
-        return sums
-
-    monkeypatch.setattr(admm_kernels, "shrink", recording_shrink)
     got = model._admm(U0.copy(), W, state).copy()
     again = model._admm(U0.copy(), W, state)  # a second run in the same (reused) buffers
     np.testing.assert_array_equal(again, got)
@@ -271,7 +278,7 @@ def test_admm_matches_a_direct_transcription_of_algorithms_4_and_5(planted, lapl
     np.testing.assert_allclose(state["yy"] - dense["data"], explained, rtol=1e-8)
 
 
-def test_quaternion_admm_matches_a_direct_transcription_of_algorithm_6(planted, monkeypatch):
+def test_quaternion_admm_matches_a_direct_transcription_of_algorithm_6(planted, sparse_sums):
     """QSPLOCS_lap's ADMM on the components against Algorithm 6 written with quaternion matrices
     (QArray products, the inverse through the complex adjoint) and SciPy's sparse solve."""
     import scipy.sparse as sp
@@ -302,15 +309,6 @@ def test_quaternion_admm_matches_a_direct_transcription_of_algorithm_6(planted, 
     state = {"Y": Y, "yy": float(np.vdot(Y, Y)), "progress": None, "outer": 1, "total_steps": 1,
              "strength": strength, "ywt": real(Yq @ Wq.H), "wwt": Wq @ Wq.H,
              "lap_solver": LaplacianSolver(L, lam1, rho), "shrink_quadratic": True}
-    sparse_sums = []  # per shrink: did it give the quadratic sum itself (else the Gram matrix did)
-    real_shrink = admm_kernels.shrink
-
-    def recording_shrink(*args, **kwargs):
-        sums = real_shrink(*args, **kwargs)
-        sparse_sums.append(sums.quadratic is not None)
-        return sums
-
-    monkeypatch.setattr(admm_kernels, "shrink", recording_shrink)
     got = quaternion(model._admm(real(Uq), Wq, state))
     assert sparse_sums[-1]  # the last result is sparse: the history's quadratic term is the shrink's
 
