@@ -5,7 +5,8 @@ d_max = 0.7, ρ = 10, 10 outer and 10 ADMM iterations, rest shape the first fram
 into the [-0.5, 0.5] box and normalized by their standard deviation.  All six methods run
 interleaved, best of ``--repeats``, so machine noise hits them alike.  Prints each wall time
 and final objective, QSPLOCS / SPLOCS (target <= 2) and every Laplacian or combined variant
-against its plain counterpart (target <= 1.3).
+against its plain counterpart (target <= 1.3): the ratio of the best times, and the median and
+range of the ratios within one repeat.
 
 ``--solver`` times only the Laplacian step (5.18), ρ (λ1 L + ρ I)^-1 X with 3K and 4K columns,
 with :class:`~qcore.cholesky.SparseCholesky` against SciPy's SuperLU solve of the same factor
@@ -125,26 +126,27 @@ def main():
         with threadpool_limits(limits=1, user_api="blas"):  # as in a fit: idle BLAS threads spin
             bench_solver(vertices, faces, args.k)
         return
-    best = {name: np.inf for name in NAMES}
+    times = {name: [] for name in NAMES}
     models = {}
     for _ in range(args.repeats):
         for name in NAMES:
             t0 = time.perf_counter()
             models[name] = make_estimator(name, args.k, CONFIG).fit(vertices, faces)
-            best[name] = min(best[name], time.perf_counter() - t0)
+            times[name].append(time.perf_counter() - t0)
+    best = {name: min(t) for name, t in times.items()}
     print(f"horse-gallop, n = {vertices.shape[1]}, f = {vertices.shape[0]}, K = {args.k}, best of {args.repeats}")
     print(f"{'method':18s} {'seconds':>8s} {'objective':>11s} {'data':>9s} {'sparsity':>9s} {'laplacian':>9s} {'E_RMS':>9s}")
     for name in NAMES:
         h = models[name].history_[-1]
         err = e_rms(vertices, models[name].inverse_transform(models[name].weights_))
         print(f"{name:18s} {best[name]:8.2f} {h['total']:11.5g} {h['data']:9.4g} {h['sparsity']:9.4g} {h['laplacian']:9.4g} {err:9.3g}")
-    print("\nratios (same run)")
-    print(f"  qsplocs / splocs                    {best['qsplocs'] / best['splocs']:.2f}   (target <= 2)")
-    for prefix in ("", "q"):
-        plain = f"{prefix}splocs"
-        for variant in ("lap", "combined"):
-            name = f"{plain}_{variant}"
-            print(f"  {name + ' / ' + plain:35s} {best[name] / best[plain]:.2f}   (target <= 1.3)")
+    print("\nratios (same run): of the best times; then the median and range over the repeats of the ratio")
+    print("within one repeat, whose six fits ran one after another")
+    pairs = [("qsplocs", "splocs", 2.0)] + [(f"{p}splocs_{v}", f"{p}splocs", 1.3) for p in ("", "q") for v in ("lap", "combined")]
+    for name, plain, target in pairs:
+        within = np.array(times[name]) / np.array(times[plain])
+        print(f"  {name + ' / ' + plain:35s} {best[name] / best[plain]:.2f}   (target <= {target:g})   "
+              f"per repeat {np.median(within):.2f} ({within.min():.2f}-{within.max():.2f})")
 
 
 if __name__ == "__main__":
