@@ -23,9 +23,9 @@ import threading
 import numba
 import numpy as np
 import scipy.sparse as sp
+from llvmlite import ir
 from numba import types
 from numba.core import cgutils
-from llvmlite import ir
 from numba.extending import intrinsic
 
 __all__ = ["lu_solve", "workspace_shape", "SymmetricForm", "csr64", "KERNEL_LOCK"]
@@ -122,6 +122,16 @@ def _block_columns(k, block, width):  # pragma: no cover - compiled
 
 
 @numba.njit(inline="always")
+def _block_views(work, dual, block, k, width):  # pragma: no cover - compiled
+    """Block ``block``'s first column and column count out of k, and flat views of its scratch
+    and (for an ADMM step, else the scratch again) its dual variable."""
+    c0, m = _block_columns(k, block, width)
+    y = work[block].reshape(-1)
+    v = dual[block].reshape(-1) if dual.shape[0] > 0 else y
+    return c0, m, y, v
+
+
+@numba.njit(inline="always")
 def _row_offsets(order, i, k, c0, width):  # pragma: no cover - compiled
     """Where row ``i`` of a block starts: in the (n, k) array (row ``order[i]``, column c0) and
     in the block's (n, width) scratch (row i), as unsigned flat offsets."""
@@ -169,9 +179,7 @@ def _make_lu_solve(width: int):
         admm = dual.shape[0] > 0
         b = B.reshape(-1)
         for block in numba.prange(work.shape[0]):
-            c0, m = _block_columns(k, block, width)
-            y = work[block].reshape(-1)
-            v = dual[block].reshape(-1) if admm else y
+            c0, m, y, v = _block_views(work, dual, block, k, width)
             for i in range(n):
                 src, dst = _row_offsets(order, i, k, c0, width)
                 if admm:
@@ -207,9 +215,7 @@ def _make_lu_solve(width: int):
         admm = dual.shape[0] > 0
         o = out.reshape(-1)
         for block in numba.prange(work.shape[0]):
-            c0, m = _block_columns(k, block, width)
-            y = work[block].reshape(-1)
-            v = dual[block].reshape(-1) if admm else y
+            c0, m, y, v = _block_views(work, dual, block, k, width)
             for i in range(n):
                 dst, src = _row_offsets(order, i, k, c0, width)
                 if i + PREFETCH_ROWS < n:  # the rows of out are written in the factor's order, scattered

@@ -302,7 +302,7 @@ class _SparseComponents:
         rho = float(self.rho)
         lap = state["lap_solver"]
         K = W.shape[0]
-        system = W @ A.adj(W) * 2.0 + A.eye(K) * (2.0 * rho if lap is not None else rho)
+        system = state["wwt"] * 2.0 + A.eye(K) * (2.0 * rho if lap is not None else rho)  # W W* of the weight update
         inv = A.inv_spd(system)
         # (2 Y W* + ρ T)(...)^-1 = (T + G) S: the U-step is one GEMM of the combined iterate
         G = state["ywt"] * (2.0 / rho)
