@@ -13,12 +13,17 @@ with :class:`~qcore.cholesky.SparseCholesky` against SciPy's SuperLU solve of th
 (and CHOLMOD through ``cholespy`` when that is installed), interleaved, median of 15: the solve
 alone, and the whole step of an iteration (X = U + V_D, the solve, V_D = X - D, D - V_D).
 
-    .venv/bin/python benchmarks/bench_splocs.py [--repeats 3] [-k 50] [--solver]
+``--budget`` sets what the 1.3x target leaves for the Laplacian work against what that work
+costs: the Laplacian steps (5.18) and the recorded Laplacian energy, inside each variant's fit
+and at their isolated minimum on the fit's own matrix.
+
+    .venv/bin/python benchmarks/bench_splocs.py [--repeats 3] [-k 50] [--solver | --budget]
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
 import sys
 import time
@@ -36,6 +41,12 @@ CONFIG = dict(sparsity=2.0, d_min=0.1, d_max=0.7, rho=10.0, n_iter=10, n_admm_it
 NAMES = ["splocs", "qsplocs", "splocs_lap", "qsplocs_lap", "splocs_combined", "qsplocs_combined"]
 
 
+def _scaled_rest(vertices) -> np.ndarray:
+    """The rest shape (the first frame) as a fit sees it: centred and scaled into the box."""
+    rest = vertices[0].astype(float)
+    return (rest - (rest.min(0) + rest.max(0)) / 2) / float((vertices.max(1) - vertices.min(1)).max())
+
+
 def bench_solver(vertices, faces, k: int):
     """The Laplacian step's solve on the fit's own matrix, each solver side by side."""
     import scipy.sparse as sp
@@ -44,8 +55,7 @@ def bench_solver(vertices, faces, k: int):
     from qcore.cholesky import SparseCholesky
     from qcore.operators import cotangent_laplacian
 
-    rest = vertices[0].astype(float)
-    rest = (rest - (rest.min(0) + rest.max(0)) / 2) / float((vertices.max(1) - vertices.min(1)).max())
+    rest = _scaled_rest(vertices)
     n = rest.shape[0]
     A = sp.csc_matrix(n / 250 * cotangent_laplacian(rest, faces) + CONFIG["rho"] * sp.identity(n))
     ours = SparseCholesky(A)
@@ -105,6 +115,92 @@ def bench_solver(vertices, faces, k: int):
         print(f"  {cols:4d} columns, step:  {line}")
 
 
+@contextlib.contextmanager
+def _timed(cls, *methods):
+    """Seconds spent in ``cls``'s ``methods`` while the block runs, by method name."""
+    spent = dict.fromkeys(methods, 0.0)
+    originals = {m: getattr(cls, m) for m in methods}
+
+    def timer(name):
+        def call(*args, **kwargs):
+            t0 = time.perf_counter()
+            try:
+                return originals[name](*args, **kwargs)
+            finally:
+                spent[name] += time.perf_counter() - t0
+        return call
+
+    for m in methods:
+        setattr(cls, m, timer(m))
+    try:
+        yield spent
+    finally:
+        for m, f in originals.items():
+            setattr(cls, m, f)
+
+
+def bench_budget(vertices, faces, k: int, repeats: int):
+    """The Laplacian work each variant adds to its plain counterpart, against the 1.3x allowance.
+
+    A Laplacian or combined fit makes ``n_iter x (n_admm_iter - 1)`` Laplacian steps (5.18; the
+    last iteration of a run needs none) and records the Laplacian energy ``n_iter x n_admm_iter``
+    times, work its plain counterpart does not do.  One run prints 0.3 x the plain fit's best
+    time (what the target leaves for it), the time both took inside each variant's best fit,
+    and their isolated minimum (best of 30, on the fit's own matrix, single-threaded BLAS as in a
+    fit) times their count: the least they cost with these kernels.
+    """
+    import scipy.sparse as sp
+    from threadpoolctl import threadpool_limits
+
+    from qcore.laplacian_solver import LaplacianSolver
+    from qcore.operators import cotangent_laplacian
+
+    names = ["splocs", "splocs_lap", "splocs_combined", "qsplocs", "qsplocs_lap", "qsplocs_combined"]
+    best = {}
+    for _ in range(repeats):
+        for name in names:
+            with _timed(LaplacianSolver, "step", "energy") as spent:
+                t0 = time.perf_counter()
+                make_estimator(name, k, CONFIG).fit(vertices, faces)
+                seconds = time.perf_counter() - t0
+            if name not in best or seconds < best[name][0]:
+                best[name] = (seconds, dict(spent))
+    steps = CONFIG["n_iter"] * (CONFIG["n_admm_iter"] - 1)
+    energies = CONFIG["n_iter"] * CONFIG["n_admm_iter"]
+    rest = _scaled_rest(vertices)
+    n = rest.shape[0]
+    solver = LaplacianSolver(cotangent_laplacian(rest, faces), n / 250, CONFIG["rho"])
+    floor = {}
+    with threadpool_limits(limits=1, user_api="blas"):
+        for cols in (3 * k, 4 * k):
+            rng = np.random.default_rng(0)
+            U, out, C = rng.standard_normal((n, cols)), np.empty((n, cols)), rng.standard_normal((n, cols))
+            solver.reset(cols)
+            step, energy = [], []
+            for _ in range(30):
+                t0 = time.perf_counter()
+                solver.step(U, out)
+                step.append(time.perf_counter() - t0)
+                t0 = time.perf_counter()
+                solver.energy(C)
+                energy.append(time.perf_counter() - t0)
+            floor[cols] = (min(step), min(energy))
+    print(f"horse-gallop, n = {n}, K = {k}, best of {repeats}; per fit {steps} Laplacian steps and {energies} energies")
+    print(f"{'variant':18s} {'fit s':>6s} {'plain s':>8s} {'allowed':>8s} {'in fit':>7s} {'step':>6s} {'energy':>7s} "
+          f"{'minimum':>8s} {'(step ms, energy ms)':>21s}")
+    for prefix, cols in (("", 3 * k), ("q", 4 * k)):
+        plain = best[f"{prefix}splocs"][0]
+        step_min, energy_min = floor[cols]
+        minimum = steps * step_min + energies * energy_min
+        for variant in ("lap", "combined"):
+            seconds, spent = best[f"{prefix}splocs_{variant}"]
+            print(f"{prefix + 'splocs_' + variant:18s} {seconds:6.2f} {plain:8.2f} {0.3 * plain:8.3f} "
+                  f"{spent['step'] + spent['energy']:7.3f} {spent['step']:6.3f} {spent['energy']:7.3f} "
+                  f"{minimum:8.3f}   ({step_min * 1e3:.2f}, {energy_min * 1e3:.2f})")
+    print("allowed: 0.3 x plain, what <= 1.3x leaves for all the Laplacian work; in fit: the steps and")
+    print("energies inside the variant's best fit; minimum: their isolated minima times their counts")
+
+
 def _numpy_step(solve, U, V, rho):
     X = U + V
     D = rho * solve(X)
@@ -117,6 +213,7 @@ def main():
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("-k", type=int, default=50)
     parser.add_argument("--solver", action="store_true", help="time only the Laplacian step's solve")
+    parser.add_argument("--budget", action="store_true", help="the Laplacian work against the 1.3x allowance")
     args = parser.parse_args()
     with np.load(DATASETS / "horse-gallop.npz") as d:
         vertices, faces = d["vertices"], d["faces"]
@@ -125,6 +222,9 @@ def main():
 
         with threadpool_limits(limits=1, user_api="blas"):  # as in a fit: idle BLAS threads spin
             bench_solver(vertices, faces, args.k)
+        return
+    if args.budget:
+        bench_budget(vertices, faces, args.k, args.repeats)
         return
     times = {name: [] for name in NAMES}
     models = {}
