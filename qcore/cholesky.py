@@ -26,15 +26,27 @@ class NotPositiveDefiniteError(ValueError):
     """The matrix given to :class:`SparseCholesky` is not symmetric positive definite."""
 
 
-def _strict_csr(M, lower: bool) -> sp.csr_matrix:
-    """The strictly lower (or upper) triangle of M as CSR with sorted int64 indices."""
-    return sparse_kernels.csr64(sp.tril(M, k=-1) if lower else sp.triu(M, k=1))
+def _strict_csr(M, lower: bool, dtype) -> sp.csr_matrix:
+    """The strictly lower (or upper) triangle of M as CSR with sorted int64 indices, values of ``dtype``."""
+    T = sparse_kernels.csr64(sp.tril(M, k=-1) if lower else sp.triu(M, k=1))
+    T.data = T.data.astype(dtype)
+    return T
 
 
 class SparseCholesky:
-    """``P A Pᵀ = L D Lᵀ`` of a sparse symmetric positive-definite matrix; ``solve(B)`` gives ``A^-1 B``."""
+    """``P A Pᵀ = L D Lᵀ`` of a sparse symmetric positive-definite matrix; ``solve(B)`` gives ``A^-1 B``.
 
-    def __init__(self, A):
+    The factorization is always computed in double precision.  ``dtype`` is the precision of
+    the solves' substitution: with ``np.float32`` the factor is rounded to single precision and
+    the substitution runs in it, which halves its memory traffic (2.5 times faster for 150
+    columns on horse-gallop) at a relative error of about ``cond(A)`` times 6e-8 in the worst
+    case; right-hand sides, results and an ADMM step's dual variable stay double.
+    """
+
+    def __init__(self, A, dtype=np.float64):
+        dtype = np.dtype(dtype)
+        if dtype not in (np.float32, np.float64):
+            raise ValueError(f"SparseCholesky: dtype must be float32 or float64, got {dtype}")
         A = sp.csc_matrix(A, dtype=float)
         n = A.shape[0]
         if A.shape != (n, n) or n == 0:
@@ -55,9 +67,10 @@ class SparseCholesky:
                 f"SparseCholesky: the matrix is not positive definite (pivot {float(pivots.min()):.3g})"
             )
         self.shape = A.shape
-        self._L = _strict_csr(lu.L, lower=True)  # unit diagonal implied
-        self._U = _strict_csr(lu.U, lower=False)
-        self._inv_pivots = 1.0 / pivots
+        self.dtype = dtype
+        self._L = _strict_csr(lu.L, lower=True, dtype=dtype)  # unit diagonal implied
+        self._U = _strict_csr(lu.U, lower=False, dtype=dtype)
+        self._inv_pivots = (1.0 / pivots).astype(dtype)
         # SuperLU: Pr A Pc = L U with (Pr b)[i] = b[argsort(perm_r)[i]] and x[argsort(perm_c)[j]] =
         # (U^-1 L^-1 Pr b)[j]; here perm_r == perm_c, so one order serves both
         self._order = np.argsort(lu.perm_r).astype(np.int64)
@@ -104,7 +117,7 @@ class SparseCholesky:
         shape = sparse_kernels.workspace_shape(*B.shape)
         work = self._work  # scratch kept from the last solve of this shape (solves repeat)
         if work is None or work.shape != shape:
-            work = self._work = np.empty(shape)
+            work = self._work = np.empty(shape, dtype=self.dtype)
         sparse_kernels.lu_solve(self._L, self._U, self._inv_pivots, self._order, B, out, scale, dual, work)
 
 

@@ -4,16 +4,18 @@ The sparse methods apply one fixed sparse operator to 3K (SPLOCS) or 4K (QSPLOCS
 every ADMM iteration: the Laplacian step (5.18) solves with the factor of ``λ1 L + ρ I``, and the
 recorded objective needs the Laplacian energy (5.12)/(5.20) of the iterate.  With 150-200 columns
 the work is bound by memory traffic, not by flops, so the solve goes through the columns in
-blocks of up to a hundred, one block per thread: the block of unknowns, ``n x width`` doubles,
+blocks of up to a hundred, one block per thread: the block of unknowns, ``n x width`` numbers,
 stays in cache while the whole factor streams past it, and the running sum of a row stays in
 vector registers (see :func:`_make_lu_solve`).  On horse-gallop (n = 8431, 150 and 200 columns)
 this measured 3.7-3.9 times faster than CHOLMOD's solve (through cholespy) and 7-9 times faster
 than SuperLU's, with single-threaded BLAS as in a fit (``benchmarks/bench_splocs.py --solver``).
+The substitution runs in the factor's precision: in single precision (the Laplacian step's) it
+moves half the bytes and measured 2.5 times faster than in double for 150 columns.
 
 The kernels are compiled on first use and cached on disk (``NUMBA_CACHE_DIR`` to move the cache).
 
 All arrays are CSR pieces (``indptr``, ``indices``, ``data``) with sorted indices; the dense
-arrays are C-contiguous float64.
+arrays are C-contiguous, float64 but for a solve's scratch, which has the factor's dtype.
 """
 
 from __future__ import annotations
@@ -76,18 +78,19 @@ def csr64(M) -> sp.csr_matrix:
 
 
 @intrinsic
-def _stack_doubles(typingctx, size):  # pragma: no cover - compiled
-    """A pointer to ``size`` doubles on the calling thread's stack; ``size`` must be a compile-time
-    constant.  Unlike a heap array, the compiler may keep such a scratch row in vector registers."""
+def _stack_row(typingctx, size, like):  # pragma: no cover - compiled
+    """A pointer to ``size`` elements of ``like``'s dtype on the calling thread's stack; ``size``
+    must be a compile-time constant.  Unlike a heap array, the compiler may keep such a scratch
+    row in vector registers."""
     if not isinstance(size, types.IntegerLiteral):
-        raise numba.core.errors.TypingError("_stack_doubles needs a compile-time constant size")
+        raise numba.core.errors.TypingError("_stack_row needs a compile-time constant size")
     count = size.literal_value
 
     def codegen(context, builder, signature, args):
-        return cgutils.alloca_once(builder, context.get_value_type(types.float64),
+        return cgutils.alloca_once(builder, context.get_value_type(like.dtype),
                                    size=context.get_constant(types.intp, count))
 
-    return types.CPointer(types.float64)(size), codegen
+    return types.CPointer(like.dtype)(size, like), codegen
 
 
 #: rows ahead of the one being written that the scatter asks the cache for
@@ -124,10 +127,10 @@ def _block_columns(k, block, width):  # pragma: no cover - compiled
 @numba.njit(inline="always")
 def _block_views(work, dual, block, k, width):  # pragma: no cover - compiled
     """Block ``block``'s first column and column count out of k, and flat views of its scratch
-    and (for an ADMM step, else the scratch again) its dual variable."""
+    and (for an ADMM step, else an empty view) its dual variable."""
     c0, m = _block_columns(k, block, width)
     y = work[block].reshape(-1)
-    v = dual[block].reshape(-1) if dual.shape[0] > 0 else y
+    v = dual[block].reshape(-1) if dual.shape[0] > 0 else dual.reshape(-1)
     return c0, m, y, v
 
 
@@ -158,7 +161,7 @@ def _make_lu_solve(width: int):
     1. ``gather``: ``y = R[order]`` for the block's columns, with ``R = B``, or ``R = B[order] +
        dual`` for an ADMM step, which also keeps R in ``dual``; the columns past k are zero;
     2. ``substitute``: ``y <- U^-1 L^-1 y`` in place, forward then back substitution row by row.
-       The running sum of a row, ``width`` doubles on the stack, stays in vector registers for
+       The running sum of a row, ``width`` numbers of the scratch's dtype on the stack, stays in vector registers for
        the whole row of the factor (1.3-1.6 times faster on horse-gallop than a run-time width
        in memory), and no loop has a run-time length;
     3. ``scatter``: ``out[order] = x`` with ``x = scale y``; for an ADMM step ``dual <- R - x``
@@ -198,7 +201,7 @@ def _make_lu_solve(width: int):
         n = work.shape[1]
         for block in numba.prange(work.shape[0]):
             y = work[block]
-            acc = numba.carray(_stack_doubles(width), width)
+            acc = numba.carray(_stack_row(width, y), width)
             for i in range(n):  # L z = y
                 _subtract_row_products(acc, y, i, li[lp[i]:lp[i + 1]], lx[lp[i]:lp[i + 1]], width)
                 for c in range(width):
@@ -269,17 +272,23 @@ def lu_solve(L: sp.csr_matrix, U: sp.csr_matrix, inv_pivots, order, B: np.ndarra
              scale: float = 1.0, dual: np.ndarray | None = None, work: np.ndarray | None = None) -> None:
     """``out[order] = scale U^-1 L^-1 B[order]``; with ``dual`` (V, of :func:`workspace_shape`),
     the ADMM step ``D = scale A^-1 (B + V)``, ``V <- B + V - D``, ``out = D - V`` instead (see
-    :func:`_make_lu_solve`).  B and out C-contiguous float64 of one shape, apart.  ``work``, of
-    :func:`workspace_shape`, is scratch space to reuse between calls (allocated if missing or
-    of another shape)."""
+    :func:`_make_lu_solve`).  B, out and dual C-contiguous float64, B and out of one shape, apart.
+    The substitution runs in the precision of the factor (L, U and inv_pivots alike: float64, or
+    float32 for half the memory traffic).  ``work``, of :func:`workspace_shape` and the factor's
+    dtype, is scratch space to reuse between calls (allocated if missing or of another shape)."""
+    precision = L.data.dtype
+    if not (U.data.dtype == precision == np.asarray(inv_pivots).dtype and precision in (np.float32, np.float64)):
+        raise ValueError(f"L, U and inv_pivots must share one float dtype, got {L.data.dtype}, {U.data.dtype}, "
+                         f"{np.asarray(inv_pivots).dtype}")
     shape = workspace_shape(*B.shape)
     width = shape[2]
     if width not in _LU_SOLVE:
         _LU_SOLVE[width] = _make_lu_solve(width)
-    if work is None or work.shape != shape:
-        work = np.empty(shape)
-    if dual is not None and dual.shape != shape:
-        raise ValueError(f"the dual variable has shape {dual.shape}, not the workspace's {shape}")
+    if work is None or work.shape != shape or work.dtype != precision:
+        work = np.empty(shape, dtype=precision)
+    if dual is not None and (dual.shape != shape or dual.dtype != np.float64):
+        raise ValueError(f"the dual variable has shape {dual.shape} and dtype {dual.dtype}, "
+                         f"not the workspace's {shape} and float64")
     gather, substitute, scatter = _LU_SOLVE[width]
     dual = np.empty((0, 0, 0)) if dual is None else dual
     with KERNEL_LOCK:

@@ -60,12 +60,31 @@ def test_solve_into_out_and_in_place():
         chol.solve(B, out=np.empty((B.shape[1], B.shape[0])).T)
 
 
-@pytest.mark.parametrize("k", [3, 75, 150, 230])
-def test_admm_step_solves_updates_the_dual_and_gives_d_minus_v(k):
-    """Two ADMM steps D = s A^-1 (B + V), V <- B + V - D, out = D - V (the Laplacian step 5.18),
-    the dual V kept by the factor between them, against spsolve."""
+@pytest.mark.parametrize("k", [1, 5, 32, 150])
+def test_single_precision_substitution_agrees_with_double(k):
+    """dtype=float32 rounds the factor and substitutes in single precision: the result is still
+    double, within a few single-precision roundings of the double solve (cond(A) is about 14)."""
     A = _spd()
-    chol = SparseCholesky(A)
+    B = np.random.default_rng(k).standard_normal((A.shape[0], k))
+    single = SparseCholesky(A, dtype=np.float32)
+    x = single.solve(B)
+    assert x.dtype == np.float64 and single.dtype == np.float32
+    exact = SparseCholesky(A).solve(B)
+    error = np.linalg.norm(x - exact, axis=0) / np.linalg.norm(exact, axis=0)
+    assert error.max() < 1e-6
+    assert error.max() > 1e-10  # it did run in single precision
+    with pytest.raises(ValueError, match="float32 or float64"):
+        SparseCholesky(A, dtype=np.float16)
+
+
+@pytest.mark.parametrize("dtype, rtol", [(np.float64, 1e-9), (np.float32, 2e-6)])
+@pytest.mark.parametrize("k", [3, 75, 150, 230])
+def test_admm_step_solves_updates_the_dual_and_gives_d_minus_v(k, dtype, rtol):
+    """Two ADMM steps D = s A^-1 (B + V), V <- B + V - D, out = D - V (the Laplacian step 5.18),
+    the dual V kept by the factor between them, against spsolve; in double precision and with a
+    single-precision substitution (the Laplacian step's)."""
+    A = _spd()
+    chol = SparseCholesky(A, dtype=dtype)
     rng = np.random.default_rng(k)
     V, out = chol.dual_variable(k), np.empty((A.shape[0], k))
     expected_V = np.zeros((A.shape[0], k))
@@ -74,13 +93,15 @@ def test_admm_step_solves_updates_the_dual_and_gives_d_minus_v(k):
         chol.admm_step(B, V, out, scale=2.5)
         D = 2.5 * sla.spsolve(A, B + expected_V).reshape(B.shape)
         expected_V = B + expected_V - D
-        np.testing.assert_allclose(out, D - expected_V, rtol=1e-9, atol=1e-11)
+        np.testing.assert_allclose(out, D - expected_V, rtol=rtol, atol=10 * rtol)
     with pytest.raises(ValueError, match="overlap"):
         chol.admm_step(out, V, out)
     with pytest.raises(ValueError, match="C-contiguous float64"):
         chol.admm_step(B, V, out[:, :1])
     with pytest.raises(ValueError, match="dual variable"):
         chol.admm_step(B, np.zeros((1, 2, 3)), out)
+    with pytest.raises(ValueError, match="float64"):
+        chol.admm_step(B, V.astype(np.float32), out)
 
 
 def test_rejects_matrices_that_are_not_spd():

@@ -255,14 +255,16 @@ def test_admm_matches_a_direct_transcription_of_algorithms_4_and_5(planted, lapl
             E = prox(U + VE)
             VD, VE = VD + U - D, VE + U - E
     expected = D if A_lap is None else E
-    np.testing.assert_allclose(got, expected, rtol=1e-9, atol=1e-11 * np.abs(expected).max())
-    # the history records the objective at the iterate: here the last shrink's result is sparse
-    # (its own products) without the Laplacian, dense (the Gram matrix) with it
+    # the Laplacian step substitutes in single precision: agreement to 1e-6 of the largest entry
+    rtol, atol = (1e-9, 1e-11) if A_lap is None else (1e-6, 1e-6)
+    np.testing.assert_allclose(got, expected, rtol=rtol, atol=atol * np.abs(expected).max())
+    # the history records the objective at the returned iterate: here the last shrink's result is
+    # sparse (its own products) without the Laplacian, dense (the Gram matrix) with it
     assert sparse_sums[-1] == (laplacian is None)
-    norms = np.linalg.norm(expected.reshape(n, 3, K), axis=1)
-    C = expected.reshape(n, 3 * K)
+    norms = np.linalg.norm(got.reshape(n, 3, K), axis=1)
+    C = got.reshape(n, 3 * K)
     lap = 0.0 if A_lap is None else 0.5 * laplacian * float(np.vdot(C, L @ C))
-    objective = [((Y - expected @ W) ** 2).sum(), (strength * norms).sum(), lap]
+    objective = [((Y - got @ W) ** 2).sum(), (strength * norms).sum(), lap]
     last = model.history_[-1]
     assert last["phase"] == "admm"
     np.testing.assert_allclose([last["data"], last["sparsity"], last["laplacian"]], objective, rtol=1e-9)
@@ -328,10 +330,11 @@ def test_quaternion_admm_matches_a_direct_transcription_of_algorithm_6(planted, 
         D = quaternion(rho * sla.spsolve(A_lap, real(U + VD)))  # (5.18), the four parts at once
         E = prox(U + VE)
         VD, VE = VD + U - D, VE + U - E
-    np.testing.assert_allclose(real(got), real(E), rtol=1e-9, atol=1e-11 * np.abs(real(E)).max())
-    # the history records the objective at the iterate
-    C = real(E)
-    objective = [(Yq - E @ Wq).norm2().sum(), (strength * abs(E)).sum(), 0.5 * lam1 * float(np.vdot(C, L @ C))]
+    # the Laplacian step substitutes in single precision: agreement to 1e-6 of the largest entry
+    np.testing.assert_allclose(real(got), real(E), rtol=1e-6, atol=1e-6 * np.abs(real(E)).max())
+    # the history records the objective at the returned iterate
+    C = real(got)
+    objective = [(Yq - got @ Wq).norm2().sum(), (strength * abs(got)).sum(), 0.5 * lam1 * float(np.vdot(C, L @ C))]
     last = model.history_[-1]
     assert last["phase"] == "admm"
     np.testing.assert_allclose([last["data"], last["sparsity"], last["laplacian"]], objective, rtol=1e-9)
