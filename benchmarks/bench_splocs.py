@@ -9,7 +9,8 @@ against its plain counterpart (target <= 1.3): the ratio of the best times, and 
 range of the ratios within one repeat.
 
 ``--solver`` times only the Laplacian step (5.18), ρ (λ1 L + ρ I)^-1 X with 3K and 4K columns,
-with :class:`~qcore.cholesky.SparseCholesky` against SciPy's SuperLU solve of the same factor
+with :class:`~qcore.cholesky.SparseCholesky` (in double precision, and in the single precision
+the step uses) against SciPy's SuperLU solve of the same factor
 (and CHOLMOD through ``cholespy`` when that is installed), interleaved, median of 15: the solve
 alone, and the whole step of an iteration (X = U + V_D, the solve, V_D = X - D, D - V_D).
 
@@ -58,7 +59,7 @@ def bench_solver(vertices, faces, k: int):
     rest = _scaled_rest(vertices)
     n = rest.shape[0]
     A = sp.csc_matrix(n / 250 * cotangent_laplacian(rest, faces) + CONFIG["rho"] * sp.identity(n))
-    ours = SparseCholesky(A)
+    ours = {"float64": SparseCholesky(A), "float32": SparseCholesky(A, dtype=np.float32)}  # the step's: float32
     superlu = sla.splu(A, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0, options={"SymmetricMode": True})
     outputs = {}  # one output buffer per solver and shape, as in a fit: fresh pages would be timed too
 
@@ -67,7 +68,9 @@ def bench_solver(vertices, faces, k: int):
             outputs[name] = np.empty_like(B)
         return outputs[name]
 
-    solvers = {"SparseCholesky": lambda B: ours.solve(B, out=buffer("ours", B)), "SuperLU.solve": superlu.solve}
+    solvers = {f"ours {dtype}": (lambda chol, dtype: lambda B: chol.solve(B, out=buffer(dtype, B)))(chol, dtype)
+               for dtype, chol in ours.items()}
+    solvers["SuperLU.solve"] = superlu.solve
     try:
         from cholespy import CholeskySolverD, MatrixType
 
@@ -82,7 +85,7 @@ def bench_solver(vertices, faces, k: int):
         solvers["CHOLMOD (cholespy)"] = cholmod
     except ImportError:
         pass
-    print(f"Laplacian step on horse-gallop, n = {n}, factor nnz {ours.nnz}; median ms of 15, interleaved")
+    print(f"Laplacian step on horse-gallop, n = {n}, factor nnz {ours['float64'].nnz}; median ms of 15, interleaved")
     for cols in (3 * k, 4 * k):
         B = np.random.default_rng(0).standard_normal((n, cols))
         ref = solvers["SuperLU.solve"](B)
@@ -92,18 +95,21 @@ def bench_solver(vertices, faces, k: int):
                 t0 = time.perf_counter()
                 x = solve(B)
                 times[name].append(time.perf_counter() - t0)
-                assert np.abs(x - ref).max() <= 1e-10 * np.abs(ref).max()
+                assert np.abs(x - ref).max() <= (1e-5 if "float32" in name else 1e-10) * np.abs(ref).max()
         line = "  ".join(f"{name} {np.median(t) * 1e3:6.1f}" for name, t in times.items())
         print(f"  {cols:4d} columns, solve: {line}")
         # the whole step of an ADMM iteration: X = U + V, D = ρ A^-1 X, V = X - D, and D - V
         U, V = B, np.random.default_rng(1).standard_normal((n, cols))
-        P, dual = np.empty_like(U), ours.dual_variable(cols)
-        ours.admm_step(U, dual, P, scale=CONFIG["rho"])  # V = 0: P = D - (U - D)
         D = CONFIG["rho"] * solvers["SuperLU.solve"](U)
-        assert np.abs(P - (2 * D - U)).max() <= 1e-9 * np.abs(D).max()
-        steps = {"SparseCholesky.admm_step": lambda: ours.admm_step(U, dual, P, scale=CONFIG["rho"])}
+        steps = {}
+        for dtype, chol in ours.items():
+            P, dual = np.empty_like(U), chol.dual_variable(cols)
+            chol.admm_step(U, dual, P, scale=CONFIG["rho"])  # V = 0: P = D - (U - D)
+            assert np.abs(P - (2 * D - U)).max() <= (1e-5 if dtype == "float32" else 1e-9) * np.abs(D).max()
+            steps[f"admm_step {dtype}"] = (lambda chol, P, dual: lambda: chol.admm_step(U, dual, P, scale=CONFIG["rho"]))(
+                chol, P, dual)
         for name, solve in solvers.items():
-            if name != "SparseCholesky":
+            if not name.startswith("ours"):
                 steps[f"{name} + numpy"] = (lambda solve: lambda: _numpy_step(solve, U, V, CONFIG["rho"]))(solve)
         times = {name: [] for name in steps}
         for _ in range(15):
