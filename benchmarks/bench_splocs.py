@@ -68,8 +68,8 @@ def bench_solver(vertices, faces, k: int):
             outputs[name] = np.empty_like(B)
         return outputs[name]
 
-    solvers = {f"ours {dtype}": (lambda chol, dtype: lambda B: chol.solve(B, out=buffer(dtype, B)))(chol, dtype)
-               for dtype, chol in ours.items()}
+    solvers = {f"ours {dtype}": (lambda f, dtype: lambda B: f.solve(B, out=buffer(dtype, B)))(factor, dtype)
+               for dtype, factor in ours.items()}
     solvers["SuperLU.solve"] = superlu.solve
     try:
         from cholespy import CholeskySolverD, MatrixType
@@ -102,12 +102,12 @@ def bench_solver(vertices, faces, k: int):
         U, V = B, np.random.default_rng(1).standard_normal((n, cols))
         D = CONFIG["rho"] * solvers["SuperLU.solve"](U)
         steps = {}
-        for dtype, chol in ours.items():
-            P, dual = np.empty_like(U), chol.dual_variable(cols)
-            chol.admm_step(U, dual, P, scale=CONFIG["rho"])  # V = 0: P = D - (U - D)
+        for dtype, factor in ours.items():
+            P, dual = np.empty_like(U), factor.dual_variable(cols)
+            factor.admm_step(U, dual, P, scale=CONFIG["rho"])  # V = 0: P = D - (U - D)
             assert np.abs(P - (2 * D - U)).max() <= (1e-5 if dtype == "float32" else 1e-9) * np.abs(D).max()
-            steps[f"admm_step {dtype}"] = (lambda chol, P, dual: lambda: chol.admm_step(U, dual, P, scale=CONFIG["rho"]))(
-                chol, P, dual)
+            steps[f"admm_step {dtype}"] = (lambda f, P, dual: lambda: f.admm_step(U, dual, P, scale=CONFIG["rho"]))(
+                factor, P, dual)
         for name, solve in solvers.items():
             if not name.startswith("ours"):
                 steps[f"{name} + numpy"] = (lambda solve: lambda: _numpy_step(solve, U, V, CONFIG["rho"]))(solve)
