@@ -40,7 +40,8 @@ class SparseCholesky:
     the solves' substitution: with ``np.float32`` the factor is rounded to single precision and
     the substitution runs in it, which halves its memory traffic (2.5 times faster for 150
     columns on horse-gallop) at a relative error of about ``cond(A)`` times 6e-8 in the worst
-    case; right-hand sides, results and an ADMM step's dual variable stay double.
+    case (7e-7 measured on horse-gallop's Laplacian system, cond 456).  An ADMM step's dual
+    variable is kept in the same precision; right-hand sides and results stay double.
     """
 
     def __init__(self, A, dtype=np.float64):
@@ -96,8 +97,8 @@ class SparseCholesky:
 
     def dual_variable(self, k: int) -> np.ndarray:
         """A zero dual variable V for :meth:`admm_step` with k columns, kept in this factor's
-        order and block layout (see :func:`~qcore.sparse_kernels.workspace_shape`)."""
-        return np.zeros(sparse_kernels.workspace_shape(self.shape[0], k))
+        order, block layout (see :func:`~qcore.sparse_kernels.workspace_shape`) and dtype."""
+        return np.zeros(sparse_kernels.workspace_shape(self.shape[0], k), dtype=self.dtype)
 
     def admm_step(self, B: np.ndarray, dual: np.ndarray, out: np.ndarray, scale: float = 1.0) -> None:
         """The ADMM step ``D = scale A^-1 (B + V)``, ``V <- B + V - D``, ``out = D - V``, R = B + V never stored.

@@ -5,11 +5,14 @@ fit, so it is factorized once and every step is one multi-right-hand-side solve:
 SPLOCS (x, y, z of each component), 4K for QSPLOCS (the four real parts; L is real, so no
 quaternion arithmetic is needed).  The quadratic form of ``λ1 L`` gives the Laplacian energy.
 
-The solve's substitution runs in single precision (:class:`~qcore.cholesky.SparseCholesky` with
-``dtype=np.float32``); everything around it stays double: U, the dual variable V_D, D - V_D and
-the Laplacian energy.  The step is bound by memory traffic, which single precision halves, and
-its result only feeds the next ADMM iterate: on horse-gallop one step differs from the double
-one by 7e-8 relative, far below what 10-20 ADMM iterations leave of their own error.
+The solve's substitution and the dual variable V_D run in single precision
+(:class:`~qcore.cholesky.SparseCholesky` with ``dtype=np.float32``); U, D - V_D and the
+Laplacian energy stay double.  The step is bound by memory traffic, which single precision
+halves: inside a fit V_D has left the cache by the next step, and keeping it in single precision
+made the combined fits on horse-gallop 4-6 % faster on top of the substitution's own 2.5x.  The
+step only feeds the next ADMM iterate: on horse-gallop one step differs from the double one by
+7e-8 relative, and the final objectives of the six fits by at most 6e-7, far below what 10-20
+ADMM iterations leave of their own error.
 """
 
 from __future__ import annotations

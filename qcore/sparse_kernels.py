@@ -168,7 +168,9 @@ def _make_lu_solve(width: int):
        (the dual update) and ``out[order] = x - dual``.
 
     ``dual``, of :func:`workspace_shape`, holds an ADMM step's dual variable in the factor's
-    order and the blocks' layout, so that it is only ever read and written in order of memory.
+    order, the blocks' layout and the factor's precision, so that it is only ever read and
+    written in order of memory, and in single precision moves half the bytes (inside a fit it
+    has left the cache by the next step).
     Gathering and scattering apart from the substitution measured 25 % faster than doing them
     on the fly.  The scatter asks the cache for the rows of ``out`` it will write
     :data:`PREFETCH_ROWS` rows ahead: they come in the factor's order, scattered over ``out``
@@ -272,10 +274,11 @@ def lu_solve(L: sp.csr_matrix, U: sp.csr_matrix, inv_pivots, order, B: np.ndarra
              scale: float = 1.0, dual: np.ndarray | None = None, work: np.ndarray | None = None) -> None:
     """``out[order] = scale U^-1 L^-1 B[order]``; with ``dual`` (V, of :func:`workspace_shape`),
     the ADMM step ``D = scale A^-1 (B + V)``, ``V <- B + V - D``, ``out = D - V`` instead (see
-    :func:`_make_lu_solve`).  B, out and dual C-contiguous float64, B and out of one shape, apart.
-    The substitution runs in the precision of the factor (L, U and inv_pivots alike: float64, or
-    float32 for half the memory traffic).  ``work``, of :func:`workspace_shape` and the factor's
-    dtype, is scratch space to reuse between calls (allocated if missing or of another shape)."""
+    :func:`_make_lu_solve`).  B and out C-contiguous float64 of one shape, apart.  The
+    substitution runs in the precision of the factor (L, U and inv_pivots alike: float64, or
+    float32 for half the memory traffic); ``dual`` and ``work``, scratch space of
+    :func:`workspace_shape` to reuse between calls (allocated if missing or of another shape),
+    have the factor's dtype."""
     precision = L.data.dtype
     if not (U.data.dtype == precision == np.asarray(inv_pivots).dtype and precision in (np.float32, np.float64)):
         raise ValueError(f"L, U and inv_pivots must share one float dtype, got {L.data.dtype}, {U.data.dtype}, "
@@ -286,9 +289,9 @@ def lu_solve(L: sp.csr_matrix, U: sp.csr_matrix, inv_pivots, order, B: np.ndarra
         _LU_SOLVE[width] = _make_lu_solve(width)
     if work is None or work.shape != shape or work.dtype != precision:
         work = np.empty(shape, dtype=precision)
-    if dual is not None and (dual.shape != shape or dual.dtype != np.float64):
+    if dual is not None and (dual.shape != shape or dual.dtype != precision):
         raise ValueError(f"the dual variable has shape {dual.shape} and dtype {dual.dtype}, "
-                         f"not the workspace's {shape} and float64")
+                         f"not the workspace's {shape} and the factor's {precision}")
     gather, substitute, scatter = _LU_SOLVE[width]
     dual = np.empty((0, 0, 0)) if dual is None else dual
     with KERNEL_LOCK:

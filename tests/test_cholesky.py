@@ -82,7 +82,7 @@ def test_single_precision_substitution_agrees_with_double(k):
 def test_admm_step_solves_updates_the_dual_and_gives_d_minus_v(k, dtype, rtol):
     """Two ADMM steps D = s A^-1 (B + V), V <- B + V - D, out = D - V (the Laplacian step 5.18),
     the dual V kept by the factor between them, against spsolve; in double precision and with a
-    single-precision substitution (the Laplacian step's)."""
+    single-precision substitution and dual variable (the Laplacian step's)."""
     A = _spd()
     chol = SparseCholesky(A, dtype=dtype)
     rng = np.random.default_rng(k)
@@ -100,8 +100,8 @@ def test_admm_step_solves_updates_the_dual_and_gives_d_minus_v(k, dtype, rtol):
         chol.admm_step(B, V, out[:, :1])
     with pytest.raises(ValueError, match="dual variable"):
         chol.admm_step(B, np.zeros((1, 2, 3)), out)
-    with pytest.raises(ValueError, match="float64"):
-        chol.admm_step(B, V.astype(np.float32), out)
+    with pytest.raises(ValueError, match="the factor's"):  # the dual variable has the factor's dtype
+        chol.admm_step(B, V.astype(np.float32 if dtype == np.float64 else np.float64), out)
 
 
 def test_rejects_matrices_that_are_not_spd():
