@@ -269,7 +269,8 @@ class HeatGeodesics:
             raise ValueError(f"heat time t must be a positive finite number, got {t}")
         self.n_vertices, self.n_faces, self.t = n, m, t
 
-        L = cotangent_laplacian(V, F)
+        #: the PSD cotangent Laplacian (5.13) of the mesh, for callers that need it too
+        self.laplacian = L = cotangent_laplacian(V, F)
         M = mass_matrix(V, F, kind=mass)
         self._G = sp.csr_matrix(igl.grad(V, F))  # (3m, n): rows [x of all faces; y; z]
         self._GtA = sp.csr_matrix(self._G.T @ sp.diags(np.tile(0.5 * igl.doublearea(V, F), 3)))

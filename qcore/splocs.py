@@ -34,7 +34,7 @@ from . import admm_kernels as kernels
 from . import preprocessing as pre
 from .laplacian_solver import LaplacianSolver
 from .row_threads import row_product
-from .operators import HeatGeodesics, cotangent_laplacian, vertex_masses
+from .operators import HeatGeodesics, vertex_masses
 from .sparse_algebra import QuaternionAlgebra, RealAlgebra
 
 __all__ = ["SPLOCS", "QSPLOCS", "e_sparsity"]
@@ -375,7 +375,8 @@ class _SparseComponents:
         rest_scaled = (rest - offset) * box
 
         Y = A.data(disp)
-        geo = _DistanceFields(HeatGeodesics(rest_scaled, faces))
+        heat = HeatGeodesics(rest_scaled, faces)
+        geo = _DistanceFields(heat)
         lap_weight = 0.0
         if self.laplacian is not None:
             lap_weight = n / 250.0 if self.laplacian == "auto" else float(self.laplacian)
@@ -387,7 +388,7 @@ class _SparseComponents:
             "total_steps": int(self.n_iter) * (int(self.n_admm_iter) + 1) + 2,
         }
         if lap_weight:
-            state["lap_solver"] = LaplacianSolver(cotangent_laplacian(rest_scaled, faces), lap_weight, float(self.rho))
+            state["lap_solver"] = LaplacianSolver(heat.laplacian, lap_weight, float(self.rho))
 
         self.history_ = []
         if not A.vertex_energy(Y).max() > 0:
