@@ -63,7 +63,7 @@ def test_solve_into_out_and_in_place():
 @pytest.mark.parametrize("k", [1, 5, 32, 150])
 def test_single_precision_substitution_agrees_with_double(k):
     """dtype=float32 rounds the factor and substitutes in single precision: the result is still
-    double, within a few single-precision roundings of the double solve (cond(A) is about 14)."""
+    double, within a few single-precision roundings of the double solve (cond(A) is about 25)."""
     A = _spd()
     B = np.random.default_rng(k).standard_normal((A.shape[0], k))
     single = SparseCholesky(A, dtype=np.float32)

@@ -255,7 +255,7 @@ def test_admm_matches_a_direct_transcription_of_algorithms_4_and_5(planted, lapl
             E = prox(U + VE)
             VD, VE = VD + U - D, VE + U - E
     expected = D if A_lap is None else E
-    # the Laplacian step substitutes in single precision: agreement to 1e-6 of the largest entry
+    # the Laplacian step runs in single precision: agreement to 1e-6 of the largest entry
     rtol, atol = (1e-9, 1e-11) if A_lap is None else (1e-6, 1e-6)
     np.testing.assert_allclose(got, expected, rtol=rtol, atol=atol * np.abs(expected).max())
     # the history records the objective at the returned iterate: here the last shrink's result is
@@ -330,7 +330,7 @@ def test_quaternion_admm_matches_a_direct_transcription_of_algorithm_6(planted, 
         D = quaternion(rho * sla.spsolve(A_lap, real(U + VD)))  # (5.18), the four parts at once
         E = prox(U + VE)
         VD, VE = VD + U - D, VE + U - E
-    # the Laplacian step substitutes in single precision: agreement to 1e-6 of the largest entry
+    # the Laplacian step runs in single precision: agreement to 1e-6 of the largest entry
     np.testing.assert_allclose(real(got), real(E), rtol=1e-6, atol=1e-6 * np.abs(real(E)).max())
     # the history records the objective at the returned iterate
     C = real(got)
