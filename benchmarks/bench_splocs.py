@@ -14,11 +14,15 @@ the step uses) against SciPy's SuperLU solve of the same factor
 (and CHOLMOD through ``cholespy`` when that is installed), interleaved, median of 15: the solve
 alone, and the whole step of an iteration (X = U + V_D, the solve, V_D = X - D, D - V_D).
 
+``--precision`` fits the four Laplacian variants with the Laplacian step (5.18) in double and in
+single precision (the default), interleaved, best of ``--repeats``: the wall times and the final
+objectives and E_RMS of both.
+
 ``--budget`` sets what the 1.3x target leaves for the Laplacian work against what that work
 costs: the Laplacian steps (5.18) and the recorded Laplacian energy, inside each variant's fit
 and at their isolated minimum on the fit's own matrix.
 
-    .venv/bin/python benchmarks/bench_splocs.py [--repeats 3] [-k 50] [--solver | --budget]
+    .venv/bin/python benchmarks/bench_splocs.py [--repeats 3] [-k 50] [--solver | --budget | --precision]
 """
 
 from __future__ import annotations
@@ -207,6 +211,37 @@ def bench_budget(vertices, faces, k: int, repeats: int):
     print("energies inside the variant's best fit; minimum: their isolated minima times their counts")
 
 
+def bench_precision(vertices, faces, k: int, repeats: int):
+    """The Laplacian variants with the Laplacian step in double and in single precision, side by side."""
+    import functools
+
+    import qcore.splocs
+    from qcore.laplacian_solver import LaplacianSolver
+
+    names = ["splocs_lap", "splocs_combined", "qsplocs_lap", "qsplocs_combined"]
+    times, results = {}, {}
+    try:
+        for _ in range(repeats):
+            for dtype in (np.float64, np.float32):
+                qcore.splocs.LaplacianSolver = functools.partial(LaplacianSolver, dtype=dtype)
+                for name in names:
+                    t0 = time.perf_counter()
+                    model = make_estimator(name, k, CONFIG).fit(vertices, faces)
+                    times.setdefault((name, dtype), []).append(time.perf_counter() - t0)
+                    results[name, dtype] = (model.history_[-1]["total"],
+                                            e_rms(vertices, model.inverse_transform(model.weights_)))
+    finally:
+        qcore.splocs.LaplacianSolver = LaplacianSolver
+    print(f"horse-gallop, K = {k}, best of {repeats}: the Laplacian step in double and in single precision")
+    print(f"{'method':18s} {'double s':>9s} {'single s':>9s} {'ratio':>6s} {'objective, double':>18s} "
+          f"{'single':>13s} {'rel. diff':>9s} {'E_RMS, double':>14s} {'single':>10s}")
+    for name in names:
+        (a, ea), (b, eb) = results[name, np.float64], results[name, np.float32]
+        double, single = min(times[name, np.float64]), min(times[name, np.float32])
+        print(f"{name:18s} {double:9.2f} {single:9.2f} {single / double:6.2f} {a:18.9g} {b:13.9g} "
+              f"{abs(b / a - 1):9.1e} {ea:14.6g} {eb:10.6g}")
+
+
 def _numpy_step(solve, U, V, rho):
     X = U + V
     D = rho * solve(X)
@@ -220,6 +255,7 @@ def main():
     parser.add_argument("-k", type=int, default=50)
     parser.add_argument("--solver", action="store_true", help="time only the Laplacian step's solve")
     parser.add_argument("--budget", action="store_true", help="the Laplacian work against the 1.3x allowance")
+    parser.add_argument("--precision", action="store_true", help="the Laplacian step in double against single precision")
     args = parser.parse_args()
     with np.load(DATASETS / "horse-gallop.npz") as d:
         vertices, faces = d["vertices"], d["faces"]
@@ -231,6 +267,9 @@ def main():
         return
     if args.budget:
         bench_budget(vertices, faces, args.k, args.repeats)
+        return
+    if args.precision:
+        bench_precision(vertices, faces, args.k, args.repeats)
         return
     times = {name: [] for name in NAMES}
     models = {}

@@ -29,11 +29,13 @@ __all__ = ["LaplacianSolver"]
 class LaplacianSolver:
     """Factorization of ``λ1 L + ρ I`` for the repeated ADMM steps ``D = ρ (λ1 L + ρ I)^-1 (U + V_D)``."""
 
-    def __init__(self, L, laplacian_weight: float, rho: float):
+    def __init__(self, L, laplacian_weight: float, rho: float, dtype=np.float32):
+        """``dtype``: the precision of the step's substitution and dual variable (float64 only to
+        measure what single precision costs, ``benchmarks/bench_splocs.py --precision``)."""
         n = L.shape[0]
         weighted = laplacian_weight * sp.csr_matrix(L, dtype=float)
         self.rho = float(rho)
-        self._cholesky = SparseCholesky(weighted + self.rho * sp.identity(n, format="csr"), dtype=np.float32)
+        self._cholesky = SparseCholesky(weighted + self.rho * sp.identity(n, format="csr"), dtype=dtype)
         self._energy = sparse_kernels.SymmetricForm(weighted)
         self._dual = None
 
