@@ -29,7 +29,7 @@ class NotPositiveDefiniteError(ValueError):
 def _strict_csr(M, lower: bool, dtype) -> sp.csr_matrix:
     """The strictly lower (or upper) triangle of M as CSR with sorted int64 indices, values of ``dtype``."""
     T = sparse_kernels.csr64(sp.tril(M, k=-1) if lower else sp.triu(M, k=1))
-    T.data = T.data.astype(dtype)
+    T.data = T.data.astype(dtype, copy=False)  # csr64 made the copy already
     return T
 
 

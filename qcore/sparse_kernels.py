@@ -161,9 +161,9 @@ def _make_lu_solve(width: int):
     1. ``gather``: ``y = R[order]`` for the block's columns, with ``R = B``, or ``R = B[order] +
        dual`` for an ADMM step, which also keeps R in ``dual``; the columns past k are zero;
     2. ``substitute``: ``y <- U^-1 L^-1 y`` in place, forward then back substitution row by row.
-       The running sum of a row, ``width`` numbers of the scratch's dtype on the stack, stays in vector registers for
-       the whole row of the factor (1.3-1.6 times faster on horse-gallop than a run-time width
-       in memory), and no loop has a run-time length;
+       The running sum of a row, ``width`` numbers of the scratch's dtype on the stack, stays in
+       vector registers for the whole row of the factor (1.3-1.6 times faster on horse-gallop
+       than a run-time width in memory), and no loop has a run-time length;
     3. ``scatter``: ``out[order] = x`` with ``x = scale y``; for an ADMM step ``dual <- R - x``
        (the dual update) and ``out[order] = x - dual``.
 
@@ -280,9 +280,9 @@ def lu_solve(L: sp.csr_matrix, U: sp.csr_matrix, inv_pivots, order, B: np.ndarra
     :func:`workspace_shape` to reuse between calls (allocated if missing or of another shape),
     have the factor's dtype."""
     precision = L.data.dtype
-    if not (U.data.dtype == precision == np.asarray(inv_pivots).dtype and precision in (np.float32, np.float64)):
+    if not (U.data.dtype == precision == inv_pivots.dtype and precision in (np.float32, np.float64)):
         raise ValueError(f"L, U and inv_pivots must share one float dtype, got {L.data.dtype}, {U.data.dtype}, "
-                         f"{np.asarray(inv_pivots).dtype}")
+                         f"{inv_pivots.dtype}")
     shape = workspace_shape(*B.shape)
     width = shape[2]
     if width not in _LU_SOLVE:
