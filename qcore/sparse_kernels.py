@@ -154,9 +154,10 @@ def _subtract_row_products(acc, y, i, columns, values, width):  # pragma: no cov
 
 
 def _make_lu_solve(width: int):
-    """The three kernels of a solve for blocks of ``width`` columns, a compile-time constant.
+    """The kernel of a solve for blocks of ``width`` columns, a compile-time constant.
 
-    Each task of a kernel is one block of columns, ``work[block]`` (n x width) its unknowns:
+    Each task is one block of columns, ``work[block]`` (n x width) its unknowns, in three phases
+    run one after the other on one thread:
 
     1. ``gather``: ``y = R[order]`` for the block's columns, with ``R = B``, or ``R = B[order] +
        dual`` for an ADMM step, which also keeps R in ``dual``; the columns past k are zero;
@@ -172,76 +173,81 @@ def _make_lu_solve(width: int):
     written in order of memory, and in single precision moves half the bytes (inside a fit it
     has left the cache by the next step).
     Gathering and scattering apart from the substitution measured 25 % faster than doing them
-    on the fly.  The scatter asks the cache for the rows of ``out`` it will write
+    on the fly.  The blocks are independent, so the phases need no barrier between them: one
+    parallel region instead of three made the step 15-25 % faster with warm caches (150 and 200
+    columns; a single column 0.52 -> 0.33 ms), the block's unknowns still in the thread's cache
+    from one phase to the next, and splocs_combined 7 % faster on horse-gallop.  The scatter asks the cache for the rows of ``out`` it will write
     :data:`PREFETCH_ROWS` rows ahead: they come in the factor's order, scattered over ``out``
     (150 columns: 0.9 instead of 1.3 ms).  Unsigned flat indices spare the copies numba's checks
     for negative indices.
     """
 
+    @numba.njit(inline="always")
+    def gather(order, b, k, y, v, admm, c0, m):  # pragma: no cover - compiled
+        n = order.shape[0]
+        for i in range(n):
+            src, dst = _row_offsets(order, i, k, c0, width)
+            if admm:
+                for c in range(m):
+                    r = b[src + c] + v[dst + c]
+                    y[dst + c] = r
+                    v[dst + c] = r
+            else:
+                for c in range(m):
+                    y[dst + c] = b[src + c]
+            for c in range(m, np.uint64(width)):
+                y[dst + c] = 0.0
+
+    @numba.njit(inline="always")
+    def substitute(lp, li, lx, up, ui, ux, u_inv_diag, y):  # pragma: no cover - compiled
+        n = y.shape[0]
+        acc = numba.carray(_stack_row(width, y), width)
+        for i in range(n):  # L z = y
+            _subtract_row_products(acc, y, i, li[lp[i]:lp[i + 1]], lx[lp[i]:lp[i + 1]], width)
+            for c in range(width):
+                y[i, c] = acc[c]
+        for i in range(n - 1, -1, -1):  # U x = z
+            _subtract_row_products(acc, y, i, ui[up[i]:up[i + 1]], ux[up[i]:up[i + 1]], width)
+            d = u_inv_diag[i]
+            for c in range(width):
+                y[i, c] = acc[c] * d
+
+    @numba.njit(inline="always")
+    def scatter(order, o, k, y, v, admm, c0, m, scale):  # pragma: no cover - compiled
+        n = order.shape[0]
+        for i in range(n):
+            dst, src = _row_offsets(order, i, k, c0, width)
+            if i + PREFETCH_ROWS < n:  # the rows of out are written in the factor's order, scattered
+                ahead = np.uint64(order[i + PREFETCH_ROWS]) * np.uint64(k) + c0
+                for c in range(0, m, np.uint64(CACHE_LINE_DOUBLES)):
+                    _prefetch_for_write(o, ahead + c)
+                _prefetch_for_write(o, ahead + m - 1)  # the row need not start on a line
+            if admm:
+                for c in range(m):
+                    x = scale * y[src + c]
+                    r = v[src + c] - x
+                    v[src + c] = r
+                    o[dst + c] = x - r
+            else:
+                for c in range(m):
+                    o[dst + c] = scale * y[src + c]
+
     @numba.njit(parallel=True, fastmath=True, cache=True)
-    def gather(order, B, dual, work):  # pragma: no cover - compiled
+    def solve(order, B, out, scale, dual, work, lp, li, lx, up, ui, ux, u_inv_diag):  # pragma: no cover - compiled
         n, k = B.shape
         admm = dual.shape[0] > 0
         b = B.reshape(-1)
-        for block in numba.prange(work.shape[0]):
-            c0, m, y, v = _block_views(work, dual, block, k, width)
-            for i in range(n):
-                src, dst = _row_offsets(order, i, k, c0, width)
-                if admm:
-                    for c in range(m):
-                        r = b[src + c] + v[dst + c]
-                        y[dst + c] = r
-                        v[dst + c] = r
-                else:
-                    for c in range(m):
-                        y[dst + c] = b[src + c]
-                for c in range(m, np.uint64(width)):
-                    y[dst + c] = 0.0
-
-    @numba.njit(parallel=True, fastmath=True, cache=True)
-    def substitute(lp, li, lx, up, ui, ux, u_inv_diag, work):  # pragma: no cover - compiled
-        n = work.shape[1]
-        for block in numba.prange(work.shape[0]):
-            y = work[block]
-            acc = numba.carray(_stack_row(width, y), width)
-            for i in range(n):  # L z = y
-                _subtract_row_products(acc, y, i, li[lp[i]:lp[i + 1]], lx[lp[i]:lp[i + 1]], width)
-                for c in range(width):
-                    y[i, c] = acc[c]
-            for i in range(n - 1, -1, -1):  # U x = z
-                _subtract_row_products(acc, y, i, ui[up[i]:up[i + 1]], ux[up[i]:up[i + 1]], width)
-                d = u_inv_diag[i]
-                for c in range(width):
-                    y[i, c] = acc[c] * d
-
-    @numba.njit(parallel=True, fastmath=True, cache=True)
-    def scatter(order, out, work, scale, dual):  # pragma: no cover - compiled
-        n, k = out.shape
-        admm = dual.shape[0] > 0
         o = out.reshape(-1)
         for block in numba.prange(work.shape[0]):
             c0, m, y, v = _block_views(work, dual, block, k, width)
-            for i in range(n):
-                dst, src = _row_offsets(order, i, k, c0, width)
-                if i + PREFETCH_ROWS < n:  # the rows of out are written in the factor's order, scattered
-                    ahead = np.uint64(order[i + PREFETCH_ROWS]) * np.uint64(k) + c0
-                    for c in range(0, m, np.uint64(CACHE_LINE_DOUBLES)):
-                        _prefetch_for_write(o, ahead + c)
-                    _prefetch_for_write(o, ahead + m - 1)  # the row need not start on a line
-                if admm:
-                    for c in range(m):
-                        x = scale * y[src + c]
-                        r = v[src + c] - x
-                        v[src + c] = r
-                        o[dst + c] = x - r
-                else:
-                    for c in range(m):
-                        o[dst + c] = scale * y[src + c]
+            gather(order, b, k, y, v, admm, c0, m)
+            substitute(lp, li, lx, up, ui, ux, u_inv_diag, work[block])
+            scatter(order, o, k, y, v, admm, c0, m, scale)
 
-    return gather, substitute, scatter
+    return solve
 
 
-_LU_SOLVE = {}  # width -> its three compiled kernels
+_LU_SOLVE = {}  # width -> its compiled kernel
 
 
 @numba.njit(parallel=True, fastmath=True, cache=True)
@@ -292,12 +298,11 @@ def lu_solve(L: sp.csr_matrix, U: sp.csr_matrix, inv_pivots, order, B: np.ndarra
     if dual is not None and (dual.shape != shape or dual.dtype != precision):
         raise ValueError(f"the dual variable has shape {dual.shape} and dtype {dual.dtype}, "
                          f"not the workspace's {shape} and the factor's {precision}")
-    gather, substitute, scatter = _LU_SOLVE[width]
-    dual = np.empty((0, 0, 0)) if dual is None else dual
+    solve = _LU_SOLVE[width]
+    dual = np.empty((0, 0, 0), dtype=precision) if dual is None else dual
     with KERNEL_LOCK:
-        gather(order, B, dual, work)
-        substitute(L.indptr, L.indices, L.data, U.indptr, U.indices, U.data, inv_pivots, work)
-        scatter(order, out, work, float(scale), dual)
+        solve(order, B, out, float(scale), dual, work, L.indptr, L.indices, L.data, U.indptr, U.indices, U.data,
+              inv_pivots)
 
 
 class SymmetricForm:
