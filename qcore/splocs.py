@@ -321,14 +321,14 @@ class _SparseComponents:
                 self._record("admm", D, W, state, sums)
             return D
         T, Unew, P, E, VE = _buffers(state, U, "T", "U", "P", "E", "VE")
-        np.copyto(P, U)  # D - V_D, with D = U and V_D = 0 (kept by the Laplacian step)
-        lap.reset(A.columns(U).shape[1])
+        lap.reset(A.columns(U).shape[1])  # V_D = 0, kept by the Laplacian step
         if E is not U:  # U may be the last run's result, which lives in E
             np.copyto(E, U)
         VE.fill(0.0)
         last = int(self.n_admm_iter) - 1
         for it in range(last + 1):
-            kernels.combine(G, E, VE, P, out=T)
+            # D - V_D: from the Laplacian step, or at first D = U = E with V_D = 0
+            kernels.combine(G, E, VE, P if it else E, out=T)
             row_product(T, step, out=Unew)  # (5.16) / (5.22)
             if it < last:  # the last D and V_D would only feed an iteration that does not come
                 lap.step(A.columns(Unew), out=A.columns(P))  # (5.18) and V_D's update
