@@ -176,10 +176,12 @@ def _make_lu_solve(width: int):
     on the fly.  The blocks are independent, so the phases need no barrier between them: one
     parallel region instead of three made the step 15-25 % faster with warm caches (150 and 200
     columns; a single column 0.52 -> 0.33 ms), the block's unknowns still in the thread's cache
-    from one phase to the next, and splocs_combined 7 % faster on horse-gallop.  The scatter asks the cache for the rows of ``out`` it will write
-    :data:`PREFETCH_ROWS` rows ahead: they come in the factor's order, scattered over ``out``
-    (150 columns: 0.9 instead of 1.3 ms).  Unsigned flat indices spare the copies numba's checks
-    for negative indices.
+    from one phase to the next, and splocs_combined 7 % faster on horse-gallop.  The scatter
+    asks the cache for the rows of ``out`` it will write :data:`PREFETCH_ROWS` rows ahead: they
+    come in the factor's order, scattered over ``out`` (150 columns: 0.9 instead of 1.3 ms).
+    (The same requests for the rows the gather reads, or for the rows of unknowns a
+    substitution reads a few terms ahead, measured no faster.)  Unsigned flat indices spare the
+    copies numba's checks for negative indices.
     """
 
     @numba.njit(inline="always")
