@@ -32,9 +32,12 @@ from numba.extending import intrinsic
 
 __all__ = ["lu_solve", "workspace_shape", "SymmetricForm", "csr64", "KERNEL_LOCK"]
 
-#: the parallel kernels (here and in admm_kernels) run on numba's default (workqueue) threading
-#: layer, which must not be entered by two Python threads at once (the service's worker thread
-#: and a caller's): they take turns
+#: the parallel kernels (here and in admm_kernels) run on the threading layer numba finds:
+#: OpenMP where libgomp is installed (as on these machines), else its own workqueue layer, which
+#: must not be entered by two Python threads at once (the service's worker thread and a
+#: caller's), so they take turns.  (On horse-gallop, OpenMP fitted SPLOCS in 1.31 s against
+#: 1.63 s with the workqueue layer; making OpenMP's idle threads sleep or spin longer changed
+#: nothing measurable.)
 KERNEL_LOCK = threading.Lock()
 
 #: the widest block of columns: wider blocks mean fewer passes over the factor, and n x 104
