@@ -15,6 +15,12 @@ ENV PYTHONDONTWRITEBYTECODE=1 \
     PYTHONUNBUFFERED=1 \
     QSHAPE_DATA_DIR=/data \
     NUMBA_CACHE_DIR=/home/qshape/.cache/numba
+# libgomp1: numba's OpenMP threading layer for the compiled kernels.  Debian's slim images do not
+# install it, and numba's fallback, its workqueue layer, fitted SPLOCS on horse-gallop 1.24 times
+# slower.
+RUN apt-get update \
+ && apt-get install -y --no-install-recommends libgomp1 \
+ && rm -rf /var/lib/apt/lists/*
 RUN groupadd --system --gid 10001 qshape \
  && useradd --system --uid 10001 --gid qshape --create-home --home-dir /home/qshape qshape \
  && mkdir -p /data && chown qshape:qshape /data

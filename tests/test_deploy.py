@@ -122,6 +122,8 @@ def test_dockerfile_is_slim_non_root_and_runs_the_cli(compose):
         assert (REPO / path).exists(), path
     ignored = (REPO / ".dockerignore").read_text().split()
     assert ".venv" in ignored and ".git" in ignored
+    runtime = text[text.rindex("\nFROM"):]  # numba's OpenMP layer needs libgomp, which slim images lack
+    assert re.search(r"apt-get install[^\n]*\blibgomp1\b", runtime)
 
 
 def test_openapi_schema_is_committed_and_current():
