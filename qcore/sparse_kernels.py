@@ -178,8 +178,9 @@ def _make_lu_solve(width: int):
     Gathering and scattering apart from the substitution measured 25 % faster than doing them
     on the fly.  The blocks are independent, so the phases need no barrier between them: one
     parallel region instead of three made the step 15-25 % faster with warm caches (150 and 200
-    columns; a single column 0.52 -> 0.33 ms), the block's unknowns still in the thread's cache
-    from one phase to the next, and splocs_combined 7 % faster on horse-gallop.  The scatter
+    columns; a single column 0.52 -> 0.33 ms), 5-9 % slower with the caches flushed before each
+    step, and the Laplacian fits on horse-gallop 2 % faster (best of 8 fits each, old and new
+    code in turns in fresh processes), and it is one kernel instead of three.  The scatter
     asks the cache for the rows of ``out`` it will write :data:`PREFETCH_ROWS` rows ahead: they
     come in the factor's order, scattered over ``out`` (150 columns: 0.9 instead of 1.3 ms).
     (The same requests for the rows the gather reads, or for the rows of unknowns a
