@@ -46,10 +46,14 @@ CONFIG = dict(sparsity=2.0, d_min=0.1, d_max=0.7, rho=10.0, n_iter=10, n_admm_it
 NAMES = ["splocs", "qsplocs", "splocs_lap", "qsplocs_lap", "splocs_combined", "qsplocs_combined"]
 
 
-def _scaled_rest(vertices) -> np.ndarray:
-    """The rest shape (the first frame) as a fit sees it: centred and scaled into the box."""
+def _fit_laplacian(vertices, faces):
+    """The cotangent Laplacian a fit builds (on the first frame, centred and scaled into the box)
+    and its default weight λ1 = n / 250."""
+    from qcore.operators import cotangent_laplacian
+
     rest = vertices[0].astype(float)
-    return (rest - (rest.min(0) + rest.max(0)) / 2) / float((vertices.max(1) - vertices.min(1)).max())
+    rest = (rest - (rest.min(0) + rest.max(0)) / 2) / float((vertices.max(1) - vertices.min(1)).max())
+    return cotangent_laplacian(rest, faces), rest.shape[0] / 250
 
 
 def bench_solver(vertices, faces, k: int):
@@ -58,11 +62,10 @@ def bench_solver(vertices, faces, k: int):
     import scipy.sparse.linalg as sla
 
     from qcore.cholesky import SparseCholesky
-    from qcore.operators import cotangent_laplacian
 
-    rest = _scaled_rest(vertices)
-    n = rest.shape[0]
-    A = sp.csc_matrix(n / 250 * cotangent_laplacian(rest, faces) + CONFIG["rho"] * sp.identity(n))
+    L, weight = _fit_laplacian(vertices, faces)
+    n = L.shape[0]
+    A = sp.csc_matrix(weight * L + CONFIG["rho"] * sp.identity(n))
     ours = {"float64": SparseCholesky(A), "float32": SparseCholesky(A, dtype=np.float32)}  # the step's: float32
     superlu = sla.splu(A, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0, options={"SymmetricMode": True})
     outputs = {}  # one output buffer per solver and shape, as in a fit: fresh pages would be timed too
@@ -163,7 +166,6 @@ def bench_budget(vertices, faces, k: int, repeats: int):
     from threadpoolctl import threadpool_limits
 
     from qcore.laplacian_solver import LaplacianSolver
-    from qcore.operators import cotangent_laplacian
 
     names = ["splocs", "splocs_lap", "splocs_combined", "qsplocs", "qsplocs_lap", "qsplocs_combined"]
     best = {}
@@ -177,9 +179,9 @@ def bench_budget(vertices, faces, k: int, repeats: int):
                 best[name] = (seconds, dict(spent))
     steps = CONFIG["n_iter"] * (CONFIG["n_admm_iter"] - 1)
     energies = CONFIG["n_iter"] * CONFIG["n_admm_iter"]
-    rest = _scaled_rest(vertices)
-    n = rest.shape[0]
-    solver = LaplacianSolver(cotangent_laplacian(rest, faces), n / 250, CONFIG["rho"])
+    L, weight = _fit_laplacian(vertices, faces)
+    n = L.shape[0]
+    solver = LaplacianSolver(L, weight, CONFIG["rho"])
     floor = {}
     with threadpool_limits(limits=1, user_api="blas"):
         for cols in (3 * k, 4 * k):
