@@ -10,10 +10,17 @@ The factorization is SciPy's SuperLU in its symmetric mode: a minimum-degree ord
 is checked.  The solves run through :func:`~qcore.sparse_kernels.lu_solve`, which goes
 through the right-hand sides in cache-sized blocks of columns in parallel threads (3.7-3.9
 times faster than CHOLMOD's solve for 150-200 columns on horse-gallop).
+
+A matrix with the sparsity pattern of one already factorized (the sparse methods' Laplacian
+system ``λ1 L + ρ I`` and the heat step ``M + t L`` of the support maps, both on the cotangent
+Laplacian's pattern) can reuse that factor's ordering and fill pattern (``pattern_of``): then
+only the numbers are computed, by an up-looking LDLᵀ on the known pattern (:func:`_ldl_on_pattern`),
+which on horse-gallop took 6 ms against SuperLU's 17 ms (and needs none of its conversions).
 """
 
 from __future__ import annotations
 
+import numba
 import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as sla
@@ -26,11 +33,108 @@ class NotPositiveDefiniteError(ValueError):
     """The matrix given to :class:`SparseCholesky` is not symmetric positive definite."""
 
 
-def _strict_csr(M, lower: bool, dtype) -> sp.csr_matrix:
-    """The strictly lower (or upper) triangle of M as CSR with sorted int64 indices, values of ``dtype``."""
-    T = sparse_kernels.csr64(sp.tril(M, k=-1) if lower else sp.triu(M, k=1))
-    T.data = T.data.astype(dtype, copy=False)  # csr64 made the copy already
-    return T
+def _strict_csr(M, lower: bool) -> sp.csr_matrix:
+    """The strictly lower (or upper) triangle of M as float64 CSR with sorted int64 indices."""
+    return sparse_kernels.csr64(sp.tril(M, k=-1) if lower else sp.triu(M, k=1))
+
+
+def _with_dtype(T: sp.csr_matrix, dtype) -> sp.csr_matrix:
+    """T with values of ``dtype``, its index arrays shared."""
+    return sp.csr_matrix((T.data.astype(dtype, copy=False), T.indices, T.indptr), shape=T.shape, copy=False)
+
+
+def _superlu_factors(A: sp.csc_matrix):
+    """``(order, L, U, pivots)`` of ``P A Pᵀ = L D Lᵀ``, ``U = D Lᵀ``, from SuperLU (see the module)."""
+    try:
+        lu = sla.splu(A, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0, options={"SymmetricMode": True})
+    except RuntimeError as exc:  # SuperLU: "Factor is exactly singular"
+        raise NotPositiveDefiniteError(f"SparseCholesky: the matrix is singular ({exc})") from None
+    pivots = lu.U.diagonal()
+    if not (np.array_equal(lu.perm_r, lu.perm_c) and np.all(pivots > 0)):  # a row exchange means a zero pivot
+        raise NotPositiveDefiniteError(
+            f"SparseCholesky: the matrix is not positive definite (pivot {float(pivots.min()):.3g})")
+    # SuperLU: Pr A Pc = L U with (Pr b)[i] = b[argsort(perm_r)[i]] and x[argsort(perm_c)[j]] =
+    # (U^-1 L^-1 Pr b)[j]; here perm_r == perm_c, so one order serves both
+    order = np.argsort(lu.perm_r).astype(np.int64)
+    return order, _strict_csr(lu.L, lower=True), _strict_csr(lu.U, lower=False), pivots
+
+
+#: what :func:`_ldl_on_pattern` reports
+_FITS, _OUTSIDE_PATTERN, _NOT_POSITIVE = 0, 1, 2
+
+
+@numba.njit(cache=True)
+def _ldl_on_pattern(order, ap, ai, ax, lp, li, up, ui, l_data, u_data, pivots):  # pragma: no cover - compiled
+    """Up-looking ``P A Pᵀ = L D Lᵀ`` on a known pattern, row k of L after row k - 1.
+
+    Row k solves ``L_{<k} z = a_k`` (z_j = d_j L_kj) along its pattern: ``z_j`` is final once
+    the columns before j have updated it, ``L_kj = z_j / d_j``, ``d_k = a_kk - Σ_j L_kj z_j``.  L's pattern
+    is given twice: by rows, strictly lower CSR (lp, li), and by columns, as U's strictly upper
+    CSR (up, ui) -- column j of L is row j of U = D Lᵀ, whose rows k are filled in increasing k.
+    A (symmetric) comes as CSC (ap, ai, ax) in the original numbering, ``order`` maps factor
+    rows to it.  Writes l_data (L's CSR order), u_data (U's) and pivots (d); returns
+    (_FITS, n), (_OUTSIDE_PATTERN, k) when A or the fill of row k leaves the pattern, or
+    (_NOT_POSITIVE, k) when pivot k is not positive.
+    """
+    n = order.shape[0]
+    position = np.empty(n, dtype=np.int64)
+    for k in range(n):
+        position[order[k]] = k
+    z = np.zeros(n)
+    mark = np.full(n, -1, dtype=np.int64)  # mark[j] == k: j is in row k's pattern
+    filled = up[:n].copy()  # next slot of each column of L
+    for k in range(n):
+        for p in range(lp[k], lp[k + 1]):
+            mark[li[p]] = k
+        dk = 0.0
+        row = order[k]
+        for q in range(ap[row], ap[row + 1]):
+            j = position[ai[q]]
+            if j < k:
+                if mark[j] != k:
+                    return _OUTSIDE_PATTERN, k
+                z[j] += ax[q]
+            elif j == k:
+                dk += ax[q]
+        for p in range(lp[k], lp[k + 1]):
+            j = li[p]
+            zj = z[j]
+            z[j] = 0.0
+            lkj = zj / pivots[j]
+            end = filled[j]
+            for s in range(up[j], end):  # column j's rows so far, all in (j, k): z_i -= L_ij z_j
+                i = ui[s]
+                if mark[i] != k:
+                    return _OUTSIDE_PATTERN, k
+                z[i] -= u_data[s] * lkj  # L_ij z_j = (U_ji / d_j) z_j = U_ji L_kj
+            if end >= up[j + 1] or ui[end] != k:
+                return _OUTSIDE_PATTERN, k
+            l_data[p] = lkj
+            u_data[end] = zj  # U_jk = d_j L_kj
+            filled[j] = end + 1
+            dk -= lkj * zj
+        if not dk > 0.0:
+            pivots[k] = dk
+            return _NOT_POSITIVE, k
+        pivots[k] = dk
+    return _FITS, n
+
+
+def _factors_on_pattern(A: sp.csc_matrix, pattern_of: SparseCholesky):
+    """``(order, L, U, pivots)`` of A on ``pattern_of``'s ordering and pattern, or None when A does
+    not fit it (see :func:`_ldl_on_pattern`)."""
+    Lp, Up = pattern_of._L, pattern_of._U
+    A = sparse_kernels.csr64(A)  # symmetric: its CSR is its CSC
+    l_data, u_data, pivots = np.empty(Lp.nnz), np.empty(Up.nnz), np.empty(A.shape[0])
+    status, k = _ldl_on_pattern(pattern_of._order, A.indptr, A.indices, A.data, Lp.indptr, Lp.indices,
+                                Up.indptr, Up.indices, l_data, u_data, pivots)
+    if status == _NOT_POSITIVE:
+        raise NotPositiveDefiniteError(f"SparseCholesky: the matrix is not positive definite (pivot {pivots[k]:.3g})")
+    if status == _OUTSIDE_PATTERN:
+        return None
+    L = sp.csr_matrix((l_data, Lp.indices, Lp.indptr), shape=Lp.shape, copy=False)
+    U = sp.csr_matrix((u_data, Up.indices, Up.indptr), shape=Up.shape, copy=False)
+    return pattern_of._order, L, U, pivots
 
 
 class SparseCholesky:
@@ -44,7 +148,10 @@ class SparseCholesky:
     variable is kept in the same precision; right-hand sides and results stay double.
     """
 
-    def __init__(self, A, dtype=np.float64):
+    def __init__(self, A, dtype=np.float64, pattern_of: SparseCholesky | None = None):
+        """``pattern_of``: a factorization of a matrix whose sparsity pattern holds A's; its ordering
+        and fill pattern are reused, and only the numbers computed.  Should A not fit that pattern
+        (or that factor have dropped an entry of its fill), A is factorized afresh."""
         dtype = np.dtype(dtype)
         if dtype not in (np.float32, np.float64):
             raise ValueError(f"SparseCholesky: dtype must be float32 or float64, got {dtype}")
@@ -57,24 +164,17 @@ class SparseCholesky:
         scale = float(abs(A).max()) if A.nnz else 0.0
         if A.nnz and float(abs(A - A.T).max()) > 1e-12 * scale:
             raise NotPositiveDefiniteError("SparseCholesky: the matrix is not symmetric")
-        try:
-            lu = sla.splu(A, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
-                          options={"SymmetricMode": True})
-        except RuntimeError as exc:  # SuperLU: "Factor is exactly singular"
-            raise NotPositiveDefiniteError(f"SparseCholesky: the matrix is singular ({exc})") from None
-        pivots = lu.U.diagonal()
-        if not (np.array_equal(lu.perm_r, lu.perm_c) and np.all(pivots > 0)):  # a row exchange means a zero pivot
-            raise NotPositiveDefiniteError(
-                f"SparseCholesky: the matrix is not positive definite (pivot {float(pivots.min()):.3g})"
-            )
+        factors = None
+        if pattern_of is not None and pattern_of.shape == A.shape:
+            factors = _factors_on_pattern(A, pattern_of)
+        order, L, U, pivots = factors if factors is not None else _superlu_factors(A)
         self.shape = A.shape
         self.dtype = dtype
-        self._L = _strict_csr(lu.L, lower=True, dtype=dtype)  # unit diagonal implied
-        self._U = _strict_csr(lu.U, lower=False, dtype=dtype)
+        self.reused_pattern = factors is not None  #: whether ``pattern_of``'s pattern served
+        self._L = _with_dtype(L, dtype)  # strictly lower, unit diagonal implied
+        self._U = _with_dtype(U, dtype)  # strictly upper, U = D Lᵀ
         self._inv_pivots = (1.0 / pivots).astype(dtype)
-        # SuperLU: Pr A Pc = L U with (Pr b)[i] = b[argsort(perm_r)[i]] and x[argsort(perm_c)[j]] =
-        # (U^-1 L^-1 Pr b)[j]; here perm_r == perm_c, so one order serves both
-        self._order = np.argsort(lu.perm_r).astype(np.int64)
+        self._order = order
         self._work = None
         self.nnz = int(self._L.nnz + self._U.nnz + n)
 

@@ -29,13 +29,18 @@ __all__ = ["LaplacianSolver"]
 class LaplacianSolver:
     """Factorization of ``λ1 L + ρ I`` for the repeated ADMM steps ``D = ρ (λ1 L + ρ I)^-1 (U + V_D)``."""
 
-    def __init__(self, L, laplacian_weight: float, rho: float, dtype=np.float32):
+    def __init__(self, L, laplacian_weight: float, rho: float, dtype=np.float32,
+                 pattern_of: SparseCholesky | None = None):
         """``dtype``: the precision of the step's substitution and dual variable (float64 only to
-        measure what single precision costs, ``benchmarks/bench_splocs.py --precision``)."""
+        measure what single precision costs, ``benchmarks/bench_splocs.py --precision``).
+        ``pattern_of``: a factorization on L's sparsity pattern (the heat method's,
+        :attr:`~qcore.operators.HeatGeodesics.heat_factor`) whose ordering and fill the
+        factorization reuses, so that only its numbers are computed."""
         n = L.shape[0]
         weighted = laplacian_weight * sp.csr_matrix(L, dtype=float)
         self.rho = float(rho)
-        self._cholesky = SparseCholesky(weighted + self.rho * sp.identity(n, format="csr"), dtype=dtype)
+        self._cholesky = SparseCholesky(weighted + self.rho * sp.identity(n, format="csr"), dtype=dtype,
+                                        pattern_of=pattern_of)
         self._energy = sparse_kernels.SymmetricForm(weighted)
         self._dual = None
 

@@ -301,6 +301,13 @@ class HeatGeodesics:
         self._lu_poisson = _factorize(L[self._free][:, self._free]) if self._free.size else None
         self.n_components = int(n_comp)
 
+    @property
+    def heat_factor(self) -> SparseCholesky:
+        """The factorization of the heat step's ``M + t L`` (Neumann), on the cotangent Laplacian's
+        sparsity pattern: a system on that pattern can reuse its ordering and fill
+        (:class:`~qcore.cholesky.SparseCholesky`'s ``pattern_of``)."""
+        return self._lu_neumann
+
     def distances(self, sources) -> np.ndarray:
         """Geodesic distances from each source vertex: ``(K, n)`` for ``K`` source indices.
 

@@ -388,7 +388,7 @@ class _SparseComponents:
             "total_steps": int(self.n_iter) * (int(self.n_admm_iter) + 1) + 2,
         }
         if lap_weight:
-            state["lap_solver"] = LaplacianSolver(heat.laplacian, lap_weight, float(self.rho))
+            state["lap_solver"] = LaplacianSolver(heat.laplacian, lap_weight, float(self.rho), pattern_of=heat.heat_factor)
 
         self.history_ = []
         if not A.vertex_energy(Y).max() > 0:

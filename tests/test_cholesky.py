@@ -118,6 +118,62 @@ def test_rejects_matrices_that_are_not_spd():
         SparseCholesky(A).solve(np.ones(A.shape[0] + 1))
 
 
+@pytest.mark.parametrize("dtype", [np.float64, np.float32])
+def test_factor_on_a_known_pattern_matches_a_fresh_one(dtype):
+    """Another matrix on the Laplacian's pattern (as λ1 L + ρ I after the heat step's M + t L)
+    reuses the ordering and fill of the first factor: same order, same pattern, same solves."""
+    L = _laplacian(14, 11)
+    first = SparseCholesky(sp.diags(np.linspace(0.5, 2.0, L.shape[0])) + 0.1 * L)
+    A = sp.csc_matrix(7.5 * L + 10.0 * sp.identity(L.shape[0]))
+    fresh, reused = SparseCholesky(A, dtype=dtype), SparseCholesky(A, dtype=dtype, pattern_of=first)
+    assert reused.reused_pattern and not fresh.reused_pattern
+    np.testing.assert_array_equal(reused._order, first._order)
+    assert reused._L.dtype == reused._U.dtype == reused._inv_pivots.dtype == dtype
+    B = np.random.default_rng(4).standard_normal((A.shape[0], 30))
+    tol = 1e-12 if dtype == np.float64 else 2e-6
+    np.testing.assert_allclose(reused.solve(B), sla.spsolve(A, B), rtol=0, atol=tol * np.abs(sla.spsolve(A, B)).max())
+    if dtype == np.float64:  # the same factor, up to rounding, whichever way it was computed
+        np.testing.assert_allclose(reused._inv_pivots, fresh._inv_pivots, rtol=1e-12)
+
+
+def test_factor_on_a_pattern_that_does_not_hold_the_matrix_starts_afresh():
+    L = _laplacian(9, 8)
+    n = L.shape[0]
+    A = sp.csc_matrix(2.0 * L + sp.identity(n))
+    B = np.random.default_rng(5).standard_normal((n, 3))
+    # a pattern without A's off-diagonal entries
+    diagonal = SparseCholesky(sp.identity(n, format="csc"))
+    chol = SparseCholesky(A, pattern_of=diagonal)
+    assert not chol.reused_pattern
+    np.testing.assert_allclose(chol.solve(B), sla.spsolve(A, B), rtol=1e-10, atol=1e-12)
+    # a factor that lost one entry of its fill: its pattern is not closed under elimination
+    full = SparseCholesky(A)
+    fill = sp.csr_matrix(full._L)
+    fill.data[:] = 1.0
+    structural = sp.tril(sp.csr_matrix(A[full._order][:, full._order]), k=-1).astype(bool)
+    fill_only = (fill - fill.multiply(structural)).tocoo()
+    assert fill_only.nnz > 0
+    i, j = int(fill_only.row[0]), int(fill_only.col[0])
+    broken = SparseCholesky(A)
+    keep_l = sp.csr_matrix(broken._L.copy()); keep_l[i, j] = 0.0; keep_l.eliminate_zeros()
+    keep_u = sp.csr_matrix(broken._U.copy()); keep_u[j, i] = 0.0; keep_u.eliminate_zeros()
+    broken._L, broken._U = sparse_kernels.csr64(keep_l), sparse_kernels.csr64(keep_u)
+    chol = SparseCholesky(A, pattern_of=broken)
+    assert not chol.reused_pattern
+    np.testing.assert_allclose(chol.solve(B), sla.spsolve(A, B), rtol=1e-10, atol=1e-12)
+    # a matrix of another size ignores the pattern
+    assert not SparseCholesky(sp.identity(4, format="csc"), pattern_of=full).reused_pattern
+
+
+def test_factor_on_a_known_pattern_rejects_matrices_that_are_not_positive_definite():
+    L = _laplacian(9, 8)
+    first = SparseCholesky(L + sp.identity(L.shape[0]))
+    with pytest.raises(NotPositiveDefiniteError, match="not positive definite"):
+        SparseCholesky(L - 0.5 * sp.identity(L.shape[0]), pattern_of=first)
+    with pytest.raises(NotPositiveDefiniteError, match="not positive definite"):
+        SparseCholesky(L, pattern_of=first)  # singular by the constants
+
+
 def test_quadratic_form_is_the_trace():
     A = _spd()
     C = np.random.default_rng(2).standard_normal((A.shape[0], 9))
