@@ -167,7 +167,7 @@ class _SparseComponents:
         return v[self.rest_shape].astype(float)
 
     # ------------------------------------------------------------------ objective
-    def _terms(self, X, W, state, sums=None, products=None) -> dict:
+    def _terms(self, X, W, state, sums=None, products=None, laplacian=None) -> dict:
         """Data, sparsity and Laplacian terms of the objective at components X and weights W.
 
         The data term ||Y - X W||^2 = ||Y||^2 - 2 <X, Y W*> + <X* X, W W*> uses the products
@@ -175,7 +175,9 @@ class _SparseComponents:
         :class:`~qcore.admm_kernels.ShrinkSums` of the shrink that made X (its quadratic sum is
         None when it was left to the Gram matrix: too few zero groups).
         ``products`` are ``(X* X, X* Y)`` when the weight update made them, and then
-        ``<X, Y W*> = <X* Y, W>`` needs no big product either.
+        ``<X, Y W*> = <X* Y, W>`` needs no big product either.  ``laplacian`` is the Laplacian
+        term when it is known already: a weight update leaves X, and so its Laplacian energy, as
+        the last record had them.
         """
         A = self._algebra
         if sums is not None:
@@ -189,18 +191,20 @@ class _SparseComponents:
                 quadratic, cross = A.inner(A.gram(X), state["wwt"]), A.inner(X, state["ywt"])
             sparsity = float(np.vdot(state["strength"], A.norms(X)))
         data = state["yy"] - 2.0 * cross + quadratic
-        lap = state["lap_solver"].energy(A.columns(X)) if state["lap_solver"] is not None else 0.0
+        if laplacian is None:
+            laplacian = state["lap_solver"].energy(A.columns(X)) if state["lap_solver"] is not None else 0.0
+        lap = laplacian
         return {"data": max(float(data), 0.0), "sparsity": sparsity, "laplacian": lap}
 
-    def _record(self, phase: str, X, W, state, sums=None, products=None):
-        """Append the objective at (X, W) to ``history_`` and report progress (``sums`` and
-        ``products`` as for :meth:`_terms`)."""
+    def _record(self, phase: str, X, W, state, sums=None, products=None, laplacian=None):
+        """Append the objective at (X, W) to ``history_`` and report progress (``sums``,
+        ``products`` and ``laplacian`` as for :meth:`_terms`)."""
         A = self._algebra
         if phase != "admm":  # a new W: refresh the products the data term needs
             right = A.rmul_matrix(A.adj(W))  # Y W* = Y @ right, its row halves on two threads
             state["ywt"] = row_product(state["Y"], right, np.empty((state["Y"].shape[0], right.shape[1])))
             state["wwt"] = W @ A.adj(W)
-        t = self._terms(X, W, state, sums, products)
+        t = self._terms(X, W, state, sums, products, laplacian)
         t["total"] = t["data"] + t["sparsity"] + t["laplacian"]
         t["iteration"] = len(self.history_)
         t["outer"] = state["outer"]
@@ -425,7 +429,8 @@ class _SparseComponents:
             W, products = self._update_weights(Y, U, W)
             if self.support_maps:
                 centres = self._update_strengths(U, geo, state, centres)
-            self._record("weights", U, W, state, products=products)
+            # U is the last record's (the initialization's or the last ADMM run's): so is its Laplacian term
+            self._record("weights", U, W, state, products=products, laplacian=self.history_[-1]["laplacian"])
             U = self._admm(U, W, state)
         U, W = self._final_weights(Y, U)
         self._record("final", U, W, state)

@@ -77,6 +77,28 @@ def test_history_is_the_minimized_objective(fitted, planted, name):
     np.testing.assert_allclose(last["total"], data + sparsity + lap, rtol=1e-8)
 
 
+@pytest.mark.parametrize("name", ["splocs_lap", "qsplocs_combined"])
+def test_every_record_has_the_laplacian_energy_of_its_components(planted, name, monkeypatch):
+    """Each record's Laplacian term is (λ1/2) tr(Xᵀ L X) of the components it records, also where
+    it is carried over from the record before (a weight update leaves the components alone)."""
+    v, faces, _ = planted
+    from qcore.splocs import _SparseComponents
+
+    recorded = []
+    record = _SparseComponents._record
+
+    def capture(self, phase, X, W, state, *args, **kwargs):
+        recorded.append(self._algebra.columns(X).copy())
+        return record(self, phase, X, W, state, *args, **kwargs)
+
+    monkeypatch.setattr(_SparseComponents, "_record", capture)
+    m = make_estimator(name, 3, {"random_state": 0, "n_iter": 3, "n_admm_iter": 4}).fit(v, faces)
+    L = cotangent_laplacian((m.rest_shape_ - m.offset_) * m.scale_, faces)
+    expected = [0.5 * m.laplacian_weight_ * float(np.vdot(C, L @ C)) for C in recorded]
+    assert {h["phase"] for h in m.history_} == {"init", "weights", "admm", "final"}
+    np.testing.assert_allclose([h["laplacian"] for h in m.history_], expected, rtol=1e-9)
+
+
 @pytest.mark.parametrize("cls", [SPLOCS, QSPLOCS])
 def test_seeded_runs_are_reproducible_and_random_init_is_finite(planted, cls):
     v, faces, _ = planted
