@@ -68,11 +68,11 @@ def _ldl_on_pattern(order, ap, ai, ax, lp, li, up, ui, l_data, u_data, pivots): 
     """Up-looking ``P A Pᵀ = L D Lᵀ`` on a known pattern, row k of L after row k - 1.
 
     Row k solves ``L_{<k} z = a_k`` (z_j = d_j L_kj) along its pattern: ``z_j`` is final once
-    the columns before j have updated it, ``L_kj = z_j / d_j``, ``d_k = a_kk - Σ_j L_kj z_j``.  L's pattern
-    is given twice: by rows, strictly lower CSR (lp, li), and by columns, as U's strictly upper
-    CSR (up, ui) -- column j of L is row j of U = D Lᵀ, whose rows k are filled in increasing k.
-    A (symmetric) comes as CSC (ap, ai, ax) in the original numbering, ``order`` maps factor
-    rows to it.  Writes l_data (L's CSR order), u_data (U's) and pivots (d); returns
+    the columns before j have updated it, ``L_kj = z_j / d_j``, ``d_k = a_kk - Σ_j L_kj z_j``.
+    L's pattern is given twice: by rows, strictly lower CSR (lp, li), and by columns, as U's
+    strictly upper CSR (up, ui) -- column j of L is row j of U = D Lᵀ, whose entries k are
+    filled in increasing k.  A comes as CSR (ap, ai, ax; its CSC, A being symmetric) in the
+    original numbering; ``order`` maps factor rows to it.  Writes l_data (L's CSR order), u_data (U's) and pivots (d); returns
     (_FITS, n), (_OUTSIDE_PATTERN, k) when A or the fill of row k leaves the pattern, or
     (_NOT_POSITIVE, k) when pivot k is not positive.
     """
@@ -129,7 +129,8 @@ def _factors_on_pattern(A: sp.csc_matrix, pattern_of: SparseCholesky):
     status, k = _ldl_on_pattern(pattern_of._order, A.indptr, A.indices, A.data, Lp.indptr, Lp.indices,
                                 Up.indptr, Up.indices, l_data, u_data, pivots)
     if status == _NOT_POSITIVE:
-        raise NotPositiveDefiniteError(f"SparseCholesky: the matrix is not positive definite (pivot {pivots[k]:.3g})")
+        raise NotPositiveDefiniteError(
+            f"SparseCholesky: the matrix is not positive definite (pivot {pivots[k]:.3g})")
     if status == _OUTSIDE_PATTERN:
         return None
     L = sp.csr_matrix((l_data, Lp.indices, Lp.indptr), shape=Lp.shape, copy=False)

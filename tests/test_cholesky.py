@@ -131,7 +131,8 @@ def test_factor_on_a_known_pattern_matches_a_fresh_one(dtype):
     assert reused._L.dtype == reused._U.dtype == reused._inv_pivots.dtype == dtype
     B = np.random.default_rng(4).standard_normal((A.shape[0], 30))
     tol = 1e-12 if dtype == np.float64 else 2e-6
-    np.testing.assert_allclose(reused.solve(B), sla.spsolve(A, B), rtol=0, atol=tol * np.abs(sla.spsolve(A, B)).max())
+    expected = sla.spsolve(A, B)
+    np.testing.assert_allclose(reused.solve(B), expected, rtol=0, atol=tol * np.abs(expected).max())
     if dtype == np.float64:  # the same factor, up to rounding, whichever way it was computed
         np.testing.assert_allclose(reused._inv_pivots, fresh._inv_pivots, rtol=1e-12)
 
