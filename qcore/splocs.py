@@ -193,8 +193,7 @@ class _SparseComponents:
         data = state["yy"] - 2.0 * cross + quadratic
         if laplacian is None:
             laplacian = state["lap_solver"].energy(A.columns(X)) if state["lap_solver"] is not None else 0.0
-        lap = laplacian
-        return {"data": max(float(data), 0.0), "sparsity": sparsity, "laplacian": lap}
+        return {"data": max(float(data), 0.0), "sparsity": sparsity, "laplacian": laplacian}
 
     def _record(self, phase: str, X, W, state, sums=None, products=None, laplacian=None):
         """Append the objective at (X, W) to ``history_`` and report progress (``sums``,
@@ -392,7 +391,9 @@ class _SparseComponents:
             "total_steps": int(self.n_iter) * (int(self.n_admm_iter) + 1) + 2,
         }
         if lap_weight:
-            state["lap_solver"] = LaplacianSolver(heat.laplacian, lap_weight, float(self.rho), pattern_of=heat.heat_factor)
+            # λ1 L + ρ I has the heat step's pattern: its factorization reuses that ordering and fill
+            state["lap_solver"] = LaplacianSolver(heat.laplacian, lap_weight, float(self.rho),
+                                                  pattern_of=heat.heat_factor)
 
         self.history_ = []
         if not A.vertex_energy(Y).max() > 0:
