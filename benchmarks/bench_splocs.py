@@ -14,9 +14,9 @@ the step uses) against SciPy's SuperLU solve of the same factor
 (and CHOLMOD through ``cholespy`` when that is installed), interleaved, median of 15: the solve
 alone, and the whole step of an iteration (X = U + V_D, the solve, V_D = X - D, D - V_D).
 
-``--precision`` fits the four Laplacian variants with the Laplacian step (5.18) in double and in
-single precision (the default), interleaved, best of ``--repeats``: the wall times and the final
-objectives and E_RMS of both.
+``--precision`` fits the six methods in double precision throughout and with their single-precision
+parts (the default: the U-step, and the Laplacian step's substitution of 5.18), interleaved, best
+of ``--repeats``: the wall times and the final objectives and E_RMS of both.
 
 ``--budget`` sets what the 1.3x target leaves for the Laplacian work against what that work
 costs: the Laplacian steps (5.18) and the recorded Laplacian energy, inside each variant's fit
@@ -214,34 +214,41 @@ def bench_budget(vertices, faces, k: int, repeats: int):
 
 
 def bench_precision(vertices, faces, k: int, repeats: int):
-    """The Laplacian variants with the Laplacian step in double and in single precision, side by side."""
+    """The six fits in double precision throughout and with their single-precision parts (the
+    U-step, ``qcore.splocs.U_STEP_DTYPE``, and the Laplacian step's substitution), side by side."""
     import functools
 
     import qcore.splocs
     from qcore.laplacian_solver import LaplacianSolver
 
-    names = ["splocs_lap", "splocs_combined", "qsplocs_lap", "qsplocs_combined"]
+    default = qcore.splocs.U_STEP_DTYPE
     times, results = {}, {}
     try:
         for _ in range(repeats):
             for dtype in (np.float64, np.float32):
+                qcore.splocs.U_STEP_DTYPE = dtype
                 qcore.splocs.LaplacianSolver = functools.partial(LaplacianSolver, dtype=dtype)
-                for name in names:
+                for name in NAMES:
                     t0 = time.perf_counter()
                     model = make_estimator(name, k, CONFIG).fit(vertices, faces)
                     times.setdefault((name, dtype), []).append(time.perf_counter() - t0)
                     results[name, dtype] = (model.history_[-1]["total"],
                                             e_rms(vertices, model.inverse_transform(model.weights_)))
     finally:
+        qcore.splocs.U_STEP_DTYPE = default
         qcore.splocs.LaplacianSolver = LaplacianSolver
-    print(f"horse-gallop, K = {k}, best of {repeats}: the Laplacian step in double and in single precision")
+    print(f"horse-gallop, K = {k}, best of {repeats}: the U-step and the Laplacian step in double and in "
+          f"single precision")
     print(f"{'method':18s} {'double s':>9s} {'single s':>9s} {'ratio':>6s} {'objective, double':>18s} "
           f"{'single':>13s} {'rel. diff':>9s} {'E_RMS, double':>14s} {'single':>10s}")
-    for name in names:
+    for name in NAMES:
         (a, ea), (b, eb) = results[name, np.float64], results[name, np.float32]
         double, single = min(times[name, np.float64]), min(times[name, np.float32])
         print(f"{name:18s} {double:9.2f} {single:9.2f} {single / double:6.2f} {a:18.9g} {b:13.9g} "
               f"{abs(b / a - 1):9.1e} {ea:14.6g} {eb:10.6g}")
+    for precision in (np.float64, np.float32):
+        ratio = min(times["qsplocs", precision]) / min(times["splocs", precision])
+        print(f"qsplocs / splocs in {np.dtype(precision).name}: {ratio:.2f}")
 
 
 def _numpy_step(solve, U, V, rho):
@@ -257,7 +264,7 @@ def main():
     parser.add_argument("-k", type=int, default=50)
     parser.add_argument("--solver", action="store_true", help="time only the Laplacian step's solve")
     parser.add_argument("--budget", action="store_true", help="the Laplacian work against the 1.3x allowance")
-    parser.add_argument("--precision", action="store_true", help="the Laplacian step in double against single precision")
+    parser.add_argument("--precision", action="store_true", help="the fits in double against their single precision")
     args = parser.parse_args()
     with np.load(DATASETS / "horse-gallop.npz") as d:
         vertices, faces = d["vertices"], d["faces"]

@@ -20,7 +20,10 @@ operation, each of them is a pass through memory; here each group of operations 
 The Laplacian step's counterpart, the sparse solve of ``U + V_D`` with the same dual update,
 is :meth:`~qcore.laplacian_solver.LaplacianSolver.step`; it keeps V_D itself and gives D - V_D.
 
-All arrays are C-contiguous float64 buffers of the same shape unless said otherwise.
+All arrays are C-contiguous buffers of the same shape unless said otherwise, float64 but for
+the U-step's single-precision side (:data:`~qcore.splocs.U_STEP_DTYPE`): G and the combined
+argument ``out`` of :func:`combine`, and the U-step's result, ``U`` of :func:`shrink`, may be
+float32; the sums run in double precision either way.
 """
 
 from __future__ import annotations
@@ -50,6 +53,8 @@ def _combine4(g, p, a, b, out):  # pragma: no cover - compiled
 #: above this fraction of nonzero groups the Gram matrix (two GEMMs) gives <X* X, W W*> faster
 #: than the shrink's products over the nonzero groups (on horse-gallop with K = 50)
 MAX_SPARSE_FRACTION = 0.4
+
+_FLOATS = (np.float64, np.float32)
 
 _CHUNKS = 64  # row ranges of the shrink, shared out among the threads (each has its own scratch)
 
@@ -132,10 +137,12 @@ _SHRINK = {(3, 1): _make_shrink(quaternion=False), (4, 4): _make_shrink(quaterni
 
 
 def _flat(*arrays):
-    """Flat views of C-contiguous float64 arrays of one shape (a copy would lose what is written)."""
+    """Flat views of C-contiguous float64 or float32 arrays of one shape (a copy would lose what
+    is written)."""
     for a in arrays:
-        if a.shape != arrays[0].shape or a.dtype != np.float64 or not a.flags.c_contiguous:
-            raise ValueError(f"ADMM buffers must be C-contiguous float64 arrays of shape {arrays[0].shape}")
+        if a.shape != arrays[0].shape or a.dtype not in _FLOATS or not a.flags.c_contiguous:
+            raise ValueError(f"ADMM buffers must be C-contiguous float64 or float32 arrays of shape "
+                             f"{arrays[0].shape}, got {a.dtype} {a.shape}")
     return [a.reshape(-1) for a in arrays]
 
 

@@ -205,11 +205,11 @@ class SparseCholesky:
         """The ADMM step ``D = scale A^-1 (B + V)``, ``V <- B + V - D``, ``out = D - V``, R = B + V never stored.
 
         The Laplacian step (5.18) with its dual update, giving what the next U-step (5.16) needs.
-        V is ``dual``, from :meth:`dual_variable`; B and out are C-contiguous float64 (n, k)
-        arrays that do not overlap.
+        V is ``dual``, from :meth:`dual_variable`; B and out are C-contiguous (n, k) arrays that
+        do not overlap, out float64, B float64 or float32 (the single-precision U-step's result).
         """
         shape = (self.shape[0], B.shape[1] if B.ndim == 2 else 0)
-        _check_buffer("B", B, shape)
+        _check_buffer("B", B, shape, dtypes=(np.float64, np.float32))
         _check_buffer("out", out, shape)
         if np.shares_memory(out, B):
             raise ValueError("admm_step: out must not overlap B")
@@ -223,6 +223,7 @@ class SparseCholesky:
         sparse_kernels.lu_solve(self._L, self._U, self._inv_pivots, self._order, B, out, scale, dual, work)
 
 
-def _check_buffer(name: str, a: np.ndarray, shape: tuple) -> None:
-    if a.shape != shape or a.dtype != np.float64 or not a.flags.c_contiguous:
-        raise ValueError(f"{name} must be a C-contiguous float64 array of shape {shape}, got {a.dtype} {a.shape}")
+def _check_buffer(name: str, a: np.ndarray, shape: tuple, dtypes=(np.float64,)) -> None:
+    if a.shape != shape or a.dtype not in dtypes or not a.flags.c_contiguous:
+        kinds = " or ".join(np.dtype(d).name for d in dtypes)
+        raise ValueError(f"{name} must be a C-contiguous {kinds} array of shape {shape}, got {a.dtype} {a.shape}")

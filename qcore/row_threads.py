@@ -60,13 +60,18 @@ def cross_product(X: np.ndarray, Z: np.ndarray | None = None) -> np.ndarray:
 
 
 def row_product(T: np.ndarray, S: np.ndarray, out: np.ndarray) -> np.ndarray:
-    """``out = T @ S`` for a big T (n, k) and a small S (k, m): each row half into its part of ``out``."""
+    """``out = T @ S`` for a big T (n, k) and a small S (k, m): each row half into its part of ``out``.
+
+    The product runs in ``out``'s precision, float64 or float32 (T and S are converted to it if
+    they are not already)."""
     if out.shape != (T.shape[0], S.shape[1]) or T.shape[1] != S.shape[0]:
         raise ValueError(f"cannot multiply {T.shape} by {S.shape} into {out.shape}")
+    if out.dtype not in (np.float64, np.float32) or not out.flags.c_contiguous:
+        raise ValueError(f"row_product needs a C-contiguous float64 or float32 out, got {out.dtype}")
+    T = np.ascontiguousarray(T, dtype=out.dtype)
+    S = np.ascontiguousarray(S, dtype=out.dtype)
     if T.size < SPLIT_ENTRIES:
         return np.matmul(T, S, out=out)
-    if out.dtype != np.float64 or not out.flags.c_contiguous:
-        raise ValueError("row_product needs a C-contiguous float64 out")
     with KERNEL_LOCK:
-        _halves_product(_c_float(T), _c_float(S), out)
+        _halves_product(T, S, out)
     return out

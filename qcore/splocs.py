@@ -41,6 +41,21 @@ __all__ = ["SPLOCS", "QSPLOCS", "e_sparsity"]
 
 INITS = ("greedy", "random")
 
+#: The precision of the ADMM U-step (5.10)/(5.16)/(5.22): its argument ``T = G + D - V_D (+ ...)``,
+#: the K x K matrix S it is multiplied by, and its result U; float64 gives a double U-step.
+#: The GEMM ``T S`` is the largest product of an iteration, and in single precision it takes half
+#: the time and memory traffic (horse-gallop, K = 50: 5.1 against 9.8 ms for QSPLOCS's (8431, 200)
+#: by (200, 200), 1.2 against 2.8 ms for SPLOCS's (25293, 50) by (50, 50)).  Everything the step
+#: feeds -- D, E, the dual variables, the recorded objective -- stays double: U only enters the
+#: proximal and Laplacian steps, which add it to a double dual variable, so each iteration rounds
+#: it once, far below what 10-20 ADMM iterations leave of their own error.  On horse-gallop
+#: (``benchmarks/bench_splocs.py --precision``) four of the six final objectives move by at most
+#: 3e-7 relative.  In the other two (splocs 8e-5, qsplocs_combined 7e-4; E_RMS 1e-5 and 9e-4) one
+#: component's support-map centre, the argmax of its norms (5.5), lands for one outer iteration on
+#: the neighbouring vertex, whose norm was within 2e-6 (5e-7) of the largest: a tie that any
+#: rounding, a double one included, can break either way.
+U_STEP_DTYPE = np.float32
+
 
 def _support_strengths(distances: np.ndarray, d_min: float, d_max: float, lam: float) -> np.ndarray:
     """Λ_ij of (5.5) from geodesic distances (K, n): λ · clip((d - d_min) / (d_max - d_min), 0, 1), as a
@@ -49,13 +64,13 @@ def _support_strengths(distances: np.ndarray, d_min: float, d_max: float, lam: f
     return np.ascontiguousarray(lam * np.clip((distances.T - d_min) / (d_max - d_min), 0.0, 1.0))
 
 
-def _buffers(state: dict, like: np.ndarray, *names: str) -> list[np.ndarray]:
-    """The fit's ADMM buffers of these names, shaped like ``like``: made on first use, then the
-    same memory in every ADMM run of the fit."""
+def _buffers(state: dict, like: np.ndarray, *names: str, dtype=np.float64) -> list[np.ndarray]:
+    """The fit's ADMM buffers of these names, shaped like ``like`` and of ``dtype``: made on first
+    use, then the same memory in every ADMM run of the fit."""
     buffers = state.setdefault("admm_buffers", {})
     for name in names:
-        if name not in buffers:
-            buffers[name] = np.empty_like(like)
+        if name not in buffers or buffers[name].dtype != dtype:
+            buffers[name] = np.empty(like.shape, dtype=dtype)
     return [buffers[name] for name in names]
 
 
@@ -307,13 +322,15 @@ class _SparseComponents:
         K = W.shape[0]
         system = state["wwt"] * 2.0 + A.eye(K) * (2.0 * rho if lap is not None else rho)  # W W* of the weight update
         inv = A.inv_spd(system)
-        # (2 Y W* + ρ T)(...)^-1 = (T + G) S: the U-step is one GEMM of the combined iterate
-        G = state["ywt"] * (2.0 / rho)
-        step = A.rmul_matrix(inv * rho)
+        # (2 Y W* + ρ T)(...)^-1 = (T + G) S: the U-step is one GEMM of the combined iterate,
+        # in the precision of U_STEP_DTYPE (G, T, S and the result U)
+        G = np.multiply(state["ywt"], 2.0 / rho, dtype=U_STEP_DTYPE)
+        step = A.rmul_matrix(inv * rho).astype(U_STEP_DTYPE)
+        T, Unew = _buffers(state, U, "T", "U", dtype=U_STEP_DTYPE)
         threshold = state["strength"] / rho
         objective_products = (A.small_parts(state["wwt"]), A.groups(state["ywt"]))  # W W* and Y W*, for the shrink's sums
         if lap is None:
-            T, Unew, D, VD = _buffers(state, U, "T", "U", "D", "VD")
+            D, VD = _buffers(state, U, "D", "VD")
             if D is not U:  # U may be the last run's result, which lives in D
                 np.copyto(D, U)
             VD.fill(0.0)
@@ -323,7 +340,7 @@ class _SparseComponents:
                 sums = self._shrink(Unew, VD, threshold, D, objective_products, state)  # (5.11) / l1-l2
                 self._record("admm", D, W, state, sums)
             return D
-        T, Unew, P, E, VE = _buffers(state, U, "T", "U", "P", "E", "VE")
+        P, E, VE = _buffers(state, U, "P", "E", "VE")
         lap.reset(A.columns(U).shape[1])  # V_D = 0, kept by the Laplacian step
         if E is not U:  # U may be the last run's result, which lives in E
             np.copyto(E, U)

@@ -21,6 +21,19 @@ def test_combine(arrays):
     np.testing.assert_allclose(kernels.combine(G, E, VE, P), G + P + E - VE, rtol=1e-14, atol=1e-15)
 
 
+def test_combine_writes_the_single_precision_u_step_argument(arrays):
+    """The U-step's side in single precision: a float32 G and out, the rest double; the sum is
+    formed in double and rounded once."""
+    D, VD, E, VE, G, _ = arrays
+    G32, P = G.astype(np.float32), D - VD
+    out = np.empty(D.shape, dtype=np.float32)
+    kernels.combine(G32, E, VE, P, out=out)
+    exact = G32.astype(float) + P + E - VE
+    assert out.dtype == np.float32
+    np.testing.assert_allclose(out, exact, rtol=1e-7, atol=1e-7 * np.abs(exact).max())
+    assert np.abs(out - exact).max() > 0  # it was rounded to single precision
+
+
 def _objective_inputs(group, n, m, rng):
     """W W* as the shrink takes it, Y W*, and the algebra that gives the reference sums."""
     A = RealAlgebra() if group == 3 else QuaternionAlgebra()
@@ -50,6 +63,24 @@ def test_shrink_is_the_group_soft_threshold(group):
 
 
 @pytest.mark.parametrize("group", [3, 4])
+def test_shrink_of_a_single_precision_u_step(group):
+    """U (the U-step's result) may be float32: the same shrink as of U in double precision."""
+    rng = np.random.default_rng(10 + group)
+    U, V = (rng.standard_normal((40, group, 6)) for _ in range(2))
+    U32 = U.astype(np.float32)
+    threshold = rng.uniform(0.0, 2.0, size=(40, 6))
+    inputs = _objective_inputs(group, 40, 6, rng)[2:]
+    out, dual = np.empty_like(U), V.copy()
+    got = kernels.shrink(U32, dual, threshold, out, *inputs)
+    ref_out, ref_dual = np.empty_like(U), V.copy()
+    expected = kernels.shrink(U32.astype(float), ref_dual, threshold, ref_out, *inputs)
+    assert out.dtype == dual.dtype == np.float64
+    np.testing.assert_array_equal(out, ref_out)
+    np.testing.assert_array_equal(dual, ref_dual)
+    np.testing.assert_allclose(got, expected, rtol=1e-14)
+
+
+@pytest.mark.parametrize("group", [3, 4])
 @pytest.mark.parametrize("rows", [1, 30, 1000])
 def test_shrink_gives_the_objective_sums_at_its_result(group, rows):
     """<X* X, W W*>, <X, Y W*> and Σ t_ij ||x_ij|| at the shrunk X, against the Gram matrix of
@@ -72,12 +103,19 @@ def test_shrink_gives_the_objective_sums_at_its_result(group, rows):
     np.testing.assert_allclose(weighted, float(np.vdot(threshold, A.norms(X))), rtol=1e-12, atol=1e-12)
 
 
+@pytest.mark.parametrize("dtype, rtol", [(np.float64, 1e-13), (np.float32, 1e-5)])
 @pytest.mark.parametrize("rows", [1, 2, 3, 101, 200_001])
-def test_row_product_matches_matmul(rows):
+def test_row_product_matches_matmul(rows, dtype, rtol):
+    """In the precision of out: float32 out takes float32 products (the single-precision U-step)."""
     rng = np.random.default_rng(rows)
     T, S = rng.standard_normal((rows, 6)), rng.standard_normal((6, 6))
-    out = np.empty((rows, 6))
-    np.testing.assert_allclose(row_product(T, np.asfortranarray(S), out), T @ S, rtol=1e-13, atol=1e-14)
+    out = np.empty((rows, 6), dtype=dtype)
+    expected = T.astype(dtype).astype(float) @ S.astype(dtype).astype(float)
+    got = row_product(T.astype(dtype), np.asfortranarray(S), out)
+    assert got is out
+    np.testing.assert_allclose(out, expected, rtol=rtol, atol=rtol)
+    with pytest.raises(ValueError, match="float64 or float32 out"):
+        row_product(T, S, np.empty((rows, 6), dtype=np.int64))
 
 
 @pytest.mark.parametrize("rows", [7, 200_001])

@@ -231,14 +231,25 @@ def sparse_sums(monkeypatch):
     return paths
 
 
+# in double precision the fused ADMM is the algorithm to rounding; in the fits' single precision
+# (U-step, Laplacian substitution) it agrees to 1e-6 of the largest entry
+PRECISIONS = {"double": (np.float64, 1e-9, 1e-11), "single": (np.float32, 1e-6, 1e-6)}
+
+
+@pytest.mark.parametrize("precision", sorted(PRECISIONS))
 @pytest.mark.parametrize("laplacian", [None, 2.5])
-def test_admm_matches_a_direct_transcription_of_algorithms_4_and_5(planted, laplacian, monkeypatch, sparse_sums):
+def test_admm_matches_a_direct_transcription_of_algorithms_4_and_5(planted, laplacian, precision, monkeypatch,
+                                                                   sparse_sums):
     """The fused, buffered ADMM on the components gives what Algorithm 4 (plain) or 5 (with the
     Laplacian) give written out step by step with numpy and SciPy's sparse solve."""
     import scipy.sparse as sp
     import scipy.sparse.linalg as sla
 
+    from qcore import splocs
     from qcore.laplacian_solver import LaplacianSolver
+
+    dtype, rtol, atol = PRECISIONS[precision]
+    monkeypatch.setattr(splocs, "U_STEP_DTYPE", dtype)
 
     v, faces, _ = planted
     f, n, _ = v.shape
@@ -253,7 +264,8 @@ def test_admm_matches_a_direct_transcription_of_algorithms_4_and_5(planted, lapl
     model.history_ = []
     state = {"Y": Y, "yy": float(np.vdot(Y, Y)), "progress": None, "outer": 1, "total_steps": 1,
              "strength": strength, "ywt": Y @ W.T, "wwt": W @ W.T,
-             "lap_solver": None if laplacian is None else LaplacianSolver(L, laplacian, rho), "shrink_quadratic": True}
+             "lap_solver": None if laplacian is None else LaplacianSolver(L, laplacian, rho, dtype=dtype),
+             "shrink_quadratic": True}
     got = model._admm(U0.copy(), W, state).copy()
     again = model._admm(U0.copy(), W, state)  # a second run in the same (reused) buffers
     np.testing.assert_array_equal(again, got)
@@ -277,8 +289,6 @@ def test_admm_matches_a_direct_transcription_of_algorithms_4_and_5(planted, lapl
             E = prox(U + VE)
             VD, VE = VD + U - D, VE + U - E
     expected = D if A_lap is None else E
-    # the Laplacian step runs in single precision: agreement to 1e-6 of the largest entry
-    rtol, atol = (1e-9, 1e-11) if A_lap is None else (1e-6, 1e-6)
     np.testing.assert_allclose(got, expected, rtol=rtol, atol=atol * np.abs(expected).max())
     # the history records the objective at the returned iterate: here the last shrink's result is
     # sparse (its own products) without the Laplacian, dense (the Gram matrix) with it
@@ -302,14 +312,20 @@ def test_admm_matches_a_direct_transcription_of_algorithms_4_and_5(planted, lapl
     np.testing.assert_allclose(state["yy"] - dense["data"], explained, rtol=1e-8)
 
 
-def test_quaternion_admm_matches_a_direct_transcription_of_algorithm_6(planted, sparse_sums):
+@pytest.mark.parametrize("precision", sorted(PRECISIONS))
+def test_quaternion_admm_matches_a_direct_transcription_of_algorithm_6(planted, precision, monkeypatch,
+                                                                      sparse_sums):
     """QSPLOCS_lap's ADMM on the components against Algorithm 6 written with quaternion matrices
     (QArray products, the inverse through the complex adjoint) and SciPy's sparse solve."""
     import scipy.sparse as sp
     import scipy.sparse.linalg as sla
 
+    from qcore import splocs
     from qcore.laplacian_solver import LaplacianSolver
     from qcore.quaternion import complex_adjoint, random_unit_quaternions
+
+    dtype, rtol, atol = PRECISIONS[precision]
+    monkeypatch.setattr(splocs, "U_STEP_DTYPE", dtype)
 
     v, faces, _ = planted
     f, n, _ = v.shape
@@ -332,7 +348,7 @@ def test_quaternion_admm_matches_a_direct_transcription_of_algorithm_6(planted, 
     Y = real(Yq)
     state = {"Y": Y, "yy": float(np.vdot(Y, Y)), "progress": None, "outer": 1, "total_steps": 1,
              "strength": strength, "ywt": real(Yq @ Wq.H), "wwt": Wq @ Wq.H,
-             "lap_solver": LaplacianSolver(L, lam1, rho), "shrink_quadratic": True}
+             "lap_solver": LaplacianSolver(L, lam1, rho, dtype=dtype), "shrink_quadratic": True}
     got = quaternion(model._admm(real(Uq), Wq, state))
     assert sparse_sums[-1]  # the last result is sparse: the history's quadratic term is the shrink's
 
@@ -352,8 +368,7 @@ def test_quaternion_admm_matches_a_direct_transcription_of_algorithm_6(planted, 
         D = quaternion(rho * sla.spsolve(A_lap, real(U + VD)))  # (5.18), the four parts at once
         E = prox(U + VE)
         VD, VE = VD + U - D, VE + U - E
-    # the Laplacian step runs in single precision: agreement to 1e-6 of the largest entry
-    np.testing.assert_allclose(real(got), real(E), rtol=1e-6, atol=1e-6 * np.abs(real(E)).max())
+    np.testing.assert_allclose(real(got), real(E), rtol=rtol, atol=atol * np.abs(real(E)).max())
     # the history records the objective at the returned iterate
     C = real(got)
     objective = [(Yq - got @ Wq).norm2().sum(), (strength * abs(got)).sum(), 0.5 * lam1 * float(np.vdot(C, L @ C))]
