@@ -3,10 +3,11 @@
 The configuration of the public reference implementation of SPLOCS: λ = 2, d_min = 0.1,
 d_max = 0.7, ρ = 10, 10 outer and 10 ADMM iterations, rest shape the first frame, frames scaled
 into the [-0.5, 0.5] box and normalized by their standard deviation.  All six methods run
-interleaved, best of ``--repeats``, so machine noise hits them alike.  Prints each wall time
-and final objective, QSPLOCS / SPLOCS (target <= 2) and every Laplacian or combined variant
-against its plain counterpart (target <= 1.3): the ratio of the best times, and the median and
-range of the ratios within one repeat.
+interleaved, best of ``--repeats``, so machine noise hits them alike, after one short untimed
+fit of each (:func:`warm_up`, so no timing includes numba's compilation).  Prints each wall
+time and final objective, QSPLOCS / SPLOCS (target <= 2) and every Laplacian or combined
+variant against its plain counterpart (target <= 1.3): the ratio of the best times, and the
+median and range of the ratios within one repeat.
 
 ``--solver`` times only the Laplacian step (5.18), ρ (λ1 L + ρ I)^-1 X with 3K and 4K columns,
 with :class:`~qcore.cholesky.SparseCholesky` (in double precision, and in the single precision
@@ -251,6 +252,15 @@ def bench_precision(vertices, faces, k: int, repeats: int):
         print(f"qsplocs / splocs in {np.dtype(precision).name}: {ratio:.2f}")
 
 
+def warm_up(vertices, faces, k: int):
+    """One short fit of each method on the same data (one outer, two ADMM iterations), untimed:
+    the first call of a compiled kernel with new argument types compiles it (or loads it from
+    numba's disk cache), which the timed fits must not include."""
+    short = dict(CONFIG, n_iter=1, n_admm_iter=2)
+    for name in NAMES:
+        make_estimator(name, k, short).fit(vertices, faces)
+
+
 def _numpy_step(solve, U, V, rho):
     X = U + V
     D = rho * solve(X)
@@ -274,6 +284,7 @@ def main():
         with threadpool_limits(limits=1, user_api="blas"):  # as in a fit: idle BLAS threads spin
             bench_solver(vertices, faces, args.k)
         return
+    warm_up(vertices, faces, args.k)
     if args.budget:
         bench_budget(vertices, faces, args.k, args.repeats)
         return

@@ -206,11 +206,11 @@ class SparseCholesky:
 
         The Laplacian step (5.18) with its dual update, giving what the next U-step (5.16) needs.
         V is ``dual``, from :meth:`dual_variable`; B and out are C-contiguous (n, k) arrays that
-        do not overlap, out float64, B float64 or float32 (the single-precision U-step's result).
+        do not overlap, float64 or float32 (the single-precision U-step's result and argument).
         """
         shape = (self.shape[0], B.shape[1] if B.ndim == 2 else 0)
         _check_buffer("B", B, shape, dtypes=(np.float64, np.float32))
-        _check_buffer("out", out, shape)
+        _check_buffer("out", out, shape, dtypes=(np.float64, np.float32))
         if np.shares_memory(out, B):
             raise ValueError("admm_step: out must not overlap B")
         self._solve(B, out, scale, dual)

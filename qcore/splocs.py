@@ -340,7 +340,8 @@ class _SparseComponents:
                 sums = self._shrink(Unew, VD, threshold, D, objective_products, state)  # (5.11) / l1-l2
                 self._record("admm", D, W, state, sums)
             return D
-        P, E, VE = _buffers(state, U, "P", "E", "VE")
+        E, VE = _buffers(state, U, "E", "VE")
+        (P,) = _buffers(state, U, "P", dtype=U_STEP_DTYPE)  # D - V_D only enters the U-step's T
         lap.reset(A.columns(U).shape[1])  # V_D = 0, kept by the Laplacian step
         if E is not U:  # U may be the last run's result, which lives in E
             np.copyto(E, U)

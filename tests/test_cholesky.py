@@ -77,31 +77,32 @@ def test_single_precision_substitution_agrees_with_double(k):
         SparseCholesky(A, dtype=np.float16)
 
 
-@pytest.mark.parametrize("b_dtype", [np.float64, np.float32])
+@pytest.mark.parametrize("b_dtype", [np.float64, np.float32])  # of B and out
 @pytest.mark.parametrize("dtype, rtol", [(np.float64, 1e-9), (np.float32, 2e-6)])
 @pytest.mark.parametrize("k", [3, 75, 150, 230])
 def test_admm_step_solves_updates_the_dual_and_gives_d_minus_v(k, dtype, rtol, b_dtype):
     """Two ADMM steps D = s A^-1 (B + V), V <- B + V - D, out = D - V (the Laplacian step 5.18),
     the dual V kept by the factor between them, against spsolve; in double precision and with a
-    single-precision substitution and dual variable (the Laplacian step's), B in double or in
-    single precision (the single-precision U-step's result)."""
+    single-precision substitution and dual variable (the Laplacian step's), B and out in double or
+    in single precision (the single-precision U-step's result and argument)."""
     A = _spd()
     chol = SparseCholesky(A, dtype=dtype)
     rng = np.random.default_rng(k)
-    V, out = chol.dual_variable(k), np.empty((A.shape[0], k))
+    V, out = chol.dual_variable(k), np.empty((A.shape[0], k), dtype=b_dtype)
+    tol = rtol if b_dtype == np.float64 else max(rtol, 2e-6)  # a single-precision out is rounded once more
     expected_V = np.zeros((A.shape[0], k))
     for _ in range(2):
         B = rng.standard_normal((A.shape[0], k)).astype(b_dtype)
         chol.admm_step(B, V, out, scale=2.5)
         D = 2.5 * sla.spsolve(A, B.astype(float) + expected_V).reshape(B.shape)
         expected_V = B.astype(float) + expected_V - D
-        np.testing.assert_allclose(out, D - expected_V, rtol=rtol, atol=10 * rtol)
+        np.testing.assert_allclose(out, D - expected_V, rtol=tol, atol=10 * tol)
     with pytest.raises(ValueError, match="overlap"):
         chol.admm_step(out, V, out)
     with pytest.raises(ValueError, match="C-contiguous float64"):
         chol.admm_step(B, V, out[:, :1])
-    with pytest.raises(ValueError, match="out must be a C-contiguous float64 array"):
-        chol.admm_step(B, V, out.astype(np.float32))
+    with pytest.raises(ValueError, match="out must be a C-contiguous float64 or float32 array"):
+        chol.admm_step(B, V, out.astype(np.int32))
     with pytest.raises(ValueError, match="dual variable"):
         chol.admm_step(B, np.zeros((1, 2, 3)), out)
     with pytest.raises(ValueError, match="the factor's"):  # the dual variable has the factor's dtype
