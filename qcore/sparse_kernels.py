@@ -156,6 +156,62 @@ def _subtract_row_products(acc, y, i, columns, values, width):  # pragma: no cov
             acc[c] -= a * y[j, c]
 
 
+@numba.njit(inline="always")
+def _gather(order, b, k, y, v, admm, c0, m, width):  # pragma: no cover - compiled
+    """Phase 1 of a block's solve (:func:`_make_lu_solve`): y = R[order], R = B (+ dual)."""
+    n = order.shape[0]
+    for i in range(n):
+        src, dst = _row_offsets(order, i, k, c0, width)
+        if admm:
+            for c in range(m):
+                r = b[src + c] + v[dst + c]
+                y[dst + c] = r
+                v[dst + c] = r
+        else:
+            for c in range(m):
+                y[dst + c] = b[src + c]
+        for c in range(m, np.uint64(width)):
+            y[dst + c] = 0.0
+
+
+@numba.njit(inline="always")
+def _substitute(lp, li, lx, up, ui, ux, u_inv_diag, y, width):  # pragma: no cover - compiled
+    """Phase 2: y <- U^-1 L^-1 y in place, the running sum of ``width`` numbers on the stack."""
+    n = y.shape[0]
+    acc = numba.carray(_stack_row(width, y), width)
+    for i in range(n):  # L z = y
+        _subtract_row_products(acc, y, i, li[lp[i]:lp[i + 1]], lx[lp[i]:lp[i + 1]], width)
+        for c in range(width):
+            y[i, c] = acc[c]
+    for i in range(n - 1, -1, -1):  # U x = z
+        _subtract_row_products(acc, y, i, ui[up[i]:up[i + 1]], ux[up[i]:up[i + 1]], width)
+        d = u_inv_diag[i]
+        for c in range(width):
+            y[i, c] = acc[c] * d
+
+
+@numba.njit(inline="always")
+def _scatter(order, o, k, y, v, admm, c0, m, scale, width):  # pragma: no cover - compiled
+    """Phase 3: out[order] = scale y (and, for an ADMM step, the dual update and D - V)."""
+    n = order.shape[0]
+    for i in range(n):
+        dst, src = _row_offsets(order, i, k, c0, width)
+        if i + PREFETCH_ROWS < n:  # the rows of out are written in the factor's order, scattered
+            ahead = np.uint64(order[i + PREFETCH_ROWS]) * np.uint64(k) + c0
+            for c in range(0, m, np.uint64(CACHE_LINE_DOUBLES)):
+                _prefetch_for_write(o, ahead + c)
+            _prefetch_for_write(o, ahead + m - 1)  # the row need not start on a line
+        if admm:
+            for c in range(m):
+                x = scale * y[src + c]
+                r = v[src + c] - x
+                v[src + c] = r
+                o[dst + c] = x - r
+        else:
+            for c in range(m):
+                o[dst + c] = scale * y[src + c]
+
+
 def _make_lu_solve(width: int):
     """The kernel of a solve for blocks of ``width`` columns, a compile-time constant.
 
@@ -186,57 +242,12 @@ def _make_lu_solve(width: int):
     (The same requests for the rows the gather reads, or for the rows of unknowns a
     substitution reads a few terms ahead, measured no faster.)  Unsigned flat indices spare the
     copies numba's checks for negative indices.
+
+    The phases are module-level functions that take ``width`` from the kernel's closure, where
+    it is a constant: the closure then holds nothing but that number, so numba's disk cache,
+    which keys a closure on its pickled cells, finds the kernel again in the next process (with
+    the phases as closures of their own it compiled every width anew in every process, 2-8 s).
     """
-
-    @numba.njit(inline="always")
-    def gather(order, b, k, y, v, admm, c0, m):  # pragma: no cover - compiled
-        n = order.shape[0]
-        for i in range(n):
-            src, dst = _row_offsets(order, i, k, c0, width)
-            if admm:
-                for c in range(m):
-                    r = b[src + c] + v[dst + c]
-                    y[dst + c] = r
-                    v[dst + c] = r
-            else:
-                for c in range(m):
-                    y[dst + c] = b[src + c]
-            for c in range(m, np.uint64(width)):
-                y[dst + c] = 0.0
-
-    @numba.njit(inline="always")
-    def substitute(lp, li, lx, up, ui, ux, u_inv_diag, y):  # pragma: no cover - compiled
-        n = y.shape[0]
-        acc = numba.carray(_stack_row(width, y), width)
-        for i in range(n):  # L z = y
-            _subtract_row_products(acc, y, i, li[lp[i]:lp[i + 1]], lx[lp[i]:lp[i + 1]], width)
-            for c in range(width):
-                y[i, c] = acc[c]
-        for i in range(n - 1, -1, -1):  # U x = z
-            _subtract_row_products(acc, y, i, ui[up[i]:up[i + 1]], ux[up[i]:up[i + 1]], width)
-            d = u_inv_diag[i]
-            for c in range(width):
-                y[i, c] = acc[c] * d
-
-    @numba.njit(inline="always")
-    def scatter(order, o, k, y, v, admm, c0, m, scale):  # pragma: no cover - compiled
-        n = order.shape[0]
-        for i in range(n):
-            dst, src = _row_offsets(order, i, k, c0, width)
-            if i + PREFETCH_ROWS < n:  # the rows of out are written in the factor's order, scattered
-                ahead = np.uint64(order[i + PREFETCH_ROWS]) * np.uint64(k) + c0
-                for c in range(0, m, np.uint64(CACHE_LINE_DOUBLES)):
-                    _prefetch_for_write(o, ahead + c)
-                _prefetch_for_write(o, ahead + m - 1)  # the row need not start on a line
-            if admm:
-                for c in range(m):
-                    x = scale * y[src + c]
-                    r = v[src + c] - x
-                    v[src + c] = r
-                    o[dst + c] = x - r
-            else:
-                for c in range(m):
-                    o[dst + c] = scale * y[src + c]
 
     @numba.njit(parallel=True, fastmath=True, cache=True)
     def solve(order, B, out, scale, dual, work, lp, li, lx, up, ui, ux, u_inv_diag):  # pragma: no cover - compiled
@@ -246,9 +257,9 @@ def _make_lu_solve(width: int):
         o = out.reshape(-1)
         for block in numba.prange(work.shape[0]):
             c0, m, y, v = _block_views(work, dual, block, k, width)
-            gather(order, b, k, y, v, admm, c0, m)
-            substitute(lp, li, lx, up, ui, ux, u_inv_diag, work[block])
-            scatter(order, o, k, y, v, admm, c0, m, scale)
+            _gather(order, b, k, y, v, admm, c0, m, width)
+            _substitute(lp, li, lx, up, ui, ux, u_inv_diag, work[block], width)
+            _scatter(order, o, k, y, v, admm, c0, m, scale, width)
 
     return solve
 

@@ -216,3 +216,17 @@ def test_block_width_shares_the_columns_evenly(k, threads, width):
     assert (width % sparse_kernels.LANES == 0 or k == width == 1) and width <= sparse_kernels.MAX_BLOCK_COLUMNS
     assert not 2 * sparse_kernels.LANES < width < sparse_kernels.NARROWEST_WIDE_BLOCK
     assert blocks % threads == 0 or width in (1, sparse_kernels.LANES, sparse_kernels.NARROWEST_WIDE_BLOCK)
+
+
+def test_compiled_kernels_close_over_numbers_only():
+    """numba's disk cache keys a closure on its pickled cells.  A compiled function in a cell pickles
+    differently in every process, and the solve kernel that held its three phases that way was
+    compiled anew in every process (2-8 s per block width); closing over the width alone, it is
+    found in the cache again.  The shrink kernels close over their algebra's flag alone."""
+    from qcore import admm_kernels
+
+    for width in (1, 8, 48, 80):
+        kernel = sparse_kernels._make_lu_solve(width)
+        assert [cell.cell_contents for cell in kernel.py_func.__closure__] == [width]
+    for kernel in admm_kernels._SHRINK.values():
+        assert all(isinstance(cell.cell_contents, bool) for cell in kernel.py_func.__closure__)
