@@ -45,10 +45,10 @@ INITS = ("greedy", "random")
 #: the K x K matrix S it is multiplied by, and its result U; float64 gives a double U-step.
 #: The GEMM ``T S`` is the largest product of an iteration, and in single precision it takes half
 #: the time and memory traffic (horse-gallop, K = 50: 5.1 against 9.8 ms for QSPLOCS's (8431, 200)
-#: by (200, 200), 1.2 against 2.8 ms for SPLOCS's (25293, 50) by (50, 50)).  Everything the step
-#: feeds -- D, E, the dual variables, the recorded objective -- stays double: U only enters the
-#: proximal and Laplacian steps, which add it to a double dual variable, so each iteration rounds
-#: it once, far below what 10-20 ADMM iterations leave of their own error.  On horse-gallop
+#: by (200, 200), 1.2 against 2.8 ms for SPLOCS's (25293, 50) by (50, 50)).  The shrink's result
+#: and dual variable and the recorded objective stay double: U only enters the proximal and
+#: Laplacian steps, each of which adds it to its dual variable, so each iteration rounds it once,
+#: far below what 10-20 ADMM iterations leave of their own error.  On horse-gallop
 #: (``benchmarks/bench_splocs.py --precision``) four of the six final objectives move by at most
 #: 3e-7 relative.  In the other two (splocs 8e-5, qsplocs_combined 7e-4; E_RMS 1e-5 and 9e-4) one
 #: component's support-map centre, the argmax of its norms (5.5), lands for one outer iteration on
@@ -314,7 +314,10 @@ class _SparseComponents:
         fault each on first touch); every step is a GEMM, the sparse solve or one fused pass of
         :mod:`~qcore.admm_kernels`; the GEMM's rows are split over two threads
         (:mod:`~qcore.row_threads`).  With the Laplacian, the result is E, so the last iteration
-        skips the D-step: nothing would read its D or V_D.
+        skips the D-step: nothing would read its D or V_D.  The U-step's side -- G, T, S, U and,
+        with the Laplacian, D - V_D -- is in the precision of :data:`U_STEP_DTYPE` (single); the
+        shrink's result (D, or E) and its dual variable are double (the Laplacian step keeps its
+        V_D in single precision, :mod:`~qcore.laplacian_solver`).
         """
         A = self._algebra
         rho = float(self.rho)

@@ -77,8 +77,10 @@ def test_single_precision_substitution_agrees_with_double(k):
         SparseCholesky(A, dtype=np.float16)
 
 
-@pytest.mark.parametrize("b_dtype", [np.float64, np.float32])  # of B and out
-@pytest.mark.parametrize("dtype, rtol", [(np.float64, 1e-9), (np.float32, 2e-6)])
+# the factor's dtype, and of B and out: double throughout, and the Laplacian step's single
+# precision with double or (the single-precision U-step's) single B and out
+@pytest.mark.parametrize("dtype, rtol, b_dtype", [(np.float64, 1e-9, np.float64), (np.float32, 2e-6, np.float64),
+                                                  (np.float32, 2e-6, np.float32)])
 @pytest.mark.parametrize("k", [3, 75, 150, 230])
 def test_admm_step_solves_updates_the_dual_and_gives_d_minus_v(k, dtype, rtol, b_dtype):
     """Two ADMM steps D = s A^-1 (B + V), V <- B + V - D, out = D - V (the Laplacian step 5.18),
