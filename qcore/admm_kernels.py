@@ -13,7 +13,7 @@ operation, each of them is a pass through memory; here each group of operations 
   objective at ``out`` (data and sparsity terms) without a Gram matrix: with the products
   ``Y W*`` and ``M = W W*`` of the weight update,
   ``||Y - X W||^2 = ||Y||^2 - 2 <X, Y W*> + Σ_i <x_i, x_i M>``, and ``x_i M`` (row i times M)
-  sums over the row's nonzero groups only: on horse-gallop with K = 50, 16-36 % of them.  When
+  sums over the row's nonzero groups only: on horse-gallop with K = 50, 16-50 % of them.  When
   more than :data:`MAX_SPARSE_FRACTION` of the groups are nonzero, the Gram matrix is faster
   and the caller asks for the other sums only.
 
@@ -50,9 +50,13 @@ def _combine4(g, p, a, b, out):  # pragma: no cover - compiled
         out[i] = g[i] + p[i] + (a[i] - b[i])
 
 
-#: above this fraction of nonzero groups the Gram matrix (two GEMMs) gives <X* X, W W*> faster
-#: than the shrink's products over the nonzero groups (on horse-gallop with K = 50)
-MAX_SPARSE_FRACTION = 0.4
+#: per group size (3: xyz triplets, 4: quaternions), the fraction of nonzero groups above which
+#: the Gram matrix (two GEMMs) gives <X* X, W W*> faster than the shrink's products over the
+#: nonzero groups.  Measured with n = 8431 and K = 50 (horse-gallop's size), the shrink's extra
+#: time against the Gram matrix's: real 2.5 against 2.6 ms at 50 % nonzero, 3.6 against 2.3 at
+#: 70 %; quaternion 6.4 against 8.7 ms at 60 %, 9.0 against 8.8 at 80 % (the quaternion product
+#: costs 16 multiplications per entry, the real one 3, but the Gram matrix grows as 16 K^2 too).
+MAX_SPARSE_FRACTION = {3: 0.6, 4: 0.75}
 
 _FLOATS = (np.float64, np.float32)
 

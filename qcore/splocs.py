@@ -369,7 +369,7 @@ class _SparseComponents:
         A = self._algebra
         sums = kernels.shrink(A.groups(U), A.groups(V), threshold, A.groups(out), *objective_products,
                               with_quadratic=state["shrink_quadratic"])
-        state["shrink_quadratic"] = sums.nonzero_fraction <= kernels.MAX_SPARSE_FRACTION
+        state["shrink_quadratic"] = sums.nonzero_fraction <= kernels.MAX_SPARSE_FRACTION[A.groups(U).shape[1]]
         return sums
 
     # ------------------------------------------------------------------ fit

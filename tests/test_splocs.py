@@ -303,7 +303,7 @@ def test_admm_matches_a_direct_transcription_of_algorithms_4_and_5(planted, lapl
     explained = state["yy"] - objective[0]  # 2 <X, Y W*> - <X* X, W W*>, small next to ||Y||^2 here
     np.testing.assert_allclose(state["yy"] - last["data"], explained, rtol=1e-8)
     # with every result counted as dense, the Gram matrix gives each quadratic term: the same
-    monkeypatch.setattr(admm_kernels, "MAX_SPARSE_FRACTION", -1.0)
+    monkeypatch.setattr(admm_kernels, "MAX_SPARSE_FRACTION", {3: -1.0, 4: -1.0})
     state["shrink_quadratic"] = False
     del sparse_sums[:]
     model._admm(U0.copy(), W, state)
