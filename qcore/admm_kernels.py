@@ -33,7 +33,7 @@ from typing import NamedTuple
 import numba
 import numpy as np
 
-from .sparse_kernels import KERNEL_LOCK
+from .sparse_kernels import FLOATS, KERNEL_LOCK
 
 __all__ = ["combine", "shrink", "ShrinkSums", "MAX_SPARSE_FRACTION"]
 
@@ -57,8 +57,6 @@ def _combine4(g, p, a, b, out):  # pragma: no cover - compiled
 #: 70 %; quaternion 6.4 against 8.7 ms at 60 %, 9.0 against 8.8 at 80 % (the quaternion product
 #: costs 16 multiplications per entry, the real one 3, but the Gram matrix grows as 16 K^2 too).
 MAX_SPARSE_FRACTION = {3: 0.6, 4: 0.75}
-
-_FLOATS = (np.float64, np.float32)
 
 _CHUNKS = 64  # row ranges of the shrink, shared out among the threads (each has its own scratch)
 
@@ -144,7 +142,7 @@ def _flat(*arrays):
     """Flat views of C-contiguous float64 or float32 arrays of one shape (a copy would lose what
     is written)."""
     for a in arrays:
-        if a.shape != arrays[0].shape or a.dtype not in _FLOATS or not a.flags.c_contiguous:
+        if a.shape != arrays[0].shape or a.dtype not in FLOATS or not a.flags.c_contiguous:
             raise ValueError(f"ADMM buffers must be C-contiguous float64 or float32 arrays of shape "
                              f"{arrays[0].shape}, got {a.dtype} {a.shape}")
     return [a.reshape(-1) for a in arrays]

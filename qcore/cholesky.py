@@ -154,7 +154,7 @@ class SparseCholesky:
         and fill pattern are reused, and only the numbers computed.  Should A not fit that pattern
         (or that factor have dropped an entry of its fill), A is factorized afresh."""
         dtype = np.dtype(dtype)
-        if dtype not in (np.float32, np.float64):
+        if dtype not in sparse_kernels.FLOATS:
             raise ValueError(f"SparseCholesky: dtype must be float32 or float64, got {dtype}")
         A = sp.csc_matrix(A, dtype=float)
         n = A.shape[0]
@@ -209,8 +209,8 @@ class SparseCholesky:
         do not overlap, float64 or float32 (the single-precision U-step's result and argument).
         """
         shape = (self.shape[0], B.shape[1] if B.ndim == 2 else 0)
-        _check_buffer("B", B, shape, dtypes=(np.float64, np.float32))
-        _check_buffer("out", out, shape, dtypes=(np.float64, np.float32))
+        _check_buffer("B", B, shape, dtypes=sparse_kernels.FLOATS)
+        _check_buffer("out", out, shape, dtypes=sparse_kernels.FLOATS)
         if np.shares_memory(out, B):
             raise ValueError("admm_step: out must not overlap B")
         self._solve(B, out, scale, dual)

@@ -17,7 +17,7 @@ from __future__ import annotations
 import numba
 import numpy as np
 
-from .sparse_kernels import KERNEL_LOCK
+from .sparse_kernels import FLOATS, KERNEL_LOCK
 
 __all__ = ["cross_product", "row_product"]
 
@@ -66,7 +66,7 @@ def row_product(T: np.ndarray, S: np.ndarray, out: np.ndarray) -> np.ndarray:
     they are not already)."""
     if out.shape != (T.shape[0], S.shape[1]) or T.shape[1] != S.shape[0]:
         raise ValueError(f"cannot multiply {T.shape} by {S.shape} into {out.shape}")
-    if out.dtype not in (np.float64, np.float32) or not out.flags.c_contiguous:
+    if out.dtype not in FLOATS or not out.flags.c_contiguous:
         raise ValueError(f"row_product needs a C-contiguous float64 or float32 out, got {out.dtype}")
     T = np.ascontiguousarray(T, dtype=out.dtype)
     S = np.ascontiguousarray(S, dtype=out.dtype)

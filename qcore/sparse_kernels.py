@@ -30,7 +30,10 @@ from numba import types
 from numba.core import cgutils
 from numba.extending import intrinsic
 
-__all__ = ["lu_solve", "workspace_shape", "SymmetricForm", "csr64", "KERNEL_LOCK"]
+__all__ = ["lu_solve", "workspace_shape", "SymmetricForm", "csr64", "KERNEL_LOCK", "FLOATS"]
+
+#: the precisions the compiled kernels take: double, and single for the Laplacian step and the U-step
+FLOATS = (np.float64, np.float32)
 
 #: the parallel kernels (here and in admm_kernels) run on the threading layer numba finds:
 #: OpenMP where libgomp is installed (as on these machines), else its own workqueue layer, which
@@ -303,7 +306,7 @@ def lu_solve(L: sp.csr_matrix, U: sp.csr_matrix, inv_pivots, order, B: np.ndarra
     :func:`workspace_shape` to reuse between calls (allocated if missing or of another shape),
     have the factor's dtype."""
     precision = L.data.dtype
-    if not (U.data.dtype == precision == inv_pivots.dtype and precision in (np.float32, np.float64)):
+    if not (U.data.dtype == precision == inv_pivots.dtype and precision in FLOATS):
         raise ValueError(f"L, U and inv_pivots must share one float dtype, got {L.data.dtype}, {U.data.dtype}, "
                          f"{inv_pivots.dtype}")
     shape = workspace_shape(*B.shape)
