@@ -94,42 +94,55 @@ def _make_shrink(quaternion: bool):
     @numba.njit(parallel=True, fastmath=True, cache=True)
     def kernel(U, V, threshold, out, M, YW, with_quadratic):  # pragma: no cover - compiled
         n, g, m = U.shape
-        quadratic, cross, weighted, nonzero = 0.0, 0.0, 0.0, 0
+        sums = np.zeros((_CHUNKS, 4))  # per chunk: quadratic, cross, weighted norms, nonzero groups
         for chunk in numba.prange(_CHUNKS):
             t = np.empty((g, m))  # t = x_i M for the row being shrunk
+            norm = np.empty(m)  # the row's group norms |x_ij|
+            factor = np.empty(m)  # and their factors (1 - t_ij/|x_ij|)_+
             q_sum, c_sum, w_sum, nz = 0.0, 0.0, 0.0, 0
             for i in range(chunk * n // _CHUNKS, (chunk + 1) * n // _CHUNKS):
-                t[:] = 0.0
+                # each loop below runs over the row's m groups, part by part: contiguous, so
+                # it is vectorized, the square roots and divisions included (group by group, with
+                # the parts innermost, it was scalar and took 4-5 times as long)
                 for j in range(m):
-                    s = 0.0
-                    for p in range(g):
+                    norm[j] = 0.0
+                for p in range(g):
+                    for j in range(m):
                         x = U[i, p, j] + V[i, p, j]
-                        s += x * x
-                    norm = np.sqrt(s)
-                    factor = 1.0 - threshold[i, j] / max(norm, 1e-300)  # a floor far below any group norm
-                    factor = max(factor, 0.0)
-                    for p in range(g):  # x again: kept in a scratch array instead, the real shrink took 1.4x as long
+                        norm[j] += x * x
+                for j in range(m):
+                    r = np.sqrt(norm[j])
+                    norm[j] = r
+                    factor[j] = max(1.0 - threshold[i, j] / max(r, 1e-300), 0.0)  # a floor far below any norm
+                    w_sum += threshold[i, j] * factor[j] * r  # zero for a zero group
+                for p in range(g):  # x again: kept in a scratch array instead, the real shrink took 1.4x as long
+                    for j in range(m):
                         x = U[i, p, j] + V[i, p, j]
-                        v = x * factor
+                        v = x * factor[j]
                         out[i, p, j] = v
                         V[i, p, j] = x - v
-                    if factor > 0.0 and norm > 0.0:  # the objective's sums skip the zero groups
+                for j in range(m):
+                    if factor[j] > 0.0 and norm[j] > 0.0:
                         nz += 1
-                        w_sum += threshold[i, j] * factor * norm
-                        if with_quadratic:
+                for p in range(g):
+                    for l in range(m):
+                        c_sum += YW[i, p, l] * out[i, p, l]
+                if with_quadratic:
+                    t[:] = 0.0
+                    for j in range(m):
+                        if factor[j] > 0.0 and norm[j] > 0.0:  # the products skip the zero groups
                             if quaternion:
                                 _add_quaternion_product(t, out, i, j, M)
                             else:
                                 _add_real_product(t, out, i, j, M)
-                for p in range(g):
-                    for l in range(m):
-                        q_sum += t[p, l] * out[i, p, l]
-                        c_sum += YW[i, p, l] * out[i, p, l]
-            quadratic += q_sum
-            cross += c_sum
-            weighted += w_sum
-            nonzero += nz
-        return quadratic, cross, weighted, nonzero
+                    for p in range(g):
+                        for l in range(m):
+                            q_sum += t[p, l] * out[i, p, l]
+            sums[chunk, 0] = q_sum
+            sums[chunk, 1] = c_sum
+            sums[chunk, 2] = w_sum
+            sums[chunk, 3] = nz
+        return sums.sum(axis=0)
 
     return kernel
 
