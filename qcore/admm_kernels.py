@@ -33,9 +33,9 @@ from typing import NamedTuple
 import numba
 import numpy as np
 
-from .sparse_kernels import FLOATS, KERNEL_LOCK
+from .sparse_kernels import FLOATS, KERNEL_LOCK, SymmetricForm, row_form
 
-__all__ = ["combine", "shrink", "ShrinkSums", "MAX_SPARSE_FRACTION"]
+__all__ = ["combine", "combine_with_form", "shrink", "ShrinkSums", "MAX_SPARSE_FRACTION"]
 
 
 @numba.njit(parallel=True, fastmath=True, cache=True)
@@ -48,6 +48,18 @@ def _combine3(g, a, b, out):  # pragma: no cover - compiled
 def _combine4(g, p, a, b, out):  # pragma: no cover - compiled
     for i in numba.prange(a.size):
         out[i] = g[i] + p[i] + (a[i] - b[i])
+
+
+@numba.njit(parallel=True, fastmath=True, cache=True)
+def _combine4_form(g, p, a, b, out, diagonal, lp, li, lx):  # pragma: no cover - compiled
+    """_combine4 row by row on (n, k) arrays, and ``tr(aᵀ A a)`` for the symmetric A of
+    ``diagonal`` and strict lower triangle (lp, li, lx), summed over :func:`row_form`."""
+    total = 0.0
+    for i in numba.prange(a.shape[0]):
+        for c in range(a.shape[1]):
+            out[i, c] = g[i, c] + p[i, c] + (a[i, c] - b[i, c])
+        total += row_form(diagonal, lp, li, lx, a, i)
+    return total
 
 
 #: per group size (3: xyz triplets, 4: quaternions), the fraction of nonzero groups above which
@@ -171,6 +183,21 @@ def combine(G, X, V, P=None, out=None) -> np.ndarray:
         else:
             _combine4(*_flat(G, P, X, V, out))
     return out
+
+
+def combine_with_form(G, X, V, P, form: SymmetricForm, out) -> float:
+    """``out = G + P + X - V`` as :func:`combine` makes it, and in the same pass the quadratic
+    form ``tr(Xᵀ A X)`` of ``form``'s sparse symmetric A (n x n) on X as n rows (the Laplacian
+    energy of 5.12/5.20 of the shrink's last result, which the U-step's argument reads anyway:
+    on its own, the form streams X through memory once more).  Returns the form."""
+    _flat(G, P, X, V, out)
+    n = form.diagonal.shape[0]
+    if X.size % max(n, 1):
+        raise ValueError(f"{X.shape} does not split into the {n} rows of the quadratic form")
+    L = form.lower
+    rows = [a.reshape(n, -1) for a in (G, P, X, V, out)]
+    with KERNEL_LOCK:
+        return float(_combine4_form(*rows, form.diagonal, L.indptr, L.indices, L.data))
 
 
 class ShrinkSums(NamedTuple):

@@ -5,7 +5,8 @@ fit, so it is factorized once and every step is one multi-right-hand-side solve:
 SPLOCS (x, y, z of each component), 4K for QSPLOCS (the four real parts; L is real, so no
 quaternion arithmetic is needed).  The factorization reuses the ordering and fill of the heat
 method's factor, which has the same pattern (9 instead of 22 ms on horse-gallop).  The
-quadratic form of ``λ1 L`` gives the Laplacian energy.
+quadratic form of ``λ1 L`` gives the Laplacian energy, on its own or in the pass that makes the
+next U-step's argument from the same iterate.
 
 The solve's substitution and the dual variable V_D run in single precision
 (:class:`~qcore.cholesky.SparseCholesky` with ``dtype=np.float32``); U, D - V_D and the
@@ -22,7 +23,7 @@ from __future__ import annotations
 import numpy as np
 import scipy.sparse as sp
 
-from . import sparse_kernels
+from . import admm_kernels, sparse_kernels
 from .cholesky import SparseCholesky
 
 __all__ = ["LaplacianSolver"]
@@ -61,6 +62,13 @@ class LaplacianSolver:
         if self._dual is None:
             raise RuntimeError("LaplacianSolver.step before reset(k)")
         self._cholesky.admm_step(U, self._dual, out, scale=self.rho)
+
+    def combine_and_energy(self, G: np.ndarray, P: np.ndarray, E: np.ndarray, VE: np.ndarray, out: np.ndarray,
+                           columns) -> float:
+        """``out = G + P + E - V_E``, the next U-step's argument (5.16/5.22), and in the same pass the
+        Laplacian energy of E, :meth:`energy` of ``columns(E)``
+        (:func:`~qcore.admm_kernels.combine_with_form`); ``columns`` gives the real (n, k) view."""
+        return 0.5 * admm_kernels.combine_with_form(*(columns(a) for a in (G, E, VE, P)), self._energy, columns(out))
 
     def energy(self, C: np.ndarray) -> float:
         """(λ1 / 2) tr(C^T L C) for real columns C (n, k): the Laplacian term of (5.12)/(5.20)."""

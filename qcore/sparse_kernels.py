@@ -270,23 +270,32 @@ def _make_lu_solve(width: int):
 _LU_SOLVE = {}  # width -> its compiled kernel
 
 
-@numba.njit(parallel=True, fastmath=True, cache=True)
-def _symmetric_quadratic_form(diagonal, up, ui, ux, C):  # pragma: no cover - compiled
-    """``Σ_i d_i |c_i|^2 + 2 Σ_{i<j} a_ij <c_i, c_j>`` for the strictly upper triangle (CSR)."""
-    n, k = C.shape
-    total = 0.0
-    for i in numba.prange(n):
-        own = 0.0
+@numba.njit(inline="always")
+def row_form(diagonal, lp, li, lx, C, i):  # pragma: no cover - compiled
+    """Row i's share of ``tr(Cᵀ A C)``: ``d_i |c_i|^2 + 2 Σ_{j<i} a_ij <c_i, c_j>`` for A's
+    diagonal and strictly lower triangle (CSR).  The rows j < i are the ones a pass in row order
+    has just read, still in cache (on a mesh, neighbours are numbered close together): with the
+    upper triangle, the pass over horse-gallop's 150-200 columns took some 10 % longer."""
+    k = C.shape[1]
+    own = 0.0
+    for c in range(k):
+        own += C[i, c] * C[i, c]
+    cross = 0.0
+    for q in range(lp[i], lp[i + 1]):
+        j = li[q]
+        dot = 0.0
         for c in range(k):
-            own += C[i, c] * C[i, c]
-        cross = 0.0
-        for q in range(up[i], up[i + 1]):
-            j = ui[q]
-            dot = 0.0
-            for c in range(k):
-                dot += C[i, c] * C[j, c]
-            cross += ux[q] * dot
-        total += diagonal[i] * own + 2.0 * cross
+            dot += C[i, c] * C[j, c]
+        cross += lx[q] * dot
+    return diagonal[i] * own + 2.0 * cross
+
+
+@numba.njit(parallel=True, fastmath=True, cache=True)
+def _symmetric_quadratic_form(diagonal, lp, li, lx, C):  # pragma: no cover - compiled
+    """``tr(Cᵀ A C)``, the sum of :func:`row_form` over the rows."""
+    total = 0.0
+    for i in numba.prange(C.shape[0]):
+        total += row_form(diagonal, lp, li, lx, C, i)
     return total
 
 
@@ -327,16 +336,16 @@ def lu_solve(L: sp.csr_matrix, U: sp.csr_matrix, inv_pivots, order, B: np.ndarra
 
 class SymmetricForm:
     """The quadratic form ``C -> tr(Cᵀ A C)`` of a sparse symmetric A, from its diagonal and strictly
-    upper triangle: each off-diagonal pair is visited once, not twice."""
+    lower triangle: each off-diagonal pair is visited once, not twice (:func:`row_form`)."""
 
     def __init__(self, A):
         A = sp.csr_matrix(A, dtype=float)
         self.diagonal = np.ascontiguousarray(A.diagonal())
-        self.upper = csr64(sp.triu(A, k=1))
+        self.lower = csr64(sp.tril(A, k=-1))
 
     def __call__(self, C: np.ndarray) -> float:
         """``tr(Cᵀ A C)`` for a dense (n, k) C, without forming A C."""
-        U = self.upper
+        L = self.lower
         with KERNEL_LOCK:
-            return float(_symmetric_quadratic_form(self.diagonal, U.indptr, U.indices, U.data,
+            return float(_symmetric_quadratic_form(self.diagonal, L.indptr, L.indices, L.data,
                                                    np.ascontiguousarray(C, dtype=float)))

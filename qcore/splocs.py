@@ -315,7 +315,11 @@ class _SparseComponents:
         fault each on first touch); every step is a GEMM, the sparse solve or one fused pass of
         :mod:`~qcore.admm_kernels`; the GEMM's rows are split over two threads
         (:mod:`~qcore.row_threads`).  With the Laplacian, the result is E, so the last iteration
-        skips the D-step: nothing would read its D or V_D.  The U-step's side -- G, T, S, U and,
+        skips the D-step: nothing would read its D or V_D; and the Laplacian energy of each E,
+        which its record needs, comes from the pass that makes the next U-step's argument from
+        it (:meth:`~qcore.laplacian_solver.LaplacianSolver.combine_and_energy`), so an
+        iteration is recorded when the next one starts (on its own, the energy read E through
+        memory once more: 1.4-1.9 ms a record on horse-gallop, against 0.5-0.7 ms in the pass).  The U-step's side -- G, T, S, U and,
         with the Laplacian, D - V_D -- is in the precision of :data:`U_STEP_DTYPE` (single); the
         shrink's result (D, or E) and its dual variable are double (the Laplacian step keeps its
         V_D in single precision, :mod:`~qcore.laplacian_solver`).
@@ -351,14 +355,18 @@ class _SparseComponents:
             np.copyto(E, U)
         VE.fill(0.0)
         last = int(self.n_admm_iter) - 1
+        sums = None  # the last shrink's, recorded when the next U-step's argument gives E's Laplacian energy
         for it in range(last + 1):
-            # D - V_D: from the Laplacian step, or at first D = U = E with V_D = 0
-            kernels.combine(G, E, VE, P if it else E, out=T)
+            if it == 0:  # D - V_D is at first D = U = E, with V_D = 0
+                kernels.combine(G, E, VE, E, out=T)
+            else:  # D - V_D from the Laplacian step; E is the last iteration's, and so is the record
+                energy = lap.combine_and_energy(G, P, E, VE, T, A.columns)
+                self._record("admm", E, W, state, sums, laplacian=energy)
             row_product(T, step, out=Unew)  # (5.16) / (5.22)
             if it < last:  # the last D and V_D would only feed an iteration that does not come
                 lap.step(A.columns(Unew), out=A.columns(P))  # (5.18) and V_D's update
             sums = self._shrink(Unew, VE, threshold, E, objective_products, state)  # (5.19) / (5.23)
-            self._record("admm", E, W, state, sums)
+        self._record("admm", E, W, state, sums)
         return E
 
     def _shrink(self, U, V, threshold, out, objective_products, state):

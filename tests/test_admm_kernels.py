@@ -118,6 +118,29 @@ def test_row_product_matches_matmul(rows, dtype, rtol):
         row_product(T, S, np.empty((rows, 6), dtype=np.int64))
 
 
+def test_combine_with_form_gives_the_quadratic_form_in_the_same_pass(arrays):
+    """The Laplacian fits' U-step argument G + P + E - V_E, with the energy tr(Eᵀ A E) of the
+    shrink's last result E as n rows (here 12 rows of 4 x 7): the sum as :func:`combine` makes
+    it, and the form as SymmetricForm and the dense trace give it."""
+    import scipy.sparse as sp
+
+    from qcore.sparse_kernels import SymmetricForm
+
+    D, VD, E, VE, G, _ = arrays
+    B = sp.random(12, 12, density=0.3, random_state=2)
+    A = (B + B.T + 5.0 * sp.identity(12)).tocsr()
+    G32, P = G.astype(np.float32), (D - VD).astype(np.float32)
+    out, expected = np.empty(D.shape, dtype=np.float32), np.empty(D.shape, dtype=np.float32)
+    form = kernels.combine_with_form(G32, E, VE, P, SymmetricForm(A), out)
+    kernels.combine(G32, E, VE, P, out=expected)
+    np.testing.assert_array_equal(out, expected)
+    rows = E.reshape(12, -1)
+    assert form == pytest.approx(float(np.vdot(rows, A @ rows)), rel=1e-12)
+    assert form == pytest.approx(SymmetricForm(A)(rows), rel=1e-13)
+    with pytest.raises(ValueError, match="rows of the quadratic form"):
+        kernels.combine_with_form(G32, E, VE, P, SymmetricForm(sp.identity(5)), out)
+
+
 @pytest.mark.parametrize("rows", [7, 200_001])
 def test_cross_product_matches_matmul(rows):
     rng = np.random.default_rng(rows)
