@@ -20,8 +20,9 @@ parts (the default: the U-step, and the Laplacian step's substitution of 5.18), 
 of ``--repeats``: the wall times and the final objectives and E_RMS of both.
 
 ``--budget`` sets what the 1.3x target leaves for the Laplacian work against what that work
-costs: the Laplacian steps (5.18) and the recorded Laplacian energy, inside each variant's fit
-and at their isolated minimum on the fit's own matrix.
+costs: the Laplacian steps (5.18) and the recorded Laplacian energy (most of it inside the pass
+that makes the next U-step's argument), inside each variant's fit and at their isolated minimum
+on the fit's own matrix.
 
     .venv/bin/python benchmarks/bench_splocs.py [--repeats 3] [-k 50] [--solver | --budget | --precision]
 """
@@ -158,28 +159,33 @@ def bench_budget(vertices, faces, k: int, repeats: int):
 
     A Laplacian or combined fit makes ``n_iter x (n_admm_iter - 1)`` Laplacian steps (5.18; the
     last iteration of a run needs none) and records the Laplacian energy ``n_iter x n_admm_iter``
-    times, work its plain counterpart does not do.  One run prints 0.3 x the plain fit's best
-    time (what the target leaves for it), the time both took inside each variant's best fit,
-    and their isolated minimum (best of 30, on the fit's own matrix, single-threaded BLAS as in a
-    fit) times their count: the least they cost with these kernels.
+    times, work its plain counterpart does not do: all but the last energy of a run come from
+    the pass that makes the next U-step's argument (``combine_and_energy``), which costs more
+    than the plain fit's pass without the energy (``admm_kernels.combine``), the last from a pass
+    of its own.  One run prints 0.3 x the plain fit's best time (what the target leaves for it),
+    the time that work took inside each variant's best fit (the steps, the energies on their own,
+    and the passes with the energy less as many plain passes at their isolated minimum), and its
+    isolated minimum (best of 30, on the fit's own matrix, single-threaded BLAS as in a fit)
+    times the counts: the least it costs with these kernels.
     """
-    import scipy.sparse as sp
     from threadpoolctl import threadpool_limits
 
+    from qcore import admm_kernels
     from qcore.laplacian_solver import LaplacianSolver
 
     names = ["splocs", "splocs_lap", "splocs_combined", "qsplocs", "qsplocs_lap", "qsplocs_combined"]
+    methods = ("step", "energy", "combine_and_energy")
     best = {}
     for _ in range(repeats):
         for name in names:
-            with _timed(LaplacianSolver, "step", "energy") as spent:
+            with _timed(LaplacianSolver, *methods) as spent:
                 t0 = time.perf_counter()
                 make_estimator(name, k, CONFIG).fit(vertices, faces)
                 seconds = time.perf_counter() - t0
             if name not in best or seconds < best[name][0]:
                 best[name] = (seconds, dict(spent))
-    steps = CONFIG["n_iter"] * (CONFIG["n_admm_iter"] - 1)
-    energies = CONFIG["n_iter"] * CONFIG["n_admm_iter"]
+    steps = passes = CONFIG["n_iter"] * (CONFIG["n_admm_iter"] - 1)
+    energies = CONFIG["n_iter"]  # the last record of each ADMM run
     L, weight = _fit_laplacian(vertices, faces)
     n = L.shape[0]
     solver = LaplacianSolver(L, weight, CONFIG["rho"])
@@ -187,29 +193,34 @@ def bench_budget(vertices, faces, k: int, repeats: int):
     with threadpool_limits(limits=1, user_api="blas"):
         for cols in (3 * k, 4 * k):
             rng = np.random.default_rng(0)
-            U, out, C = rng.standard_normal((n, cols)), np.empty((n, cols)), rng.standard_normal((n, cols))
+            U, out = rng.standard_normal((n, cols)).astype(np.float32), np.empty((n, cols), dtype=np.float32)
+            G, P, T = (rng.standard_normal((n, cols)).astype(np.float32) for _ in range(3))
+            E, VE = rng.standard_normal((n, cols)), rng.standard_normal((n, cols))
             solver.reset(cols)
-            step, energy = [], []
+            times = {"step": [], "energy": [], "pass": [], "plain pass": []}
             for _ in range(30):
-                t0 = time.perf_counter()
-                solver.step(U, out)
-                step.append(time.perf_counter() - t0)
-                t0 = time.perf_counter()
-                solver.energy(C)
-                energy.append(time.perf_counter() - t0)
-            floor[cols] = (min(step), min(energy))
-    print(f"horse-gallop, n = {n}, K = {k}, best of {repeats}; per fit {steps} Laplacian steps and {energies} energies")
+                for name, work in (("step", lambda: solver.step(U, out)), ("energy", lambda: solver.energy(E)),
+                                   ("pass", lambda: solver.combine_and_energy(G, P, E, VE, T, lambda a: a)),
+                                   ("plain pass", lambda: admm_kernels.combine(G, E, VE, P, out=T))):
+                    t0 = time.perf_counter()
+                    work()
+                    times[name].append(time.perf_counter() - t0)
+            floor[cols] = {name: min(t) for name, t in times.items()}
+    print(f"horse-gallop, n = {n}, K = {k}, best of {repeats}; per fit {steps} Laplacian steps, {passes} energies "
+          f"in the next U-step's pass and {energies} on their own")
     print(f"{'variant':18s} {'fit s':>6s} {'plain s':>8s} {'allowed':>8s} {'in fit':>7s} {'step':>6s} {'energy':>7s} "
-          f"{'minimum':>8s} {'(step ms, energy ms)':>21s}")
+          f"{'minimum':>8s}   (ms: step, energy, pass with the energy, plain pass)")
     for prefix, cols in (("", 3 * k), ("q", 4 * k)):
         plain = best[f"{prefix}splocs"][0]
-        step_min, energy_min = floor[cols]
-        minimum = steps * step_min + energies * energy_min
+        f = floor[cols]
+        extra = max(f["pass"] - f["plain pass"], 0.0)
+        minimum = steps * f["step"] + energies * f["energy"] + passes * extra
         for variant in ("lap", "combined"):
             seconds, spent = best[f"{prefix}splocs_{variant}"]
+            energy = spent["energy"] + max(spent["combine_and_energy"] - passes * f["plain pass"], 0.0)
             print(f"{prefix + 'splocs_' + variant:18s} {seconds:6.2f} {plain:8.2f} {0.3 * plain:8.3f} "
-                  f"{spent['step'] + spent['energy']:7.3f} {spent['step']:6.3f} {spent['energy']:7.3f} "
-                  f"{minimum:8.3f}   ({step_min * 1e3:.2f}, {energy_min * 1e3:.2f})")
+                  f"{spent['step'] + energy:7.3f} {spent['step']:6.3f} {energy:7.3f} {minimum:8.3f}   "
+                  f"({f['step'] * 1e3:.2f}, {f['energy'] * 1e3:.2f}, {f['pass'] * 1e3:.2f}, {f['plain pass'] * 1e3:.2f})")
     print("allowed: 0.3 x plain, what <= 1.3x leaves for all the Laplacian work; in fit: the steps and")
     print("energies inside the variant's best fit; minimum: their isolated minima times their counts")
 
