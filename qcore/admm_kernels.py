@@ -6,6 +6,8 @@ operation, each of them is a pass through memory; here each group of operations 
 
 * :func:`combine` -- the U-step's argument ``G + D - V_D (+ E - V_E)`` of (5.10)/(5.16), with
   G = (2/ρ) Y W* its constant part (with the Laplacian, ``D - V_D`` comes whole from its step);
+  :func:`combine_with_form` also gives, in the same pass, the Laplacian energy of E, the last
+  iteration's result, which the recorded objective needs;
 * :func:`shrink` -- the group soft-threshold of (5.11)/(5.19)/(5.23), ``out = (1 - t/|x|)_+ x``
   over each group (the xyz triplet of SPLOCS, the quaternion of QSPLOCS) of ``X = U + V``
   (the U-step's result and the dual variable), with the dual update ``V = X - out`` in the

@@ -319,10 +319,11 @@ class _SparseComponents:
         which its record needs, comes from the pass that makes the next U-step's argument from
         it (:meth:`~qcore.laplacian_solver.LaplacianSolver.combine_and_energy`), so an
         iteration is recorded when the next one starts (on its own, the energy read E through
-        memory once more: 1.4-1.9 ms a record on horse-gallop, against 0.5-0.7 ms in the pass).  The U-step's side -- G, T, S, U and,
-        with the Laplacian, D - V_D -- is in the precision of :data:`U_STEP_DTYPE` (single); the
-        shrink's result (D, or E) and its dual variable are double (the Laplacian step keeps its
-        V_D in single precision, :mod:`~qcore.laplacian_solver`).
+        memory once more: 1.4-1.9 ms a record on horse-gallop, against 0.5-0.7 ms in the pass).
+        The U-step's side -- G, T, S, U and, with the Laplacian, D - V_D -- is in the precision
+        of :data:`U_STEP_DTYPE` (single); the shrink's result (D, or E) and its dual variable are
+        double (the Laplacian step keeps its V_D in single precision,
+        :mod:`~qcore.laplacian_solver`).
         """
         A = self._algebra
         rho = float(self.rho)
