@@ -49,12 +49,12 @@ INITS = ("greedy", "random")
 #: and dual variable and the recorded objective stay double: U only enters the proximal and
 #: Laplacian steps, each of which adds it to its dual variable, so each iteration rounds it once,
 #: far below what 10-20 ADMM iterations leave of their own error.  On horse-gallop
-#: (``benchmarks/bench_splocs.py --precision``) five of the six final objectives move by at most
-#: 2e-7 relative.  In the sixth (splocs: 8e-5, E_RMS 1e-5) one component's support-map centre,
-#: the argmax of its norms (5.5), lands for one outer iteration on the neighbouring vertex, whose
-#: norm was within 2e-6 of the largest: a tie that any rounding, a double one included, can break
-#: either way.  (Another compilation of the same kernels broke such a tie in qsplocs_combined:
-#: 7e-4, E_RMS 9e-4.)
+#: (``benchmarks/bench_splocs.py --precision``) the six final objectives move by at most 2e-6
+#: relative, E_RMS by less than 1e-6.  Some builds break a near tie instead: in one, splocs moved
+#: by 8e-5 (E_RMS 1e-5), as one component's support-map centre, the argmax of its norms (5.5),
+#: landed for one outer iteration on the neighbouring vertex, whose norm was within 2e-6 of the
+#: largest: a tie that any rounding, a double one included, can break either way (another broke
+#: such a tie in qsplocs_combined: 7e-4, E_RMS 9e-4).
 U_STEP_DTYPE = np.float32
 
 
