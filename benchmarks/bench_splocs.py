@@ -159,10 +159,10 @@ def bench_budget(vertices, faces, k: int, repeats: int):
 
     A Laplacian or combined fit makes ``n_iter x (n_admm_iter - 1)`` Laplacian steps (5.18; the
     last iteration of a run needs none) and records the Laplacian energy ``n_iter x n_admm_iter``
-    times, work its plain counterpart does not do: all but the last energy of a run come from
-    the pass that makes the next U-step's argument (``combine_and_energy``), which costs more
-    than the plain fit's pass without the energy (``admm_kernels.combine``), the last from a pass
-    of its own.  One run prints 0.3 x the plain fit's best time (what the target leaves for it),
+    times (and at the initialization and the end), work its plain counterpart does not do: all but
+    the last energy of an ADMM run come from the pass that makes the next U-step's argument
+    (``combine_and_energy``), which costs more than the plain fit's pass without the energy
+    (``admm_kernels.combine``), the others from a pass of their own.  One run prints 0.3 x the plain fit's best time (what the target leaves for it),
     the time that work took inside each variant's best fit (the steps, the energies on their own,
     and the passes with the energy less as many plain passes at their isolated minimum), and its
     isolated minimum (best of 30, on the fit's own matrix, single-threaded BLAS as in a fit)
@@ -185,7 +185,7 @@ def bench_budget(vertices, faces, k: int, repeats: int):
             if name not in best or seconds < best[name][0]:
                 best[name] = (seconds, dict(spent))
     steps = passes = CONFIG["n_iter"] * (CONFIG["n_admm_iter"] - 1)
-    energies = CONFIG["n_iter"]  # the last record of each ADMM run
+    energies = CONFIG["n_iter"] + 2  # the last record of each ADMM run, the initialization's and the final one
     L, weight = _fit_laplacian(vertices, faces)
     n = L.shape[0]
     solver = LaplacianSolver(L, weight, CONFIG["rho"])

@@ -6,8 +6,8 @@ operation, each of them is a pass through memory; here each group of operations 
 
 * :func:`combine` -- the U-step's argument ``G + D - V_D (+ E - V_E)`` of (5.10)/(5.16), with
   G = (2/ρ) Y W* its constant part (with the Laplacian, ``D - V_D`` comes whole from its step);
-  :func:`combine_with_form` also gives, in the same pass, the Laplacian energy of E, the last
-  iteration's result, which the recorded objective needs;
+  :func:`combine_with_form` also gives, in the same pass, the quadratic form tr(Eᵀ λ1 L E) of
+  E, the last iteration's result (twice its Laplacian energy, which the recorded objective needs);
 * :func:`shrink` -- the group soft-threshold of (5.11)/(5.19)/(5.23), ``out = (1 - t/|x|)_+ x``
   over each group (the xyz triplet of SPLOCS, the quaternion of QSPLOCS) of ``X = U + V``
   (the U-step's result and the dual variable), with the dual update ``V = X - out`` in the
@@ -189,9 +189,10 @@ def combine(G, X, V, P=None, out=None) -> np.ndarray:
 
 def combine_with_form(G, X, V, P, form: SymmetricForm, out) -> float:
     """``out = G + P + X - V`` as :func:`combine` makes it, and in the same pass the quadratic
-    form ``tr(Xᵀ A X)`` of ``form``'s sparse symmetric A (n x n) on X as n rows (the Laplacian
-    energy of 5.12/5.20 of the shrink's last result, which the U-step's argument reads anyway:
-    on its own, the form streams X through memory once more).  Returns the form."""
+    form ``tr(Xᵀ A X)`` of ``form``'s sparse symmetric A (n x n) on X as n rows (with A = λ1 L,
+    twice the Laplacian energy of 5.12/5.20 of the shrink's last result, which the U-step's
+    argument reads anyway: on its own, the form streams X through memory once more).  Returns
+    the form."""
     _flat(G, P, X, V, out)
     n = form.diagonal.shape[0]
     if X.size % max(n, 1):
@@ -234,4 +235,4 @@ def shrink(U, V, threshold, out, M, YW, with_quadratic=True) -> ShrinkSums:
         quadratic, cross, weighted, nonzero = kernel(U, V, np.ascontiguousarray(threshold, dtype=float), out,
                                                      np.ascontiguousarray(M, dtype=float), YW, bool(with_quadratic))
     return ShrinkSums(float(quadratic) if with_quadratic else None, float(cross), float(weighted),
-                      nonzero / max(threshold.size, 1))
+                      float(nonzero) / max(threshold.size, 1))

@@ -315,11 +315,12 @@ class _SparseComponents:
         fault each on first touch); every step is a GEMM, the sparse solve or one fused pass of
         :mod:`~qcore.admm_kernels`; the GEMM's rows are split over two threads
         (:mod:`~qcore.row_threads`).  With the Laplacian, the result is E, so the last iteration
-        skips the D-step: nothing would read its D or V_D; and the Laplacian energy of each E,
-        which its record needs, comes from the pass that makes the next U-step's argument from
-        it (:meth:`~qcore.laplacian_solver.LaplacianSolver.combine_and_energy`), so an
-        iteration is recorded when the next one starts (on its own, the energy read E through
-        memory once more: 1.4-1.9 ms a record on horse-gallop, against 0.5-0.7 ms in the pass).
+        skips the D-step: nothing would read its D or V_D; and the Laplacian energy of each E
+        but the run's last, which its record needs, comes from the pass that makes the next
+        U-step's argument from it (:meth:`~qcore.laplacian_solver.LaplacianSolver.combine_and_energy`),
+        so an iteration is recorded when the next one starts, and the last after the loop, with
+        an energy pass of its own (on its own, the energy reads E through memory once more:
+        1.4-1.9 ms a record on horse-gallop, against 0.5-0.7 ms in the pass).
         The U-step's side -- G, T, S, U and, with the Laplacian, D - V_D -- is in the precision
         of :data:`U_STEP_DTYPE` (single); the shrink's result (D, or E) and its dual variable are
         double (the Laplacian step keeps its V_D in single precision,

@@ -49,17 +49,21 @@ def test_shrink_is_the_group_soft_threshold(group):
     rng = np.random.default_rng(group)
     U, V = (rng.standard_normal((30, group, 5)) for _ in range(2))
     U[3, :, 2], V[3, :, 2] = 0.0, 0.0  # a zero group stays zero
+    U[4, :, 2], V[4, :, 2] = 0.0, 0.0  # also with a zero threshold
     X = U + V
     threshold = rng.uniform(0.0, 2.0, size=(30, 5))
+    threshold[4:6, :] = 0.0  # nothing shrinks: out = X
     norms = np.linalg.norm(X, axis=1)
     expected = X * np.maximum(1.0 - threshold / np.maximum(norms, 1e-300), 0.0)[:, None, :]
     out, dual = np.empty_like(X), V.copy()
     kernels.shrink(U, dual, threshold, out, *_objective_inputs(group, 30, 5, rng)[2:])
     np.testing.assert_allclose(out, expected, rtol=1e-13, atol=1e-15)
     np.testing.assert_allclose(dual, X - expected, rtol=1e-13, atol=1e-15)
-    small = norms <= threshold
+    small = (norms <= threshold) & (threshold > 0)
     assert np.all(out.transpose(0, 2, 1)[small] == 0.0)
-    assert np.all(out.transpose(0, 2, 1)[~small] != 0.0)
+    assert np.all(out.transpose(0, 2, 1)[~small & (norms > 0)] != 0.0)
+    np.testing.assert_array_equal(out[4:6], X[4:6])  # a zero threshold leaves X as it is
+    assert np.all(dual[4:6] == 0.0)
 
 
 @pytest.mark.parametrize("group", [3, 4])

@@ -77,10 +77,14 @@ def test_history_is_the_minimized_objective(fitted, planted, name):
     np.testing.assert_allclose(last["total"], data + sparsity + lap, rtol=1e-8)
 
 
-@pytest.mark.parametrize("name", ["splocs_lap", "qsplocs_combined"])
-def test_every_record_has_the_laplacian_energy_of_its_components(planted, name, monkeypatch):
-    """Each record's Laplacian term is (λ1/2) tr(Xᵀ L X) of the components it records, also where
-    it is carried over from the record before (a weight update leaves the components alone)."""
+@pytest.mark.parametrize("name", ["splocs", "qsplocs", "splocs_lap", "qsplocs_combined"])
+@pytest.mark.parametrize("admm_iterations", [1, 4])
+def test_every_record_is_the_objective_at_the_iterate_it_records(planted, name, admm_iterations, monkeypatch):
+    """Each record's data, sparsity and Laplacian terms, recomputed from the components X, weights
+    W and strengths at the moment of the record: ||Y - X W||^2, Σ Λ_ij ||x_ij|| and
+    (λ1/2) tr(Xᵀ L X).  With the Laplacian, an ADMM iteration is recorded when the next one
+    starts (its energy comes from that pass) and the last after the loop; the Laplacian term is
+    carried over where a weight update leaves the components alone."""
     v, faces, _ = planted
     from qcore.splocs import _SparseComponents
 
@@ -88,15 +92,23 @@ def test_every_record_has_the_laplacian_energy_of_its_components(planted, name, 
     record = _SparseComponents._record
 
     def capture(self, phase, X, W, state, *args, **kwargs):
-        recorded.append(self._algebra.columns(X).copy())
+        A = self._algebra
+        data = float(np.sum((state["Y"] - X @ A.rmul_matrix(W)) ** 2))
+        sparsity = float(np.vdot(state["strength"], A.norms(X)))
+        recorded.append((data, sparsity, A.columns(X).copy()))
         return record(self, phase, X, W, state, *args, **kwargs)
 
     monkeypatch.setattr(_SparseComponents, "_record", capture)
-    m = make_estimator(name, 3, {"random_state": 0, "n_iter": 3, "n_admm_iter": 4}).fit(v, faces)
+    params = {"random_state": 0, "n_iter": 3, "n_admm_iter": admm_iterations}
+    m = make_estimator(name, 3, params).fit(v, faces)
     L = cotangent_laplacian((m.rest_shape_ - m.offset_) * m.scale_, faces)
-    expected = [0.5 * m.laplacian_weight_ * float(np.vdot(C, L @ C)) for C in recorded]
+    lap = [0.5 * m.laplacian_weight_ * float(np.vdot(C, L @ C)) for _, _, C in recorded]
     assert {h["phase"] for h in m.history_} == {"init", "weights", "admm", "final"}
-    np.testing.assert_allclose([h["laplacian"] for h in m.history_], expected, rtol=1e-9)
+    assert len(m.history_) == 3 * (admm_iterations + 1) + 2
+    scale = max(h["total"] for h in m.history_)
+    for got, (data, sparsity, _), energy in zip(m.history_, recorded, lap):
+        np.testing.assert_allclose([got["data"], got["sparsity"], got["laplacian"]], [data, sparsity, energy],
+                                   rtol=1e-9, atol=1e-11 * scale)
 
 
 @pytest.mark.parametrize("cls", [SPLOCS, QSPLOCS])
