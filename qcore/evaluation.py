@@ -60,6 +60,10 @@ def error_curves(estimator, vertices, faces=None, folds=None, seed=0, masses="mo
     Returns the ``error_curves`` object of ``result.json``: ``components`` [1..K],
     ``train_erms``, ``test_erms`` (None without folds), ``folds``, ``memory_floats`` (floats
     of K dense components).  ``progress(stage, fraction, fold)`` is called before each fit.
+    Every fold of a sparse method subtracts the rest shape of the whole sequence
+    (``with_rest_shape_of``): the first frame, or the frame of the given index, even where
+    that frame is one of the fold's held-out frames (a model keeps its rest shape, the glTF
+    base, whatever frames it encodes).
     """
     v = np.asarray(vertices)
     report = progress or (lambda stage, fraction, iteration=None: None)
@@ -70,7 +74,10 @@ def error_curves(estimator, vertices, faces=None, folds=None, seed=0, masses="mo
         train, test = error_curve(model, v, masses), None
     else:
         models, trains, tests = [], [], []
-        for i, (tr, te) in enumerate(kfold_splits(v.shape[0], folds, seed)):
+        splits = kfold_splits(v.shape[0], folds, seed)
+        if hasattr(estimator, "with_rest_shape_of"):
+            estimator = estimator.with_rest_shape_of(v)
+        for i, (tr, te) in enumerate(splits):
             report("evaluation", i / folds, i)
             model = clone(estimator).fit(v[tr], faces)
             models.append(model)

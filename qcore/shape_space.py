@@ -197,6 +197,8 @@ class ShapeSpace:
             raise ValueError(f"the {est_cls.__name__} is not fitted yet")
         params = {k: v for k, v in model.get_params().items() if k != "n_components"}
         if method in SPARSE_METHODS:
+            if not isinstance(params["rest_shape"], (str, numbers.Integral)):
+                params["rest_shape"] = "positions"  # given as an array: the rest_shape field holds them
             if bool(model.support_maps) != fixed.get("support_maps", True) or \
                     (model.laplacian is not None) != ("laplacian" in fixed):
                 raise ValueError(f"the model's support_maps={model.support_maps}, laplacian={model.laplacian!r} "

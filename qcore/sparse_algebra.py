@@ -145,7 +145,7 @@ class RealAlgebra(_GroupOperations):
     @staticmethod
     def frames(X) -> np.ndarray:
         """(3n, f) -> (f, n, 3)."""
-        return X.T.reshape(X.shape[1], -1, 3)
+        return X.T.reshape(X.shape[1], X.shape[0] // 3, 3)
 
     # ---- small matrices
     @staticmethod

@@ -32,12 +32,13 @@ from threadpoolctl import threadpool_limits
 
 from . import admm_kernels as kernels
 from . import preprocessing as pre
+from .cholesky import NotPositiveDefiniteError
 from .laplacian_solver import LaplacianSolver
 from .row_threads import row_product
 from .operators import HeatGeodesics, vertex_masses
 from .sparse_algebra import QuaternionAlgebra, RealAlgebra
 
-__all__ = ["SPLOCS", "QSPLOCS", "e_sparsity"]
+__all__ = ["SPLOCS", "QSPLOCS", "e_sparsity", "MAX_STRENGTH", "RHO_RANGE"]
 
 INITS = ("greedy", "random")
 
@@ -56,6 +57,14 @@ INITS = ("greedy", "random")
 #: largest: a tie that any rounding, a double one included, can break either way (another broke
 #: such a tie in qsplocs_combined: 7e-4, E_RMS 9e-4).
 U_STEP_DTYPE = np.float32
+
+
+#: the largest ``sparsity`` (λ, λ2) and ``laplacian`` (λ1) accepted, and the range of ``rho``.  The
+#: frames are normalized (section 5.6), so these weigh terms of order one: the thesis uses λ of
+#: 0.1-10, λ1 = n/250 and ρ = 10.  Beyond the range, products such as (2/ρ) Y W* of the
+#: single-precision U-step overflow, or λ1 L + ρ I can no longer be factorized.
+MAX_STRENGTH = 1e8
+RHO_RANGE = (1e-8, 1e8)
 
 
 def _support_strengths(distances: np.ndarray, d_min: float, d_max: float, lam: float) -> np.ndarray:
@@ -140,19 +149,25 @@ class _SparseComponents:
 
     # ------------------------------------------------------------------ validation
     def _check_params(self):
-        def positive(name, integer=False, allow_zero=False):
+        def positive(name, integer=False, allow_zero=False, low=None, high=None):
             v = getattr(self, name)
             kind = numbers.Integral if integer else numbers.Real
-            ok = isinstance(v, kind) and not isinstance(v, bool) and (v >= 0 if allow_zero else v > 0)
-            if not ok or not np.isfinite(v):
-                what = "integer" if integer else "number"
-                raise ValueError(f"{name} must be a {'non-negative' if allow_zero else 'positive'} {what}, got {v!r}")
+            what = f"{'non-negative' if allow_zero else 'positive'} {'integer' if integer else 'number'}"
+            if not isinstance(v, kind) or isinstance(v, bool):
+                raise ValueError(f"{name} must be a {what}, got {v!r}")
+            if not np.isfinite(v):
+                raise ValueError(f"{name} must be a finite {what}, got {v!r}")
+            if not (v >= 0 if allow_zero else v > 0):
+                raise ValueError(f"{name} must be a {what}, got {v!r}")
+            if (low is not None and v < low) or (high is not None and v > high):
+                raise ValueError(f"{name} must be between {low or 0:g} and {high:g} (the range in which the "
+                                 f"iterations' arithmetic stays finite), got {v!r}")
 
         positive("n_components", integer=True)
-        positive("sparsity", allow_zero=True)
+        positive("sparsity", allow_zero=True, high=MAX_STRENGTH)
         positive("d_max")
         positive("d_min", allow_zero=True)
-        positive("rho")
+        positive("rho", low=RHO_RANGE[0], high=RHO_RANGE[1])
         positive("n_iter", integer=True, allow_zero=True)
         positive("n_admm_iter", integer=True)
         if not self.d_min < self.d_max:
@@ -160,7 +175,10 @@ class _SparseComponents:
         if self.laplacian is not None and self.laplacian != "auto":
             lap = self.laplacian
             if not isinstance(lap, numbers.Real) or isinstance(lap, bool) or not lap > 0 or not np.isfinite(lap):
-                raise ValueError(f"laplacian must be None, 'auto' (n/250) or a positive number, got {lap!r}")
+                raise ValueError(f"laplacian must be None, 'auto' (n/250) or a finite positive number, got {lap!r}")
+            if lap > MAX_STRENGTH:
+                raise ValueError(f"laplacian must be at most {MAX_STRENGTH:g} (the range in which the iterations' "
+                                 f"arithmetic stays finite), got {lap!r}")
         if self.init not in INITS:
             raise ValueError(f"init must be one of {INITS}, got {self.init!r}")
         for name in ("support_maps", "scale_to_box", "normalize"):
@@ -169,18 +187,46 @@ class _SparseComponents:
         rs = self.random_state
         if not (rs is None or isinstance(rs, np.random.Generator) or (isinstance(rs, numbers.Integral) and not isinstance(rs, bool) and rs >= 0)):
             raise ValueError(f"random_state must be None, a non-negative integer or a numpy Generator, got {rs!r}")
-        if not (self.rest_shape in ("first", "mean") or (isinstance(self.rest_shape, numbers.Integral) and not isinstance(self.rest_shape, bool))):
-            raise ValueError(f"rest_shape must be 'first', 'mean' or a frame index, got {self.rest_shape!r}")
+        rest = self.rest_shape
+        if isinstance(rest, (str, bool)):
+            if rest not in ("first", "mean") or isinstance(rest, bool):
+                raise ValueError(f"rest_shape must be 'first', 'mean', a frame index or (n, 3) positions, got {rest!r}")
+        elif not isinstance(rest, numbers.Integral):
+            positions = np.asarray(rest)
+            if positions.ndim != 2 or positions.shape[1] != 3 or not np.issubdtype(positions.dtype, np.number):
+                got = repr(rest) if positions.ndim == 0 else f"an array of shape {positions.shape}"
+                raise ValueError(f"rest_shape must be 'first', 'mean', a frame index or (n, 3) positions, got {got}")
+            if not np.all(np.isfinite(positions)):
+                raise ValueError("rest_shape positions contain non-finite coordinates")
 
     def _rest(self, v: np.ndarray) -> np.ndarray:
-        if self.rest_shape == "first":
-            return v[0].astype(float)
-        if self.rest_shape == "mean":
-            return v.mean(axis=0, dtype=float)
-        f = v.shape[0]
-        if not -f <= self.rest_shape < f:
-            raise ValueError(f"rest_shape frame index {self.rest_shape} is outside 0..{f - 1}")
-        return v[self.rest_shape].astype(float)
+        """The rest shape (n, 3) that the frames ``v`` are taken relative to (5.3)."""
+        if isinstance(self.rest_shape, str):
+            return v[0].astype(float) if self.rest_shape == "first" else v.mean(axis=0, dtype=float)
+        if isinstance(self.rest_shape, numbers.Integral):
+            f = v.shape[0]
+            if not -f <= self.rest_shape < f:
+                raise ValueError(f"rest_shape frame index {self.rest_shape} is outside {-f}..{f - 1} "
+                                 f"(the frames given to fit)")
+            return v[self.rest_shape].astype(float)
+        positions = np.asarray(self.rest_shape, dtype=float)
+        if positions.shape != v.shape[1:]:
+            raise ValueError(f"rest_shape positions have shape {positions.shape}, the frames {v.shape[1:]}")
+        return positions.copy()
+
+    def with_rest_shape_of(self, vertices):
+        """A copy of this estimator whose rest shape is the positions a fit on ``vertices`` subtracts.
+
+        For fitting subsets of a sequence (the folds of cross-validation,
+        :func:`~qcore.evaluation.error_curves`) against the sequence's rest shape: "first" and a
+        frame index name a frame of the whole sequence, which a subset may not hold, or hold at
+        another position.  "mean" stays as it is: a statistic of the frames each fit sees.
+        """
+        params = self.get_params()
+        if not (isinstance(self.rest_shape, str) and self.rest_shape == "mean"):
+            self._check_params()
+            params["rest_shape"] = self._rest(pre.check_vertices(vertices))
+        return type(self)(**params)
 
     # ------------------------------------------------------------------ objective
     def _terms(self, X, W, state, sums=None, products=None, laplacian=None) -> dict:
@@ -221,6 +267,10 @@ class _SparseComponents:
             state["wwt"] = W @ A.adj(W)
         t = self._terms(X, W, state, sums, products, laplacian)
         t["total"] = t["data"] + t["sparsity"] + t["laplacian"]
+        if not np.isfinite(t["total"]):
+            raise ValueError(f"the objective is {t['total']} at record {len(self.history_)} ({phase}): the data or "
+                             f"the parameters (sparsity = {self.sparsity!r}, rho = {self.rho!r}, laplacian = "
+                             f"{self.laplacian!r}) are beyond what the iterations' arithmetic can represent")
         t["iteration"] = len(self.history_)
         t["outer"] = state["outer"]
         t["phase"] = phase
@@ -424,8 +474,13 @@ class _SparseComponents:
         }
         if lap_weight:
             # λ1 L + ρ I has the heat step's pattern: its factorization reuses that ordering and fill
-            state["lap_solver"] = LaplacianSolver(heat.laplacian, lap_weight, float(self.rho),
-                                                  pattern_of=heat.heat_factor)
+            try:
+                state["lap_solver"] = LaplacianSolver(heat.laplacian, lap_weight, float(self.rho),
+                                                      pattern_of=heat.heat_factor)
+            except NotPositiveDefiniteError as exc:
+                raise ValueError(f"laplacian = {lap_weight:g} against rho = {float(self.rho):g} makes the Laplacian "
+                                 f"system λ1 L + ρ I (5.18) numerically singular ({exc}); use a smaller laplacian "
+                                 f"or a larger rho") from None
 
         self.history_ = []
         if not A.vertex_energy(Y).max() > 0:
@@ -558,8 +613,14 @@ def e_sparsity(components: np.ndarray, masses: np.ndarray) -> float:
     ``components`` is (K, n, 3) (real, the l1/l2 group norm) or (K, n, 4) (quaternion modulus).
     """
     c = np.asarray(components, dtype=float)
-    norms = np.sqrt((c**2).sum(axis=-1))  # (K, n)
+    if c.ndim != 3 or c.shape[2] not in (3, 4) or c.shape[0] == 0:
+        raise ValueError(f"components must have shape (K, n, 3) or (K, n, 4) with K >= 1, got {c.shape}")
     m = np.asarray(masses, dtype=float)
+    if m.shape != (c.shape[1],):
+        raise ValueError(f"masses must have shape ({c.shape[1]},), one per vertex, got {m.shape}")
+    if not (np.all(np.isfinite(m)) and np.all(m >= 0) and m.sum() > 0):
+        raise ValueError("masses must be finite, non-negative and not all zero")
+    norms = np.sqrt((c**2).sum(axis=-1))  # (K, n)
     return float(np.sqrt((norms @ m).sum() / (c.shape[0] * m.sum())))
 
 
@@ -582,8 +643,9 @@ class SPLOCS(_SparseComponents):
         ADMM penalty ρ.
     n_iter, n_admm_iter : int
         Outer iterations (weights, support maps, components) and ADMM iterations per outer one.
-    rest_shape : "first", "mean" or int
-        The rest shape subtracted from the frames (5.3).
+    rest_shape : "first", "mean", int or array (n, 3)
+        The rest shape subtracted from the frames (5.3): the first frame, the mean frame, the
+        frame of that index (negative counts from the end) or these positions.
     init : "greedy" or "random"
         Algorithm 3, or entries uniform in [-1, 1] (seeded by ``random_state``).
     scale_to_box, normalize : bool

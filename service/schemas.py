@@ -16,7 +16,7 @@ from typing import Annotated, Any, Literal, Optional, Union
 from pydantic import BaseModel, ConfigDict, Field, PlainValidator, StrictInt, create_model
 
 from qcore.pca import PCA
-from qcore.splocs import SPLOCS
+from qcore.splocs import MAX_STRENGTH, RHO_RANGE, SPLOCS
 
 __all__ = [
     "PCAParams", "SparseParams", "SparseLaplacianParams", "METHOD_PARAMS", "TOP_LEVEL_PARAMS", "JobCreate", "JobCreateBase", "JobOut", "JobList",
@@ -29,7 +29,18 @@ TOP_LEVEL_PARAMS = ("mass", "center")
 
 
 class Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    """A request model: unknown fields and values of the wrong JSON type (``true`` for a number,
+    ``"2"`` for an integer, ``0`` for a boolean) are errors, not converted."""
+
+    model_config = ConfigDict(extra="forbid", strict=True)
+
+
+#: a float field of a request: finite (JSON's Infinity and NaN, which Python's parser accepts, are errors)
+Finite = Annotated[float, Field(allow_inf_nan=False)]
+
+#: the iteration counts a job may ask for, each and together (their product bounds run time and history_)
+MAX_ITERATIONS = 1000
+MAX_TOTAL_ITERATIONS = 100_000
 
 
 # ----------------------------------------------------------------------------------------------
@@ -54,12 +65,14 @@ class PCAParams(Strict):
 class SparseParams(Strict):
     """Parameters of ``splocs`` and ``qsplocs`` (qcore.SPLOCS / qcore.QSPLOCS, thesis chapter 5)."""
 
-    sparsity: float = Field(_default(SPLOCS, "sparsity"), ge=0, description="λ of (5.4)/(5.7); λ2 of (5.12)/(5.20) with a Laplacian")
-    d_min: float = Field(_default(SPLOCS, "d_min"), ge=0, description="support maps (5.5): geodesic distance below which a vertex is free")
-    d_max: float = Field(_default(SPLOCS, "d_max"), gt=0, description="support maps (5.5): distance beyond which the full penalty applies")
-    rho: float = Field(_default(SPLOCS, "rho"), gt=0, description="ADMM penalty parameter")
-    n_iter: int = Field(_default(SPLOCS, "n_iter"), ge=0, description="outer iterations")
-    n_admm_iter: int = Field(_default(SPLOCS, "n_admm_iter"), ge=1, description="ADMM iterations per outer iteration")
+    sparsity: Finite = Field(_default(SPLOCS, "sparsity"), ge=0, le=MAX_STRENGTH,
+                             description="λ of (5.4)/(5.7); λ2 of (5.12)/(5.20) with a Laplacian")
+    d_min: Finite = Field(_default(SPLOCS, "d_min"), ge=0, description="support maps (5.5): geodesic distance below which a vertex is free")
+    d_max: Finite = Field(_default(SPLOCS, "d_max"), gt=0, description="support maps (5.5): distance beyond which the full penalty applies")
+    rho: Finite = Field(_default(SPLOCS, "rho"), ge=RHO_RANGE[0], le=RHO_RANGE[1], description="ADMM penalty parameter")
+    n_iter: int = Field(_default(SPLOCS, "n_iter"), ge=0, le=MAX_ITERATIONS, description="outer iterations")
+    n_admm_iter: int = Field(_default(SPLOCS, "n_admm_iter"), ge=1, le=MAX_ITERATIONS,
+                             description=f"ADMM iterations per outer iteration; n_iter x n_admm_iter <= {MAX_TOTAL_ITERATIONS}")
     rest_shape: Union[Literal["first", "mean"], StrictInt] = Field(_default(SPLOCS, "rest_shape"),
                                                                    description="rest shape subtracted (5.3): 'first', 'mean' or a frame index")
     init: Literal["greedy", "random"] = Field(_default(SPLOCS, "init"), description="initialization (5.3.1)")
@@ -71,7 +84,7 @@ class SparseParams(Strict):
 class SparseLaplacianParams(SparseParams):
     """Parameters of the ``*_lap`` and ``*_combined`` variants: those of ``splocs`` plus λ1."""
 
-    laplacian: Union[Literal["auto"], Annotated[float, Field(gt=0)]] = Field(
+    laplacian: Union[Literal["auto"], Annotated[Finite, Field(gt=0, le=MAX_STRENGTH)]] = Field(
         "auto", description="λ1 of the Laplacian term (5.12)/(5.20): a positive number, or 'auto' (n/250)")
 
 
@@ -110,7 +123,7 @@ MassSample = Annotated[
 class JobCreateBase(Strict):
     dataset_id: str = Field(..., max_length=40, description="id of an uploaded dataset")
     n_components: Optional[int] = Field(None, ge=1, le=1_000_000, description="number of components K (or give energy)")
-    energy: Optional[float] = Field(None, gt=0, le=1, description="keep the fewest components explaining this variance fraction (4.6)")
+    energy: Optional[Finite] = Field(None, gt=0, le=1, description="keep the fewest components explaining this variance fraction (4.6)")
     folds: Optional[int] = Field(None, ge=2, le=1_000_000, description="k-fold cross-validation for the test error curve (2..frames)")
     seed: int = Field(0, ge=0, le=2**63 - 1, description="seed of the fold shuffling and of random initializations")
     mass: MassSample = Field(

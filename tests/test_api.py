@@ -354,6 +354,24 @@ BAD_JOBS = [
     ({"method": "qpca", "colour": "red"}, "colour", "unknown field"),
     ({"method": "qpca", "dataset_id": "ds_missing"}, "dataset_id", "no dataset ds_missing"),
     ({"method": "qpca", "dataset_id": None}, "dataset_id", ""),
+    # values of the wrong JSON type are errors, not converted
+    ({"method": "qpca", "n_components": 3.0}, "n_components", "valid integer"),
+    ({"method": "splocs_lap", "params": {"laplacian": True}}, "params.laplacian", ""),
+    ({"method": "splocs", "params": {"sparsity": True}}, "params.sparsity", "valid number"),
+    ({"method": "splocs", "params": {"n_iter": "2"}}, "params.n_iter", "valid integer"),
+    ({"method": "splocs", "params": {"scale_to_box": "no"}}, "params.scale_to_box", "valid boolean"),
+    ({"method": "splocs", "params": {"normalize": 0}}, "params.normalize", "valid boolean"),
+    # numbers outside what the fit can represent, or than a job may run
+    ({"method": "splocs", "params": {"sparsity": float("inf")}}, "params.sparsity", "finite number"),
+    ({"method": "splocs", "params": {"rho": 1e-300}}, "params.rho", "greater than or equal to 0.00000001"),
+    ({"method": "splocs_combined", "params": {"laplacian": 1e300}}, "params.laplacian", "less than or equal to 100000000"),
+    ({"method": "splocs", "params": {"n_iter": 1001}}, "params.n_iter", "less than or equal to 1000"),
+    ({"method": "splocs", "params": {"n_iter": 500, "n_admm_iter": 500}}, "params.n_admm_iter",
+     "n_iter x n_admm_iter is 250000; a job runs at most 100000 ADMM iterations"),
+    # what a sparse fit would reject about the dataset (16 frames), found before the job is queued
+    ({"method": "splocs", "n_components": 100_000}, "n_components", "at most the dataset's number of vertices"),
+    ({"method": "qsplocs", "params": {"rest_shape": 16}}, "params.rest_shape", "frame index 16 is outside -16..15"),
+    ({"method": "splocs", "params": {"rest_shape": -17}}, "params.rest_shape", "frame index -17 is outside -16..15"),
 ]
 
 
@@ -364,7 +382,8 @@ def test_bad_job_requests_name_the_field(client, svc, dataset, patch, field, nee
     body = {k: v for k, v in body.items() if v is not None}
     with svc.db.session() as s:
         before = s.execute(select(func.count()).select_from(Job)).scalar_one()
-    r = client.post("/v1/jobs", json=body)
+    # json.dumps writes Infinity, as some clients do (httpx's json= refuses it); Python's parser reads it
+    r = client.post("/v1/jobs", content=json.dumps(body), headers={"content-type": "application/json"})
     assert r.status_code == 422, r.text
     assert field in error_fields(r), r.json()
     assert needle in r.json()["detail"]

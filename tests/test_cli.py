@@ -91,3 +91,22 @@ def test_energy_with_folds_and_too_many_components_for_a_fold(tmp_path, sequence
     assert main(["decompose", str(path), "--method", "pca", "-k", "16", "--folds", "4", "--out", str(tmp_path / "k")]) == 2
     assert "training frames of a fold" in capsys.readouterr().err
     assert not (tmp_path / "k").exists()
+
+
+def test_sparse_rest_frame_with_folds_is_the_sequence_frame(tmp_path, capsys):
+    """A rest frame index counts the sequence's frames in every fold: the last of 16 frames works with
+    4 folds, whose training sets hold 12 frames each."""
+    from qcore.synthetic import planted_deformations
+
+    vertices, faces, _ = planted_deformations(16, nx=10, ny=10, seed=2)
+    path = tmp_path / "planted.npz"
+    np.savez(path, vertices=vertices, faces=faces)
+    out = tmp_path / "last"
+    assert main(["decompose", str(path), "--method", "splocs", "-k", "2", "--rest-shape", "15", "--folds", "4",
+                 "--iterations", "1", "--admm-iterations", "2", "--out", str(out), "--quiet"]) == 0
+    result = json.loads((out / "result.json").read_text())
+    assert result["params"]["rest_shape"] == 15 and np.isfinite(result["error_curves"]["test_erms"]).all()
+    assert main(["decompose", str(path), "--method", "splocs", "-k", "2", "--rest-shape", "16",
+                 "--out", str(tmp_path / "outside")]) == 2
+    assert "rest_shape frame index 16 is outside -16..15" in capsys.readouterr().err
+    assert not (tmp_path / "outside").exists()

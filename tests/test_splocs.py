@@ -171,6 +171,17 @@ def test_laplacian_variants_are_smoother(planted):
     ({"init": "magic"}, "init"),
     ({"rest_shape": "middle"}, "rest_shape"),
     ({"n_admm_iter": 0}, "n_admm_iter"),
+    ({"sparsity": np.inf}, "sparsity must be a finite non-negative number"),
+    ({"d_max": np.inf}, "d_max must be a finite positive number"),
+    ({"laplacian": np.nan}, "laplacian must be None, 'auto' .* or a finite positive number"),
+    # beyond these, (2/ρ) Y W* overflows single precision or λ1 L + ρ I cannot be factorized
+    ({"sparsity": 1e300}, r"sparsity must be between 0 and 1e\+08"),
+    ({"rho": 1e-300}, r"rho must be between 1e-08 and 1e\+08"),
+    ({"rho": 1e300}, r"rho must be between 1e-08 and 1e\+08"),
+    ({"laplacian": 1e300}, r"laplacian must be at most 1e\+08"),
+    ({"rest_shape": np.zeros((5, 2))}, r"rest_shape must be .* \(n, 3\) positions, got an array of shape \(5, 2\)"),
+    ({"rest_shape": np.full((625, 3), np.nan)}, "rest_shape positions contain non-finite"),
+    ({"rest_shape": np.zeros((7, 3))}, r"rest_shape positions have shape \(7, 3\), the frames \(625, 3\)"),
 ])
 def test_bad_parameters_are_rejected(planted, kwargs, message):
     v, faces, _ = planted
@@ -215,6 +226,63 @@ def test_static_frames_and_bad_seeds_are_rejected(planted):
     with pytest.raises(ValueError, match="normalize"):
         SPLOCS(2, normalize="no").fit(v, faces)
     assert make_estimator("splocs", np.int64(2)).n_components == 2
+
+
+@pytest.mark.parametrize("cls", [SPLOCS, QSPLOCS])
+@pytest.mark.parametrize("laplacian, rho, sparsity", [(1e8, 1e-8, 1e8), (1e8, 1e8, 0.0), (None, 1e-8, 1e8)])
+def test_the_corners_of_the_parameter_range_stay_finite(cls, laplacian, rho, sparsity):
+    v, faces, _ = planted_deformations(12, nx=10, ny=10, seed=1)
+    m = cls(3, laplacian=laplacian, rho=rho, sparsity=sparsity, n_iter=2, n_admm_iter=3).fit(v, faces)
+    assert np.isfinite([h["total"] for h in m.history_]).all() and np.isfinite(m.components_).all()
+
+
+def test_rest_shape_given_as_positions_is_that_frame(planted):
+    v, faces, _ = planted
+    by_index = SPLOCS(3, n_iter=2, n_admm_iter=5, rest_shape=-3).fit(v, faces)
+    by_positions = SPLOCS(3, n_iter=2, n_admm_iter=5, rest_shape=v[-3].tolist()).fit(v, faces)
+    np.testing.assert_array_equal(by_positions.components_, by_index.components_)
+    np.testing.assert_array_equal(by_positions.rest_shape_, v[-3])
+    from qcore.shape_space import ShapeSpace
+
+    space = ShapeSpace.from_model("splocs", by_positions)  # the positions are its rest_shape, not a parameter
+    assert space.params["rest_shape"] == "positions"
+    np.testing.assert_array_equal(space.rest_shape, v[-3])
+
+
+@pytest.mark.parametrize("rest, frame", [("first", 0), (9, 9), (-1, 39)])
+def test_cross_validation_folds_subtract_the_sequence_rest_frame(planted, rest, frame):
+    """Every fold's fit subtracts the frame the full fit does, held out or not, not the fold's own
+    first or rest_shape-th frame (a fold of 40 frames in 4 holds 30: index 39 is not in it)."""
+    from qcore.evaluation import error_curves
+
+    seen = []
+
+    class Recording(SPLOCS):
+        def fit(self, vertices, faces, progress=None):
+            super().fit(vertices, faces, progress)
+            seen.append(self.rest_shape_)
+            return self
+
+    v, faces, _ = planted
+    curves = error_curves(Recording(3, n_iter=1, n_admm_iter=2, rest_shape=rest), v, faces, folds=4)
+    assert len(seen) == 4 and all(np.array_equal(r, v[frame]) for r in seen)
+    assert np.isfinite(curves["test_erms"]).all()
+    seen.clear()
+    error_curves(Recording(3, n_iter=1, n_admm_iter=2, rest_shape="mean"), v, faces, folds=4)
+    assert all(not np.allclose(r, v.mean(axis=0)) for r in seen)  # each fold's own mean
+
+
+@pytest.mark.parametrize("cls", [SPLOCS, QSPLOCS])
+def test_zero_frames_and_bad_masses(planted, cls):
+    v, faces, _ = planted
+    m = cls(3, n_iter=1, n_admm_iter=2).fit(v, faces)
+    weights = m.transform(v[:2])[:0]
+    assert weights.shape == (0, 3) + ((4,) if cls is QSPLOCS else ())
+    assert m.inverse_transform(weights).shape == (0, v.shape[1], 3)
+    with pytest.raises(ValueError, match=r"masses must have shape \(625,\)"):
+        m.e_sparsity(np.ones(5))
+    with pytest.raises(ValueError, match="not all zero"):
+        m.e_sparsity(np.zeros(v.shape[1]))
 
 
 @pytest.mark.parametrize("name", ["splocs", "qsplocs", "qsplocs_combined"])

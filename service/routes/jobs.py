@@ -10,7 +10,7 @@ from fastapi.responses import FileResponse
 from sqlalchemy import select
 from starlette.concurrency import run_in_threadpool
 
-from qcore.methods import method_parameters
+from qcore.methods import SPARSE_METHODS, method_parameters
 from qcore.shape_space import ShapeSpace
 from worker.pipeline import DecompositionSpec
 
@@ -21,7 +21,8 @@ from ..deps import Services, principal, services
 from ..errors import ApiError, field
 from ..logs import bind, log_event
 from ..schemas import (
-    TOP_LEVEL_PARAMS, ArtifactList, ArtifactOut, EncodeOut, JobCreate, JobCreateBase, JobList, JobOut, Progress, Timings,
+    MAX_TOTAL_ITERATIONS, TOP_LEVEL_PARAMS, ArtifactList, ArtifactOut, EncodeOut, JobCreate, JobCreateBase, JobList, JobOut,
+    Progress, Timings,
 )
 from ..codec import CodecError
 from ..store import MEDIA_TYPES
@@ -73,6 +74,8 @@ def job_spec(body: JobCreateBase, dataset: Dataset) -> dict:
         problems.append(field("mass", f"frame index {mass} is outside 0..{dataset.n_frames - 1}"))
     accepted = method_parameters(body.method)
     params = body.params.model_dump(exclude_none=True)
+    if body.method in SPARSE_METHODS:
+        problems += _sparse_problems(body.n_components, params, dataset)
     top_level = {"mass": mass, "center": body.center}
     for name in TOP_LEVEL_PARAMS:
         value = top_level[name]
@@ -89,6 +92,24 @@ def job_spec(body: JobCreateBase, dataset: Dataset) -> dict:
     except ValueError as exc:
         raise ApiError.fields([field(_field_of(str(exc), body), str(exc))]) from None
     return spec
+
+
+def _sparse_problems(n_components, params: dict, dataset: Dataset) -> list:
+    """What a sparse method's fit would reject about this dataset, found before the job is queued:
+    K above the number of vertices, a rest frame it lacks, and more iterations than a job may run."""
+    problems = []
+    if n_components is not None and n_components > dataset.n_vertices:
+        problems.append(field("n_components", f"must be at most the dataset's number of vertices "
+                                              f"({dataset.n_vertices}), got {n_components}"))
+    rest, frames = params.get("rest_shape"), dataset.n_frames
+    if isinstance(rest, int) and not -frames <= rest < frames:
+        problems.append(field("params.rest_shape", f"frame index {rest} is outside {-frames}..{frames - 1}, "
+                                                   f"the dataset's {frames} frames"))
+    iterations = params.get("n_iter", 1) * params.get("n_admm_iter", 1)
+    if iterations > MAX_TOTAL_ITERATIONS:
+        problems.append(field("params.n_admm_iter", f"n_iter x n_admm_iter is {iterations}; a job runs at most "
+                                                    f"{MAX_TOTAL_ITERATIONS} ADMM iterations"))
+    return problems
 
 
 def _field_of(message: str, body: JobCreateBase) -> str:
