@@ -104,6 +104,11 @@ class _ShapePCA:
         return block
 
     # ---------------------------------------------------------------- fitting
+    def check_sizes(self, n_frames: int, n_vertices: int) -> None:
+        """Raise the ValueError that :meth:`fit` would raise about K for frames of these sizes
+        (for a service to reject a request before the data are loaded)."""
+        pre.check_n_components(self.n_components, self._max_rank(n_frames, n_vertices))
+
     def fit(self, vertices, faces=None, progress=None):
         """Fit the subspace to the frames ``vertices`` (frames, n, 3); ``faces`` for mass weighting.
 

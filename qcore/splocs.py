@@ -192,27 +192,37 @@ class _SparseComponents:
             if rest not in ("first", "mean") or isinstance(rest, bool):
                 raise ValueError(f"rest_shape must be 'first', 'mean', a frame index or (n, 3) positions, got {rest!r}")
         elif not isinstance(rest, numbers.Integral):
-            positions = np.asarray(rest)
-            if positions.ndim != 2 or positions.shape[1] != 3 or not np.issubdtype(positions.dtype, np.number):
-                got = repr(rest) if positions.ndim == 0 else f"an array of shape {positions.shape}"
-                raise ValueError(f"rest_shape must be 'first', 'mean', a frame index or (n, 3) positions, got {got}")
+            try:
+                positions = np.asarray(rest)
+            except ValueError:  # ragged nested lists
+                positions = None
+            if positions is None or positions.ndim != 2 or positions.shape[1] != 3 or positions.dtype.kind not in "iuf":
+                got = ("a ragged list" if positions is None else repr(rest) if positions.ndim == 0
+                       else f"an array of shape {positions.shape} and dtype {positions.dtype}")
+                raise ValueError(f"rest_shape must be 'first', 'mean', a frame index or (n, 3) real positions, got {got}")
             if not np.all(np.isfinite(positions)):
                 raise ValueError("rest_shape positions contain non-finite coordinates")
 
+    def check_sizes(self, n_frames: int, n_vertices: int) -> None:
+        """Raise the ValueError that :meth:`fit` would raise about K and the rest shape for frames of
+        these sizes (for a service to reject a request before the data are loaded)."""
+        K, rest = int(self.n_components), self.rest_shape
+        if K > n_vertices:
+            raise ValueError(f"n_components must be at most the number of vertices ({n_vertices}), got {K}")
+        if isinstance(rest, numbers.Integral) and not -n_frames <= rest < n_frames:
+            raise ValueError(f"rest_shape frame index {rest} is outside {-n_frames}..{n_frames - 1} "
+                             f"({n_frames} frames)")
+        if not isinstance(rest, (str, numbers.Integral)) and np.shape(rest) != (n_vertices, 3):
+            raise ValueError(f"rest_shape positions have shape {np.shape(rest)}, the frames ({n_vertices}, 3)")
+
     def _rest(self, v: np.ndarray) -> np.ndarray:
-        """The rest shape (n, 3) that the frames ``v`` are taken relative to (5.3)."""
+        """The rest shape (n, 3) that the frames ``v`` are taken relative to (5.3); sizes checked
+        by :meth:`check_sizes`."""
         if isinstance(self.rest_shape, str):
             return v[0].astype(float) if self.rest_shape == "first" else v.mean(axis=0, dtype=float)
         if isinstance(self.rest_shape, numbers.Integral):
-            f = v.shape[0]
-            if not -f <= self.rest_shape < f:
-                raise ValueError(f"rest_shape frame index {self.rest_shape} is outside {-f}..{f - 1} "
-                                 f"(the frames given to fit)")
             return v[self.rest_shape].astype(float)
-        positions = np.asarray(self.rest_shape, dtype=float)
-        if positions.shape != v.shape[1:]:
-            raise ValueError(f"rest_shape positions have shape {positions.shape}, the frames {v.shape[1:]}")
-        return positions.copy()
+        return np.array(self.rest_shape, dtype=float)
 
     def with_rest_shape_of(self, vertices):
         """A copy of this estimator whose rest shape is the positions a fit on ``vertices`` subtracts.
@@ -224,8 +234,10 @@ class _SparseComponents:
         """
         params = self.get_params()
         if not (isinstance(self.rest_shape, str) and self.rest_shape == "mean"):
+            v = pre.check_vertices(vertices)
             self._check_params()
-            params["rest_shape"] = self._rest(pre.check_vertices(vertices))
+            self.check_sizes(*v.shape[:2])
+            params["rest_shape"] = self._rest(v)
         return type(self)(**params)
 
     # ------------------------------------------------------------------ objective
@@ -441,9 +453,8 @@ class _SparseComponents:
             raise ValueError(f"{type(self).__name__} needs the faces (support maps and Laplacian live on the mesh)")
         faces = pre.check_faces(faces, v.shape[1])
         f, n, _ = v.shape
+        self.check_sizes(f, n)
         K = int(self.n_components)
-        if K > n:
-            raise ValueError(f"n_components must be at most the number of vertices ({n}), got {K}")
         A = self._algebra
         rng = np.random.default_rng(self.random_state)
 

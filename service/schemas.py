@@ -38,7 +38,8 @@ class Strict(BaseModel):
 #: a float field of a request: finite (JSON's Infinity and NaN, which Python's parser accepts, are errors)
 Finite = Annotated[float, Field(allow_inf_nan=False)]
 
-#: the iteration counts a job may ask for, each and together (their product bounds run time and history_)
+#: the iteration counts a job may ask for: each, and in all over its fits (the full one and one per
+#: fold); they bound its run time and the size of ``history_``
 MAX_ITERATIONS = 1000
 MAX_TOTAL_ITERATIONS = 100_000
 
@@ -72,7 +73,8 @@ class SparseParams(Strict):
     rho: Finite = Field(_default(SPLOCS, "rho"), ge=RHO_RANGE[0], le=RHO_RANGE[1], description="ADMM penalty parameter")
     n_iter: int = Field(_default(SPLOCS, "n_iter"), ge=0, le=MAX_ITERATIONS, description="outer iterations")
     n_admm_iter: int = Field(_default(SPLOCS, "n_admm_iter"), ge=1, le=MAX_ITERATIONS,
-                             description=f"ADMM iterations per outer iteration; n_iter x n_admm_iter <= {MAX_TOTAL_ITERATIONS}")
+                             description=f"ADMM iterations per outer iteration; n_iter x n_admm_iter x (1 + folds) <= "
+                                         f"{MAX_TOTAL_ITERATIONS}")
     rest_shape: Union[Literal["first", "mean"], StrictInt] = Field(_default(SPLOCS, "rest_shape"),
                                                                    description="rest shape subtracted (5.3): 'first', 'mean' or a frame index")
     init: Literal["greedy", "random"] = Field(_default(SPLOCS, "init"), description="initialization (5.3.1)")

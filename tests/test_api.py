@@ -367,11 +367,15 @@ BAD_JOBS = [
     ({"method": "splocs_combined", "params": {"laplacian": 1e300}}, "params.laplacian", "less than or equal to 100000000"),
     ({"method": "splocs", "params": {"n_iter": 1001}}, "params.n_iter", "less than or equal to 1000"),
     ({"method": "splocs", "params": {"n_iter": 500, "n_admm_iter": 500}}, "params.n_admm_iter",
-     "n_iter x n_admm_iter is 250000; a job runs at most 100000 ADMM iterations"),
-    # what a sparse fit would reject about the dataset (16 frames), found before the job is queued
-    ({"method": "splocs", "n_components": 100_000}, "n_components", "at most the dataset's number of vertices"),
+     "n_iter x n_admm_iter x fits (1: 1 + folds) is 250000; a job runs at most 100000 ADMM iterations"),
+    ({"method": "qsplocs", "folds": 4, "params": {"n_iter": 1000, "n_admm_iter": 25}}, "params.n_admm_iter",
+     "n_iter x n_admm_iter x fits (5: 1 + folds) is 125000"),
+    # what the fit would reject about the dataset (16 frames), found before the job is queued
+    ({"method": "splocs", "n_components": 100_000}, "n_components", "at most the number of vertices"),
     ({"method": "qsplocs", "params": {"rest_shape": 16}}, "params.rest_shape", "frame index 16 is outside -16..15"),
     ({"method": "splocs", "params": {"rest_shape": -17}}, "params.rest_shape", "frame index -17 is outside -16..15"),
+    ({"method": "qpca", "n_components": 17}, "n_components", "between 1 and 16 (the largest possible rank)"),
+    ({"method": "pca", "n_components": 16, "folds": 4}, "n_components", "more than the 12 training frames of a fold"),
 ]
 
 
@@ -397,14 +401,19 @@ def test_malformed_job_bodies(client, raw):
     assert r.status_code == 422 and r.json()["detail"]
 
 
-def test_failing_job_records_its_error(client, dataset):
-    r = client.post("/v1/jobs", json={"dataset_id": dataset["id"], "method": "qpca", "n_components": 99})
+def test_failing_job_records_its_error(client, seq):
+    """What only the data can tell fails in the worker: frames that all equal the rest shape."""
+    vertices, faces = seq
+    still = np.repeat(vertices[:1], 4, axis=0)
+    r = client.post("/v1/datasets", files={"file": ("still.npz", npz_bytes(still, faces))})
+    assert r.status_code == 201, r.text
+    r = client.post("/v1/jobs", json={"dataset_id": r.json()["id"], "method": "splocs", "n_components": 2})
     assert r.status_code == 202
     done = wait_for_job(client.get, r.json()["id"])
-    assert done["state"] == "failed" and "n_components" in done["error"]
+    assert done["state"] == "failed" and "do not move away from the rest shape" in done["error"]
     assert done["timings"]["finished_at"] and done["artifacts"] == []
     r = client.get(f"/v1/jobs/{done['id']}/artifacts/result.json")
-    assert r.status_code == 409 and "n_components" in r.json()["detail"]
+    assert r.status_code == 409 and "do not move" in r.json()["detail"]
 
 
 def test_unknown_ids_and_artifact_names(client, dataset):

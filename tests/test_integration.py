@@ -21,6 +21,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 from fastapi.testclient import TestClient
 
@@ -196,7 +197,9 @@ def test_api_restart_keeps_every_record(stack):
     with stack.client() as c:
         d = c.post("/v1/datasets", files={"file": ("keep.npz", npz_bytes(*seq))}).json()
         ok = c.post("/v1/jobs", json={"dataset_id": d["id"], "method": "qpca", "n_components": 3}).json()
-        bad = c.post("/v1/jobs", json={"dataset_id": d["id"], "method": "qpca", "n_components": 50}).json()
+        still = c.post("/v1/datasets", files={"file": ("still.npz", npz_bytes(np.repeat(seq[0][:1], 4, axis=0), seq[1]))})
+        # frames that do not move: a job that fails in the worker, as only the data can tell
+        bad = c.post("/v1/jobs", json={"dataset_id": still.json()["id"], "method": "splocs", "n_components": 2}).json()
         wait_for_job(c.get, ok["id"]), wait_for_job(c.get, bad["id"])
         before = {"datasets": c.get("/v1/datasets").json(), "jobs": c.get("/v1/jobs").json(),
                   "result": c.get(f"/v1/jobs/{ok['id']}/artifacts/result.json").content}

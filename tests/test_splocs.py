@@ -179,7 +179,9 @@ def test_laplacian_variants_are_smoother(planted):
     ({"rho": 1e-300}, r"rho must be between 1e-08 and 1e\+08"),
     ({"rho": 1e300}, r"rho must be between 1e-08 and 1e\+08"),
     ({"laplacian": 1e300}, r"laplacian must be at most 1e\+08"),
-    ({"rest_shape": np.zeros((5, 2))}, r"rest_shape must be .* \(n, 3\) positions, got an array of shape \(5, 2\)"),
+    ({"rest_shape": np.zeros((5, 2))}, r"rest_shape must be .* \(n, 3\) real positions, got an array of shape \(5, 2\)"),
+    ({"rest_shape": np.zeros((625, 3), complex)}, "real positions, got an array of shape .* and dtype complex128"),
+    ({"rest_shape": [[1, 2, 3], [1, 2]]}, "real positions, got a ragged list"),
     ({"rest_shape": np.full((625, 3), np.nan)}, "rest_shape positions contain non-finite"),
     ({"rest_shape": np.zeros((7, 3))}, r"rest_shape positions have shape \(7, 3\), the frames \(625, 3\)"),
 ])

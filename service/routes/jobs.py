@@ -12,7 +12,7 @@ from starlette.concurrency import run_in_threadpool
 
 from qcore.methods import SPARSE_METHODS, method_parameters
 from qcore.shape_space import ShapeSpace
-from worker.pipeline import DecompositionSpec
+from worker.pipeline import DecompositionSpec, check_folds
 
 from .. import codec, lifecycle
 from ..auth import Principal
@@ -75,7 +75,7 @@ def job_spec(body: JobCreateBase, dataset: Dataset) -> dict:
     accepted = method_parameters(body.method)
     params = body.params.model_dump(exclude_none=True)
     if body.method in SPARSE_METHODS:
-        problems += _sparse_problems(body.n_components, params, dataset)
+        problems += _iteration_problems(params, body.folds)
     top_level = {"mass": mass, "center": body.center}
     for name in TOP_LEVEL_PARAMS:
         value = top_level[name]
@@ -87,29 +87,24 @@ def job_spec(body: JobCreateBase, dataset: Dataset) -> dict:
         raise ApiError.fields(problems)
     spec = {"method": body.method, "n_components": body.n_components, "energy": body.energy, "folds": body.folds,
             "seed": body.seed, "params": params}
-    try:
-        DecompositionSpec(**spec).estimator()
+    try:  # what the fit would reject about these parameters and the dataset's sizes, before queueing
+        decomposition = DecompositionSpec(**spec)
+        decomposition.estimator().check_sizes(dataset.n_frames, dataset.n_vertices)
+        check_folds(decomposition, dataset.n_frames)
     except ValueError as exc:
         raise ApiError.fields([field(_field_of(str(exc), body), str(exc))]) from None
     return spec
 
 
-def _sparse_problems(n_components, params: dict, dataset: Dataset) -> list:
-    """What a sparse method's fit would reject about this dataset, found before the job is queued:
-    K above the number of vertices, a rest frame it lacks, and more iterations than a job may run."""
-    problems = []
-    if n_components is not None and n_components > dataset.n_vertices:
-        problems.append(field("n_components", f"must be at most the dataset's number of vertices "
-                                              f"({dataset.n_vertices}), got {n_components}"))
-    rest, frames = params.get("rest_shape"), dataset.n_frames
-    if isinstance(rest, int) and not -frames <= rest < frames:
-        problems.append(field("params.rest_shape", f"frame index {rest} is outside {-frames}..{frames - 1}, "
-                                                   f"the dataset's {frames} frames"))
-    iterations = params.get("n_iter", 1) * params.get("n_admm_iter", 1)
-    if iterations > MAX_TOTAL_ITERATIONS:
-        problems.append(field("params.n_admm_iter", f"n_iter x n_admm_iter is {iterations}; a job runs at most "
-                                                    f"{MAX_TOTAL_ITERATIONS} ADMM iterations"))
-    return problems
+def _iteration_problems(params: dict, folds) -> list:
+    """More ADMM iterations than a sparse job may run: n_iter x n_admm_iter in each of its fits, the
+    full one and one per fold."""
+    fits = 1 + (folds or 0)
+    iterations = params["n_iter"] * params["n_admm_iter"] * fits
+    if iterations <= MAX_TOTAL_ITERATIONS:
+        return []
+    return [field("params.n_admm_iter", f"n_iter x n_admm_iter x fits ({fits}: 1 + folds) is {iterations}; "
+                                        f"a job runs at most {MAX_TOTAL_ITERATIONS} ADMM iterations")]
 
 
 def _field_of(message: str, body: JobCreateBase) -> str:
