@@ -434,7 +434,7 @@ def test_unknown_ids_and_artifact_names(client, dataset):
 def test_cancel_queued_and_running_jobs(client, svc):
     v, f = heavy_sequence(5000, 50)
     heavy = client.post("/v1/datasets", files={"file": ("heavy.npz", npz_bytes(v, f))}).json()
-    spec = {"dataset_id": heavy["id"], "method": "qpca", "n_components": 8, "folds": 10}
+    spec = {"dataset_id": heavy["id"], "method": "qpca", "n_components": 6, "folds": 10}  # the data have rank 7
     running = client.post("/v1/jobs", json=spec).json()
     queued = client.post("/v1/jobs", json=spec).json()  # one worker: waits behind the first
     wait_for_job(client.get, running["id"], where=lambda j: j["progress"]["stage"] == "evaluation", timeout=30, interval=0.01)
