@@ -188,10 +188,9 @@ class _SparseComponents:
         if not (rs is None or isinstance(rs, np.random.Generator) or (isinstance(rs, numbers.Integral) and not isinstance(rs, bool) and rs >= 0)):
             raise ValueError(f"random_state must be None, a non-negative integer or a numpy Generator, got {rs!r}")
         rest = self.rest_shape
-        if isinstance(rest, (str, bool)):
-            if rest not in ("first", "mean") or isinstance(rest, bool):
-                raise ValueError(f"rest_shape must be 'first', 'mean', a frame index or (n, 3) positions, got {rest!r}")
-        elif not isinstance(rest, numbers.Integral):
+        if isinstance(rest, bool) or (isinstance(rest, str) and rest not in ("first", "mean")):
+            raise ValueError(f"rest_shape must be 'first', 'mean', a frame index or (n, 3) positions, got {rest!r}")
+        if not isinstance(rest, (str, numbers.Integral)):  # positions
             try:
                 positions = np.asarray(rest)
             except ValueError:  # ragged nested lists
