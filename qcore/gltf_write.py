@@ -27,14 +27,18 @@ every training frame, with an animation that replays the training sequence:
 * **Sparse components** (the SPLOCS family) move few vertices: each target whose sparse accessor
   (an index and the values per moved vertex) is smaller than a dense one is stored that way; the
   four targets of a quaternion component share one index list.
-* **Compact variants** (``compact=``): ``"quantized"`` stores the base and targets as 16-bit
-  integers (KHR_mesh_quantization): positions ``o + s q`` with the dequantization ``s, o`` as the
-  mesh node's scale and translation (its parent node carries the animated centroid), targets
-  ``q_m = round(32767 t_m / a_m)`` with the per-target factor ``a_m / (32767 s)`` folded into the
-  animated weights.  Integer, not normalized, attributes keep the file meaningful to readers that
-  ignore ``normalized`` (trimesh).  ``"meshopt"`` additionally compresses the buffer views with
-  EXT_meshopt_compression when the ``meshopt`` package (meshoptimizer's encoder) is installed.
-  The E_RMS of the file's frames against the exact reconstruction is in ``extras.qshape.quantization``
+* **Compact variants** (``compact=``): ``"quantized"`` stores the base and targets as integers
+  (KHR_mesh_quantization): positions ``o + s q`` with the dequantization ``s, o`` as the mesh
+  node's scale and translation (its parent node carries the animated centroid), target m as
+  ``q_m = round(t_m / d_m)`` in 8 or 16 bits, with ``d_m / s`` folded into its animated weight.
+  The steps spend an ``error_budget`` (the E_RMS the file may add to the exact reconstruction)
+  equally over the base and the weighted targets (:func:`qcore.glb.choose_steps`), so a 1e-3
+  model gets far fewer bits than a 1e-6 one; without a budget every range gets 16 bits.
+  Integer, not normalized, attributes keep the file meaningful to readers that ignore
+  ``normalized`` (trimesh).  ``"meshopt"`` additionally compresses every buffer view with
+  EXT_meshopt_compression (meshoptimizer's codecs, the triangles in vertex-cache order and the
+  weights through the EXPONENTIAL filter).  The E_RMS of the file's frames against the exact
+  reconstruction, as measured on the quantized numbers, is in ``extras.qshape.quantization``
   and in the returned :class:`GlbInfo`.
 
 ``extras.qshape`` also holds the method, eigenvalues or sparsity, the parameters and the
@@ -52,44 +56,43 @@ from __future__ import annotations
 import json
 import math
 import numbers
-import struct
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
+from . import glb as G
 from .atomic import write_bytes_atomic
 from .metrics import e_rms
 from .shape_space import ShapeSpace
 
-__all__ = ["write_basis_glb", "read_basis_frames", "read_basis_extras", "basis_targets", "GlbInfo", "COMPACT"]
+__all__ = ["write_basis_glb", "encode_basis_glb", "read_basis_frames", "read_basis_extras", "basis_targets",
+           "GlbInfo", "COMPACT", "check_file_args", "budget_of"]
 
 COMPACT = (None, "quantized", "meshopt")
-
-_FLOAT, _SHORT, _USHORT, _UINT = 5126, 5122, 5123, 5125
-_ARRAY_BUFFER, _ELEMENT_ARRAY_BUFFER = 34962, 34963
 _POINTS, _TRIANGLES = 0, 4
-_QMAX = 32767
-_GLB_MAGIC, _GLB_JSON, _GLB_BIN = b"glTF", 0x4E4F534A, 0x004E4942
 
 
 @dataclass(frozen=True)
 class GlbInfo:
-    """What :func:`write_basis_glb` wrote.
+    """What :func:`write_basis_glb` (or :func:`qcore.gltf_quaternion.write_quaternion_glb`) wrote.
 
-    ``bytes``: file size; ``n_targets``: morph targets; ``sparse_targets``: those stored as sparse
-    accessors; ``e_rms`` / ``max_error``: E_RMS (6.1) and the largest vertex error of the file's
-    frames (as the file's numbers give them) against ``space.decode(weights, centroids)`` --
-    float32 rounding for the plain file, the quantization error for the compact ones.
+    ``bytes``: file size; ``n_targets``: morph targets (quaternion file: stored components);
+    ``sparse_targets``: those stored as sparse accessors; ``e_rms`` / ``max_error``: E_RMS (6.1)
+    and the largest vertex error of the file's frames (as the file's numbers give them) against
+    ``space.decode(weights, centroids)`` -- float32 rounding for the plain file, the quantization
+    error for the compact ones; ``bits``: the largest integer magnitude's bits per stored vector
+    (None for float files).  ``path`` is None for a file encoded in memory.
     """
 
-    path: Path
+    path: Path | None
     bytes: int
     compact: str | None
     n_targets: int
     sparse_targets: int
     e_rms: float
     max_error: float
+    bits: list | None = None
 
 
 # --------------------------------------------------------------------------------------------
@@ -118,80 +121,13 @@ def basis_targets(space: ShapeSpace) -> tuple[np.ndarray, list[str]]:
 
 
 # --------------------------------------------------------------------------------------------
-# the binary buffer
-
-
-class _Builder:
-    """Buffer views (4-byte aligned) and accessors of one GLB buffer."""
-
-    def __init__(self):
-        self.chunks: list[bytes] = []
-        self.length = 0
-        self.views: list[dict] = []
-        self.accessors: list[dict] = []
-        self.meshopt: list[dict | None] = []  # per view: how EXT_meshopt_compression may encode it
-
-    def view(self, data: bytes, *, target=None, stride=None, meshopt=None) -> int:
-        view = {"buffer": 0, "byteOffset": self.length, "byteLength": len(data)}
-        if stride is not None:
-            view["byteStride"] = stride
-        if target is not None:
-            view["target"] = target
-        self.chunks.append(data)
-        self.length += len(data)
-        pad = -self.length % 4
-        if pad:
-            self.chunks.append(b"\0" * pad)
-            self.length += pad
-        self.views.append(view)
-        self.meshopt.append(meshopt)
-        return len(self.views) - 1
-
-    def accessor(self, **fields) -> int:
-        self.accessors.append({k: v for k, v in fields.items() if v is not None})
-        return len(self.accessors) - 1
-
-    def vec3_attribute(self, values: np.ndarray, quantized: bool) -> int:
-        """A dense VEC3 vertex attribute: float32, or int16 padded to 8-byte rows."""
-        if quantized:
-            rows = np.zeros((len(values), 4), dtype="<i2")
-            rows[:, :3] = values
-            view = self.view(rows.tobytes(), target=_ARRAY_BUFFER, stride=8, meshopt=("ATTRIBUTES", 8, len(values)))
-            kind = _SHORT
-        else:
-            data = np.ascontiguousarray(values, dtype="<f4")
-            view = self.view(data.tobytes(), target=_ARRAY_BUFFER, stride=12, meshopt=("ATTRIBUTES", 12, len(values)))
-            kind = _FLOAT
-        return self.accessor(bufferView=view, componentType=kind, count=len(values), type="VEC3",
-                             min=_bound(values.min(axis=0), quantized), max=_bound(values.max(axis=0), quantized))
-
-    def bin(self) -> bytes:
-        return b"".join(self.chunks)
-
-
-def _bound(values, integer: bool) -> list:
-    """accessor.min/max entries: exact float32 values, or integers for integer accessors."""
-    if integer:
-        return [int(v) for v in values]
-    return [float(np.float32(v)) for v in values]
-
-
-def _to_float32(a: np.ndarray) -> np.ndarray:
-    out = np.asarray(a, dtype=np.float32)
-    if not np.isfinite(out).all():
-        raise ValueError("values overflow float32 (|x| > 3.4e38)")
-    return out
-
-
-# --------------------------------------------------------------------------------------------
 # writing
 
 
-def _check_args(space, weights, centroids, compact, fps, extras):
+def check_file_args(space, weights, centroids, fps, extras):
+    """Validate what every qshape file is written from: the space, weights, centroids, fps, extras."""
     if not isinstance(space, ShapeSpace):
         raise ValueError(f"space must be a ShapeSpace, got {type(space).__name__}")
-    if compact not in COMPACT:
-        raise ValueError(f"compact must be one of {COMPACT}, got {compact!r}")
     if isinstance(fps, bool) or not isinstance(fps, numbers.Real) or not (math.isfinite(fps) and fps > 0):
         raise ValueError(f"fps must be a positive number, got {fps!r}")
     w = space.check_weights(weights)
@@ -203,117 +139,167 @@ def _check_args(space, weights, centroids, compact, fps, extras):
             json.dumps(extras, allow_nan=False)
         except (TypeError, ValueError) as exc:
             raise ValueError(f"extras must be JSON values: {exc}") from None
-    if compact == "meshopt":
-        _meshopt_module()
     return w, c
 
 
-def _meshopt_module():
-    try:
-        import meshopt
-    except ImportError:
-        raise ValueError("compact='meshopt' needs the meshopt package (pip install meshopt), "
-                         "meshoptimizer's encoder; use compact='quantized' without it") from None
-    return meshopt
+def budget_of(error_budget) -> float | None:
+    """The error budget argument: None, or a finite number >= 0 (0 means the finest steps)."""
+    if error_budget is None:
+        return None
+    if isinstance(error_budget, bool) or not isinstance(error_budget, numbers.Real) or \
+            not (math.isfinite(error_budget) and error_budget >= 0):
+        raise ValueError(f"error_budget must be a finite number >= 0 (an E_RMS), got {error_budget!r}")
+    return float(error_budget)
 
 
-def write_basis_glb(path, space: ShapeSpace, weights, centroids=None, *, compact=None, extras=None,
-                    fps: float = 24.0) -> GlbInfo:
-    """Write ``space`` with the training ``weights`` (and pca/qpca ``centroids``) as a GLB at ``path``.
+def base_and_animation(space: ShapeSpace, w: np.ndarray, flat: np.ndarray):
+    """The shape every file shows with zero weights, and the weights its animation plays.
+
+    Sparse methods: the rest shape and their own weights (frames are rest + U W, 5.27).
+    pca/qpca: zero weights would give the zero shape (the first component carries the mean shape,
+    section 6.2.2), so the base is training frame 0 reconstructed (centred) and the animation
+    holds ``w_i - w_0``; by linearity ``base + Σ (w_i - w_0) t = U w_i``.
+    Returns (base (n, 3), animated weights like ``flat``, w_0 or None, base kind).
+    """
+    if space.sparse:
+        return space.rest_shape, flat, None, "rest_shape"
+    base_weights = flat[0].copy()
+    return space.decode(w[:1])[0], flat - base_weights[None], base_weights, "frame0_reconstruction"
+
+
+def quantize_frames(base, vectors, anim, exact, translations, masses, budget, reconstruct, compress, fold_steps=True):
+    """Quantize a base shape and the stored ``vectors`` (M, n, d) to ``budget``; see :mod:`qcore.glb`.
+
+    ``anim`` (f, M) or (f, M, 4): each vector's real or quaternion weight per frame, in input
+    units; ``reconstruct(anim_local, q)`` gives the local (node-space) displacement of every frame
+    from the vectors ``q`` and their local weights.  ``fold_steps``: the weights carry each
+    vector's step (a morph target holds integers); else ``q`` comes as ``q * steps / step`` and
+    the weights stay in input units (the quaternion file's ``scales``).  The weights are
+    EXPONENTIAL-filtered when ``compress`` (the four parts of a quaternion weight sharing one
+    exponent).  ``within_budget`` says whether the measured error met the budget (16-bit
+    integers cannot hold an almost exact model).  Returns a dict:
+    offset and step of the base (the mesh node's translation and scale), ``base_q``, ``q``,
+    ``steps`` (input units per integer, per vector), ``anim_local`` (float32 as a reader decodes
+    them), ``weight_bits``, ``e_rms`` and ``max_error`` of the file's frames against ``exact``.
+    Measured, not estimated: when the first steps exceed the budget they are refined once more.
+    """
+    M = len(vectors)
+    lo, hi = base.min(axis=0), base.max(axis=0)
+    offset = (lo + hi) / 2
+    half = float(((hi - lo) / 2).max())
+    amp = np.abs(vectors).reshape(M, -1).max(axis=1) if M else np.zeros(0)
+    parts = anim.reshape(len(anim), M, -1)
+    rms = np.sqrt(np.mean(np.sum(parts ** 2, axis=-1), axis=0)) if M else np.zeros(0)  # RMS of |w| per vector
+    width = parts.shape[-1]
+    signal = float(np.sqrt(np.sum(rms ** 2 * (vectors ** 2).reshape(M, -1).mean(axis=1) * vectors.shape[-1]))) if M else 0.0
+    target = budget
+    for _ in range(4):
+        steps = G.choose_steps(half, amp, rms, target)
+        s = steps.base
+        base_q = np.rint((base - offset) / s).astype(np.int64)
+        q = np.rint(vectors / steps.vectors[:, None, None]).astype(np.int64)
+        bits = G.weight_bits(signal / s, None if budget is None else target / s)
+        ratio = steps.vectors / s
+        w_acc = parts * ratio[None, :, None] if fold_steps else parts
+        _, w_dec = (G.exp_filter(w_acc.reshape(-1, width), bits, "Separate" if width == 1 else "SharedVector")
+                    if compress and bits < 23 and w_acc.size else (None, G.to_float32(w_acc)))
+        w_dec = w_dec.reshape(anim.shape)
+        local = base_q[None].astype(float) + reconstruct(w_dec.astype(float),
+                                                         q if fold_steps else q * ratio[:, None, None])
+        predicted = offset[None, None] + s * local
+        if translations is not None:
+            predicted = predicted + translations.astype(float)[:, None, :]
+        err = e_rms(exact, predicted, masses)
+        if budget is None or err <= budget or err == 0:
+            break
+        target = target * 0.95 * budget / err
+    return {"offset": offset, "step": s, "base_q": base_q, "q": q, "steps": steps.vectors, "anim_local": w_dec,
+            "weight_bits": bits, "e_rms": err, "within_budget": budget is None or err <= budget,
+            "max_error": float(np.sqrt(((exact - predicted) ** 2).sum(axis=-1)).max())}
+
+
+def encode_basis_glb(space: ShapeSpace, weights, centroids=None, *, compact=None, error_budget=None, extras=None,
+                     fps: float = 24.0) -> tuple[bytes, GlbInfo]:
+    """The GLB of ``space`` with the training ``weights`` (and pca/qpca ``centroids``), in memory.
 
     See the module docstring for the layout.  ``compact``: None (float32), ``"quantized"``
-    (KHR_mesh_quantization) or ``"meshopt"`` (quantized plus EXT_meshopt_compression).
-    ``extras``: more JSON values for ``mesh.extras.qshape`` (e.g. ``e_sparsity``, timings); they
-    may not replace the keys written here.  The file is written atomically.
+    (KHR_mesh_quantization) or ``"meshopt"`` (quantized plus EXT_meshopt_compression, the
+    weights EXPONENTIAL-filtered).  ``error_budget``: the E_RMS (6.1) that quantization may add
+    against ``space.decode(weights, centroids)``; the integer widths follow from it (see
+    :mod:`qcore.glb`); None: 16-bit integers.  ``extras``: more JSON values for
+    ``mesh.extras.qshape``; they may not replace the keys written here.
     """
-    w, c = _check_args(space, weights, centroids, compact, fps, extras)
+    w, c = check_file_args(space, weights, centroids, fps, extras)
+    if compact not in COMPACT:
+        raise ValueError(f"compact must be one of {COMPACT}, got {compact!r}")
+    budget = budget_of(error_budget)
+    if compact == "meshopt":
+        G.meshopt_module()
     f, n = len(w), space.n_vertices
     T, names = basis_targets(space)
     M = len(T)
     flat = w.reshape(f, M)
     exact = space.decode(w, c)
-
-    if space.sparse:
-        base, anim, base_weights = space.rest_shape, flat, None
-        base_kind = "rest_shape"
-    else:
-        base_weights = flat[0].copy()
-        base = space.decode(w[:1])[0]  # training frame 0, centred (+ mean)
-        anim = flat - base_weights[None]
-        base_kind = "frame0_reconstruction"
-    translations = None if c is None else c
+    base, anim, base_weights, base_kind = base_and_animation(space, w, flat)
+    trans32 = None if c is None else G.to_float32(c)
 
     quantized = compact in ("quantized", "meshopt")
-    b = _Builder()
-    quant_info = None
+    compress = compact == "meshopt"
+    b = G.Builder()
+    quant_info, bits = None, None
     if quantized:
-        lo, hi = base.min(axis=0), base.max(axis=0)
-        offset = (lo + hi) / 2
-        half = float(((hi - lo) / 2).max())
-        step = half / _QMAX if half > 0 else 1.0
-        base_q = np.rint((base - offset) / step).astype(np.int64)
-        amp = np.abs(T).reshape(M, -1).max(axis=1)
-        safe = np.where(amp > 0, amp, 1.0)
-        T_q = np.rint(T * (_QMAX / safe)[:, None, None]).astype(np.int64)
-        factor = np.where(amp > 0, amp / (_QMAX * step), 0.0)
-        anim32 = _to_float32(anim * factor[None])
-        local = base_q[None].astype(float) + (anim32.astype(float) @ T_q.reshape(M, -1)).reshape(f, n, 3)
-        predicted = offset[None, None] + step * local
-        base_store, targets_store = base_q, T_q
+        Q = quantize_frames(base, T, anim, exact, trans32, space.masses, budget,
+                            lambda a, q: (a @ q.reshape(M, -1)).reshape(f, n, 3), compress)
+        # a model more exact than 16-bit integers can hold keeps float32 numbers (meshopt still applies)
+        quantized = Q["within_budget"]
+    if quantized:
+        base_store, targets_store, anim32 = Q["base_q"], Q["q"], Q["anim_local"]
+        file_erms, max_error = Q["e_rms"], Q["max_error"]
+        peaks = np.abs(targets_store).reshape(M, -1).max(axis=1) if M else np.zeros(0)
+        bits = [int(math.ceil(math.log2(p + 1))) + 1 if p > 0 else 0 for p in peaks]
     else:
-        base32, T32, anim32 = _to_float32(base), _to_float32(T), _to_float32(anim)
+        base32, T32, anim32 = G.to_float32(base), G.to_float32(T), G.to_float32(anim)
         predicted = base32[None].astype(float) + (anim32.astype(float) @ T32.reshape(M, -1).astype(float)).reshape(f, n, 3)
+        if trans32 is not None:
+            predicted = predicted + trans32.astype(float)[:, None, :]
+        file_erms = e_rms(exact, predicted, space.masses)
+        max_error = float(np.sqrt(((exact - predicted) ** 2).sum(axis=-1)).max())
         base_store, targets_store = base32, T32
-    trans32 = None if translations is None else _to_float32(translations)
-    if trans32 is not None:
-        predicted = predicted + trans32.astype(float)[:, None, :]
-    file_erms = e_rms(exact, predicted, space.masses)
-    max_error = float(np.sqrt(((exact - predicted) ** 2).sum(axis=-1)).max())
 
     # ---- geometry
-    position = b.vec3_attribute(base_store, quantized)
-    attributes = {"POSITION": position}
-    primitive = {"attributes": attributes, "mode": _TRIANGLES if space.faces is not None else _POINTS}
+    position = b.integer_attribute(base_store) if quantized else b.float_attribute(base_store)
+    primitive = {"attributes": {"POSITION": position}, "mode": _TRIANGLES if space.faces is not None else _POINTS}
     if space.faces is not None:
-        small = n <= 65535  # the largest index value is reserved for primitive restart
-        idx = space.faces.reshape(-1).astype("<u2" if small else "<u4")
-        view = b.view(idx.tobytes(), target=_ELEMENT_ARRAY_BUFFER, meshopt=("TRIANGLES", idx.itemsize, idx.size))
-        primitive["indices"] = b.accessor(bufferView=view, componentType=_USHORT if small else _UINT,
-                                          count=int(idx.size), type="SCALAR")
+        primitive["indices"] = write_indices(b, space.faces, n, compress)
     target_accessors, n_sparse = _write_targets(b, space, targets_store, quantized)
     primitive["targets"] = [{"POSITION": a} for a in target_accessors]
 
     # ---- animation
-    times = (np.arange(f) / float(fps)).astype(np.float32)
-    t_view = b.view(times.astype("<f4").tobytes(), meshopt=("ATTRIBUTES", 4, f))
-    t_acc = b.accessor(bufferView=t_view, componentType=_FLOAT, count=f, type="SCALAR",
-                       min=[float(times[0])], max=[float(times[-1])])
-    w_view = b.view(anim32.astype("<f4").tobytes(), meshopt=("ATTRIBUTES", 4, f * M))
-    w_acc = b.accessor(bufferView=w_view, componentType=_FLOAT, count=f * M, type="SCALAR")
-
     mesh_node = 1 if quantized else 0
+    t_acc = write_times(b, f, fps)
+    # the weights as a decoder rebuilds them (EXPONENTIAL-filtered in the meshopt file)
+    w_acc, _ = b.filtered_floats(anim32.reshape(-1, 1), Q["weight_bits"] if compress else 23, "Separate", compress)
     samplers = [{"input": t_acc, "output": w_acc, "interpolation": "LINEAR"}]
     channels = [{"sampler": 0, "target": {"node": mesh_node, "path": "weights"}}]
     root = {"name": "qshape"}
     if trans32 is not None:
-        tr_view = b.view(trans32.astype("<f4").tobytes(), meshopt=("ATTRIBUTES", 12, f))
-        tr_acc = b.accessor(bufferView=tr_view, componentType=_FLOAT, count=f, type="VEC3",
-                            min=_bound(trans32.min(axis=0), False), max=_bound(trans32.max(axis=0), False))
+        tr_acc, _ = b.filtered_floats(trans32, 23, "Separate", False)
         samplers.append({"input": t_acc, "output": tr_acc, "interpolation": "LINEAR"})
         channels.append({"sampler": 1, "target": {"node": 0, "path": "translation"}})
         root["translation"] = [float(x) for x in trans32[0]]
     nodes = [root]
     if quantized:
         root["children"] = [1]
-        nodes.append({"name": "qshape-basis", "mesh": 0, "translation": [float(x) for x in offset],
-                      "scale": [float(step)] * 3})
+        nodes.append({"name": "qshape-basis", "mesh": 0, "translation": [float(x) for x in Q["offset"]],
+                      "scale": [float(Q["step"])] * 3})
         quant_info = {
             "scheme": "KHR_mesh_quantization",
-            "position": "SHORT (integer), position = node.translation + node.scale * value",
-            "node_scale": float(step), "node_translation": [float(x) for x in offset],
-            "target_amplitudes": amp.tolist(),
-            "weight_factors": "animated weight = weight * target_amplitude / (32767 * node_scale)",
-            "e_rms": file_erms, "max_error": max_error,
+            "position": "BYTE or SHORT (integer), position = node.translation + node.scale * value",
+            "node_scale": float(Q["step"]), "node_translation": [float(x) for x in Q["offset"]],
+            "target_steps": Q["steps"].tolist(), "target_bits": bits,
+            "weight_factors": "animated weight = weight * target_step / node_scale",
+            "weight_mantissa_bits": int(Q["weight_bits"]) if compress else 23,
+            "error_budget": budget, "e_rms": file_erms, "max_error": max_error,
         }
     else:
         root["mesh"] = 0
@@ -336,53 +322,78 @@ def write_basis_glb(path, space: ShapeSpace, weights, centroids=None, *, compact
     if quantized:
         doc["extensionsUsed"] = ["KHR_mesh_quantization"]
         doc["extensionsRequired"] = ["KHR_mesh_quantization"]
-    binary = b.bin()
-    if compact == "meshopt":
-        binary = _apply_meshopt(doc, b)
-    doc["accessors"] = b.accessors
-    doc["bufferViews"] = b.views
-    doc["buffers"] = [{"byteLength": len(binary)}] + doc.pop("_extra_buffers", [])
-    data = _glb(doc, binary)
+    data = G.glb(doc, b, compress)
+    return data, GlbInfo(path=None, bytes=len(data), compact=compact, n_targets=M, sparse_targets=n_sparse,
+                         e_rms=file_erms, max_error=max_error, bits=bits)
+
+
+def write_basis_glb(path, space: ShapeSpace, weights, centroids=None, *, compact=None, error_budget=None,
+                    extras=None, fps: float = 24.0) -> GlbInfo:
+    """Write :func:`encode_basis_glb`'s file to ``path``, atomically; returns its :class:`GlbInfo`."""
+    data, info = encode_basis_glb(space, weights, centroids, compact=compact, error_budget=error_budget,
+                                  extras=extras, fps=fps)
     path = write_bytes_atomic(path, data)
-    return GlbInfo(path=Path(path), bytes=len(data), compact=compact, n_targets=M, sparse_targets=n_sparse,
-                   e_rms=file_erms, max_error=max_error)
+    return GlbInfo(**{**info.__dict__, "path": Path(path)})
 
 
-def _write_targets(b: _Builder, space: ShapeSpace, T: np.ndarray, quantized: bool) -> tuple[list[int], int]:
+def write_indices(b: G.Builder, faces: np.ndarray, n: int, compress: bool) -> int:
+    """The triangle indices (16-bit when n allows); for meshopt in the vertex cache's order
+    (meshoptimizer's optimizeVertexCache, the triangles reordered, the vertices kept)."""
+    meshopt = G.meshopt_module() if compress else None
+    idx = faces.reshape(-1).astype(np.uint32)
+    if meshopt is not None and len(idx):
+        renumbered, remap, _ = meshopt.reorder_mesh(idx, True, False)
+        original = np.empty(int(remap.max()) + 1 if len(remap) else 0, dtype=np.uint32)
+        used = remap < len(original)
+        original[remap[used]] = np.flatnonzero(used)
+        idx = original[renumbered]
+    small = n <= 65535  # the largest index value is reserved for primitive restart
+    idx = idx.astype("<u2" if small else "<u4")
+    view = b.view(idx.tobytes(), target=G.ELEMENT_ARRAY_BUFFER, meshopt=("TRIANGLES", idx.itemsize, idx.size, None))
+    return b.accessor(bufferView=view, componentType=G.USHORT if small else G.UINT, count=int(idx.size), type="SCALAR")
+
+
+def write_times(b: G.Builder, f: int, fps: float) -> int:
+    """The animation's keyframe times, frame i at i / fps seconds."""
+    times = (np.arange(f) / float(fps)).astype(np.float32)
+    t_view = b.view(times.astype("<f4").tobytes(), meshopt=("ATTRIBUTES", 4, f, None))
+    return b.accessor(bufferView=t_view, componentType=G.FLOAT, count=f, type="SCALAR",
+                      min=[float(times[0])], max=[float(times[-1])])
+
+
+def _write_targets(b: G.Builder, space: ShapeSpace, T: np.ndarray, quantized: bool) -> tuple[list[int], int]:
     """One POSITION accessor per target: dense, sparse (SPLOCS family, when smaller) or empty (zeros)."""
     M, n = T.shape[:2]
     q = M // space.n_components
-    kind = _SHORT if quantized else _FLOAT
-    vbytes = 6 if quantized else 12  # one VEC3 of sparse values (tightly packed)
-    dense_bytes = 8 if quantized else 12
     small = n <= 65536
     out, n_sparse = [], 0
     for k in range(space.n_components):
         block = T[q * k: q * (k + 1)]  # the q targets of component k
+        kind, dtype, size = G.integer_type(block) if quantized else (G.FLOAT, "<f4", 4)
         moved = np.flatnonzero(np.any(block != 0, axis=(0, 2)))
         if moved.size == 0:
             for _ in range(q):  # no bufferView: all zeros
                 out.append(b.accessor(componentType=kind, count=n, type="VEC3", min=[0] * 3 if quantized else [0.0] * 3,
                                       max=[0] * 3 if quantized else [0.0] * 3))
             continue
-        sparse_cost = moved.size * ((2 if small else 4) + q * vbytes)
-        if not (space.sparse and sparse_cost < q * n * dense_bytes):
-            out.extend(b.vec3_attribute(t, quantized) for t in block)
+        dense_row = -(-3 * size // 4) * 4
+        sparse_cost = moved.size * ((2 if small else 4) + q * 3 * size)
+        if not (space.sparse and sparse_cost < q * n * dense_row):
+            out.extend(b.integer_attribute(t) if quantized else b.float_attribute(t) for t in block)
             continue
         idx = moved.astype("<u2" if small else "<u4")
         i_view = b.view(idx.tobytes())
         for t in block:
             values = t[moved]
-            data = values.astype("<i2" if quantized else "<f4").tobytes()
-            v_view = b.view(data)
+            v_view = b.view(values.astype(dtype).tobytes())
             lo, hi = values.min(axis=0), values.max(axis=0)
             if moved.size < n:  # the untouched vertices are zeros
                 lo, hi = np.minimum(lo, 0), np.maximum(hi, 0)
             out.append(b.accessor(componentType=kind, count=n, type="VEC3",
                                   sparse={"count": int(moved.size),
-                                          "indices": {"bufferView": i_view, "componentType": _USHORT if small else _UINT},
+                                          "indices": {"bufferView": i_view, "componentType": G.USHORT if small else G.UINT},
                                           "values": {"bufferView": v_view}},
-                                  min=_bound(lo, quantized), max=_bound(hi, quantized)))
+                                  min=G.bound(lo, quantized), max=G.bound(hi, quantized)))
             n_sparse += 1
     return out, n_sparse
 
@@ -439,165 +450,6 @@ def _version() -> str:
     return __version__
 
 
-def _glb(doc: dict, binary: bytes) -> bytes:
-    """The GLB container: header, JSON chunk (space-padded), BIN chunk (zero-padded)."""
-    text = json.dumps(doc, separators=(",", ":"), allow_nan=False).encode("utf-8")
-    text += b" " * (-len(text) % 4)
-    binary += b"\0" * (-len(binary) % 4)
-    total = 12 + 8 + len(text) + (8 + len(binary) if binary else 0)
-    out = [struct.pack("<4sII", _GLB_MAGIC, 2, total), struct.pack("<II", len(text), _GLB_JSON), text]
-    if binary:
-        out += [struct.pack("<II", len(binary), _GLB_BIN), binary]
-    return b"".join(out)
-
-
-def _apply_meshopt(doc: dict, b: _Builder) -> bytes:
-    """Compress every eligible buffer view with EXT_meshopt_compression.
-
-    Buffer 0 (the GLB's BIN chunk) holds the compressed streams; buffer 1 is the fallback that the
-    extension requires, declared with no data.  Views that meshopt cannot encode (sparse
-    values of odd stride, index lists of sparse accessors) stay uncompressed in buffer 0.
-    """
-    meshopt = _meshopt_module()
-    raw = b.bin()
-    chunks, length = [], 0
-    fallback_length = 0
-    for view, how in zip(b.views, b.meshopt):
-        data = raw[view["byteOffset"]: view["byteOffset"] + view["byteLength"]]
-        if how is None:
-            enc, ext = data, None
-        else:
-            mode, stride, count = how
-            if mode == "TRIANGLES":
-                enc = meshopt.encode_gltf_buffer(np.frombuffer(data, dtype="<u2" if stride == 2 else "<u4"),
-                                                 "TRIANGLES")
-            else:
-                enc = meshopt.encode_gltf_buffer(np.frombuffer(data, dtype=np.uint8).reshape(count, stride),
-                                                 "ATTRIBUTES")
-            enc = bytes(enc)
-            ext = {"buffer": 0, "byteLength": len(enc), "byteStride": stride, "count": count, "mode": mode}
-        offset = length
-        chunks.append(enc)
-        length += len(enc)
-        pad = -length % 4
-        if pad:
-            chunks.append(b"\0" * pad)
-            length += pad
-        if ext is None:
-            view["byteOffset"] = offset
-        else:
-            ext["byteOffset"] = offset
-            view["buffer"] = 1
-            view["byteOffset"] = fallback_length
-            fallback_length += view["byteLength"] + (-view["byteLength"] % 4)
-            view["extensions"] = {"EXT_meshopt_compression": ext}
-    doc["_extra_buffers"] = [{"byteLength": max(fallback_length, 1),
-                              "extensions": {"EXT_meshopt_compression": {"fallback": True}}}]
-    doc["extensionsUsed"] = doc.get("extensionsUsed", []) + ["EXT_meshopt_compression"]
-    doc["extensionsRequired"] = doc.get("extensionsRequired", []) + ["EXT_meshopt_compression"]
-    return b"".join(chunks)
-
-
-# --------------------------------------------------------------------------------------------
-# reading back, independently: pygltflib and the file's own numbers
-
-_DTYPES = {5120: "<i1", 5121: "<u1", 5122: "<i2", 5123: "<u2", 5125: "<u4", 5126: "<f4"}
-_NORMALIZE = {5120: 127.0, 5121: 255.0, 5122: 32767.0, 5123: 65535.0}
-_WIDTHS = {"SCALAR": 1, "VEC2": 2, "VEC3": 3, "VEC4": 4, "MAT4": 16}
-
-
-def _get(obj, key, default=None):
-    if obj is None:
-        return default
-    if isinstance(obj, dict):
-        return obj.get(key, default)
-    return getattr(obj, key, default)
-
-
-class _Reader:
-    def __init__(self, path):
-        import pygltflib
-
-        self.gltf = pygltflib.GLTF2().load(str(path))
-        if self.gltf is None:
-            raise ValueError(f"{path}: pygltflib could not read the file")
-        self.blob = self.gltf.binary_blob() or b""
-        self._views = {}
-
-    def view_bytes(self, index: int) -> tuple[bytes, int | None]:
-        """A buffer view's bytes (decompressed for EXT_meshopt_compression) and its byteStride."""
-        if index not in self._views:
-            view = self.gltf.bufferViews[index]
-            ext = (_get(view, "extensions") or {}).get("EXT_meshopt_compression")
-            if ext is not None:
-                meshopt = _meshopt_module()
-                start = _get(ext, "byteOffset", 0) or 0
-                src = self._buffer(_get(ext, "buffer"))[start: start + _get(ext, "byteLength")]
-                count, stride, mode = _get(ext, "count"), _get(ext, "byteStride"), _get(ext, "mode")
-                decoded = meshopt.decode_gltf_buffer(bytes(src), count, stride, mode, _get(ext, "filter", "NONE") or "NONE")
-                data = np.asarray(decoded).tobytes()
-            else:
-                start = _get(view, "byteOffset", 0) or 0
-                data = self._buffer(_get(view, "buffer"))[start: start + _get(view, "byteLength")]
-            self._views[index] = (bytes(data), _get(view, "byteStride"))
-        return self._views[index]
-
-    def _buffer(self, index: int) -> bytes:
-        buffer = self.gltf.buffers[index]
-        if _get(buffer, "uri") is None and index == 0:
-            return self.blob
-        raise ValueError(f"buffer {index} is not the GLB's binary chunk")
-
-    def _array(self, view_index, offset, component, width, count) -> np.ndarray:
-        data, stride = self.view_bytes(view_index)
-        dtype = np.dtype(_DTYPES[component])
-        stride = stride or dtype.itemsize * width
-        need = offset + (count - 1) * stride + dtype.itemsize * width if count else 0
-        if need > len(data):
-            raise ValueError(f"accessor data run past buffer view {view_index}")
-        return np.ndarray((count, width), dtype=dtype, buffer=data, offset=offset,
-                          strides=(stride, dtype.itemsize)).astype(np.float64)
-
-    def accessor(self, index: int) -> np.ndarray:
-        """Accessor ``index`` as float64 (count, width): strides, normalization, sparse and empty accessors."""
-        acc = self.gltf.accessors[index]
-        component, count, width = _get(acc, "componentType"), _get(acc, "count"), _WIDTHS[_get(acc, "type")]
-        if _get(acc, "bufferView") is None:
-            out = np.zeros((count, width))
-        else:
-            out = self._array(_get(acc, "bufferView"), _get(acc, "byteOffset", 0) or 0, component, width, count)
-        sparse = _get(acc, "sparse")
-        if sparse is not None:
-            m = _get(sparse, "count")
-            ind, val = _get(sparse, "indices"), _get(sparse, "values")
-            idx = self._array(_get(ind, "bufferView"), _get(ind, "byteOffset", 0) or 0, _get(ind, "componentType"), 1, m)
-            values = self._array(_get(val, "bufferView"), _get(val, "byteOffset", 0) or 0, component, width, m)
-            out = out.copy()
-            out[idx[:, 0].astype(np.int64)] = values
-        if _get(acc, "normalized") and component in _NORMALIZE:
-            out = np.maximum(out / _NORMALIZE[component], -1.0)
-        return out
-
-
-def _node_matrix(node, translation=None) -> np.ndarray:
-    """The node's local matrix (4, 4), with ``translation`` (frames, 3) overriding its own: (frames, 4, 4)."""
-    matrix = _get(node, "matrix")
-    if matrix is not None and translation is None:
-        return np.asarray(matrix, dtype=float).reshape(4, 4).T[None]
-    t = np.asarray(_get(node, "translation") or [0.0, 0.0, 0.0], dtype=float)
-    x, y, z, w = np.asarray(_get(node, "rotation") or [0.0, 0.0, 0.0, 1.0], dtype=float)
-    s = np.asarray(_get(node, "scale") or [1.0, 1.0, 1.0], dtype=float)
-    R = np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-                  [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-                  [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
-    trans = t[None] if translation is None else translation
-    out = np.zeros((len(trans), 4, 4))
-    out[:, :3, :3] = R * s[None, :]
-    out[:, :3, 3] = trans
-    out[:, 3, 3] = 1.0
-    return out
-
-
 def read_basis_frames(path) -> np.ndarray:
     """Every keyframe of the file's first animation rebuilt from its own accessors: (frames, n, 3).
 
@@ -606,39 +458,32 @@ def read_basis_frames(path) -> np.ndarray:
     an animation the one frame uses ``mesh.weights``.  Reads with pygltflib (and the meshopt
     decoder for EXT_meshopt_compression) and nothing from qcore's writer.
     """
-    r = _Reader(path)
+    r = G.Reader(path)
     g = r.gltf
     nodes = g.nodes or []
-    mesh_node = next((i for i, node in enumerate(nodes) if _get(node, "mesh") is not None), None)
-    if mesh_node is None:
-        raise ValueError(f"{path}: no node has a mesh")
-    mesh = g.meshes[_get(nodes[mesh_node], "mesh")]
+    mesh_node = r.mesh_node()
+    mesh = g.meshes[G.get(nodes[mesh_node], "mesh")]
     prim = mesh.primitives[0]
-    base = r.accessor(_get(_get(prim, "attributes"), "POSITION"))
-    targets = [r.accessor(_get(t, "POSITION")) for t in (_get(prim, "targets") or [])]
+    base = r.accessor(G.get(G.get(prim, "attributes"), "POSITION"))
+    targets = [r.accessor(G.get(t, "POSITION")) for t in (G.get(prim, "targets") or [])]
     M, n = len(targets), len(base)
-
-    parent = {c: i for i, node in enumerate(nodes) for c in (_get(node, "children") or [])}
-    chain = [mesh_node]
-    while chain[-1] in parent:
-        chain.append(parent[chain[-1]])
-    chain.reverse()
+    chain = r.node_chain(mesh_node)
 
     weights, moves, times = None, {}, None
     if g.animations:
         anim = g.animations[0]
         for ch in anim.channels:
-            sampler = anim.samplers[_get(ch, "sampler")]
-            if (_get(sampler, "interpolation") or "LINEAR") == "CUBICSPLINE":
+            sampler = anim.samplers[G.get(ch, "sampler")]
+            if (G.get(sampler, "interpolation") or "LINEAR") == "CUBICSPLINE":
                 raise ValueError(f"{path}: CUBICSPLINE samplers are not supported")
-            t = r.accessor(_get(sampler, "input"))[:, 0]
+            t = r.accessor(G.get(sampler, "input"))[:, 0]
             if times is None:
                 times = t
             elif len(t) != len(times) or not np.array_equal(t, times):
                 raise ValueError(f"{path}: the animation's samplers do not share keyframes")
-            target = _get(ch, "target")
-            node, prop = _get(target, "node"), _get(target, "path")
-            out = r.accessor(_get(sampler, "output"))
+            target = G.get(ch, "target")
+            node, prop = G.get(target, "node"), G.get(target, "path")
+            out = r.accessor(G.get(sampler, "output"))
             if prop == "weights" and node == mesh_node:
                 weights = out.reshape(len(times), M)
             elif prop == "translation" and node in chain:
@@ -647,17 +492,17 @@ def read_basis_frames(path) -> np.ndarray:
                 raise ValueError(f"{path}: animated {prop} of node {node} is not supported")
     f = 1 if times is None else len(times)
     if weights is None:
-        default = _get(mesh, "weights") or [0.0] * M
+        default = G.get(mesh, "weights") or [0.0] * M
         weights = np.tile(np.asarray(default, dtype=float), (f, 1))
     local = base[None] + (weights @ np.asarray(targets).reshape(M, -1)).reshape(f, n, 3) if M else np.repeat(base[None], f, 0)
     world = np.broadcast_to(np.eye(4), (f, 4, 4))
     for i in chain:
-        world = world @ _node_matrix(nodes[i], moves.get(i))
+        world = world @ G.node_matrix(nodes[i], moves.get(i))
     return np.einsum("fij,fnj->fni", world[:, :3, :3], local) + world[:, None, :3, 3]
 
 
 def read_basis_extras(path) -> dict:
     """``mesh.extras`` of the first mesh of a GLB (``targetNames`` and ``qshape``)."""
-    r = _Reader(path)
-    extras = _get(r.gltf.meshes[0], "extras") or {}
+    r = G.Reader(path)
+    extras = G.get(r.gltf.meshes[0], "extras") or {}
     return dict(extras)

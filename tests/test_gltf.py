@@ -241,7 +241,7 @@ def test_extras_describe_the_file(method, glbs):
 
 def test_absolute_weights_are_animated_plus_base(glbs):
     """pca/qpca animate w_i - w_0; adding extras.qshape.base.weights gives the model's weights back."""
-    from qcore.gltf_write import _Reader
+    from qcore.glb import Reader as _Reader
 
     for method in ("pca", "qpca"):
         path, _ = glbs[(method, None)]
