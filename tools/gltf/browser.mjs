@@ -1,10 +1,11 @@
-// Opens a page in headless Chromium (Debian's /usr/bin/chromium, WebGL on SwiftShader) and prints
-// what the page's `window.qshapeResult` (a promise) resolves to, as one JSON document:
+// Opens pages in headless Chromium (Debian's /usr/bin/chromium, WebGL on SwiftShader), one after
+// the other in one browser, and prints what each page's `window.qshapeResult` (a promise)
+// resolves to, as one JSON document:
 //
-//   node tools/gltf/browser.mjs URL [--timeout SECONDS] [--chromium PATH]
+//   node tools/gltf/browser.mjs URL... [--timeout SECONDS] [--chromium PATH]
 //
-// {"result": ..., "console": [{type, text}], "pageErrors": [...]}; exit 1 (the error on stderr)
-// when the page's promise rejects or the browser cannot start, 2 on bad usage.  Used by
+// {"pages": [{url, result, console: [{type, text}], pageErrors: [...]}, ...]}; exit 1 (the error
+// on stderr) when a page's promise rejects or the browser cannot start, 2 on bad usage.  Used by
 // tests/test_browser_decoder.py with tools/gltf/readback.html.  No browser is downloaded: the
 // executable is given (default /usr/bin/chromium, or $CHROMIUM).
 import { mkdtemp, rm } from 'node:fs/promises';
@@ -21,8 +22,8 @@ const option = (name, fallback) => {
 };
 const timeout = 1000 * Number(option('--timeout', '120'));
 const executablePath = option('--chromium', process.env.CHROMIUM || '/usr/bin/chromium');
-if (args.length !== 1) {
-  console.error('usage: node browser.mjs URL [--timeout SECONDS] [--chromium PATH]');
+if (args.length === 0) {
+  console.error('usage: node browser.mjs URL... [--timeout SECONDS] [--chromium PATH]');
   process.exit(2);
 }
 
@@ -37,16 +38,26 @@ let context = null;
 let status = 0;
 try {
   context = await chromium.launchPersistentContext(profile, { executablePath, headless: true, args: FLAGS, timeout });
-  const page = context.pages()[0] || (await context.newPage());
-  const messages = [];
-  const pageErrors = [];
-  page.on('console', (m) => messages.push({ type: m.type(), text: m.text() }));
-  page.on('pageerror', (e) => pageErrors.push(String(e && e.stack ? e.stack : e)));
-  page.setDefaultTimeout(timeout);
-  await page.goto(args[0], { waitUntil: 'load', timeout });
-  await page.waitForFunction(() => window.qshapeResult !== undefined, null, { timeout });
-  const result = await page.evaluate(() => window.qshapeResult);
-  process.stdout.write(JSON.stringify({ result, console: messages, pageErrors }) + '\n');
+  const pages = [];
+  for (const url of args) {
+    const page = await context.newPage();
+    const messages = [];
+    const pageErrors = [];
+    page.on('console', (m) => messages.push({ type: m.type(), text: m.text() }));
+    page.on('pageerror', (e) => pageErrors.push(String(e && e.stack ? e.stack : e)));
+    page.setDefaultTimeout(timeout);
+    await page.goto(url, { waitUntil: 'load', timeout });
+    await page.waitForFunction(() => window.qshapeResult !== undefined, null, { timeout });
+    let result;
+    try {
+      result = await page.evaluate(() => window.qshapeResult);
+    } catch (err) {
+      throw new Error(`${url}: ${err.message}\nconsole: ${JSON.stringify(messages)}\npage errors: ${JSON.stringify(pageErrors)}`);
+    }
+    pages.push({ url, result, console: messages, pageErrors });
+    await page.close();
+  }
+  process.stdout.write(JSON.stringify({ pages }) + '\n');
 } catch (err) {
   console.error(String(err && err.stack ? err.stack : err));
   status = 1;

@@ -137,4 +137,4 @@ async function run() {
 	};
 }
 
-window.qshapeResult = run().catch( ( err ) => { throw new Error( String( err && err.stack ? err.stack : err ) ); } );
+window.qshapeResult = run();
