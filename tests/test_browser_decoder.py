@@ -1,6 +1,7 @@
 """clients/three/quaternion-basis.js decodes basis.quaternion.glb on a GPU as qcore does.
 
-A small articulated tube (12 frames, 302 vertices) is fitted with QPCA(4) and written by
+A small articulated tube (12 frames, 1282 vertices: K n = 5128 texels, two rows of the
+components' texture) is fitted with QPCA(4) and written by
 :func:`qcore.gltf_quaternion.write_quaternion_glb` three ways: the default (16-bit integer
 components, meshopt-compressed), a coarse error budget (8- and 16-bit integers, weights through
 meshopt's EXPONENTIAL filter) and a budget finer than 16 bits allow (float32, meshopt); a fourth
@@ -116,7 +117,7 @@ def glb_json(path: Path) -> dict:
 @pytest.fixture(scope="module")
 def files(tmp_path_factory):
     """case -> (path, the frames qcore's reference decoder reads from it, expected frames or None)."""
-    vertices, faces = articulated_tube(12, n_around=12, n_along=25, joints=2, seed=3)
+    vertices, faces = articulated_tube(12, n_around=16, n_along=80, joints=2, seed=3)
     model = QPCA(K).fit(vertices)
     space = ShapeSpace.from_model("qpca", model, faces=faces)
     weights = model.transform(vertices)
@@ -210,6 +211,7 @@ def test_gpu_frames_match_the_reference_decoder(case, files, gpu):
     assert result["gpu"]["webgl2"] and result["gpu"]["colorBufferFloat"], result["gpu"]
     assert (result["n"], result["K"], result["frameCount"]) == (reference.shape[1], K, len(reference))
     assert result["frameIndices"] == list(range(len(reference)))
+    assert result["textureSize"] == [4096, 2]  # K n > 4096: the 2D layout is exercised
     worst = deviation(result["frames"], reference)
     print(f"\n{case}: max |GPU - decode_quaternion_frames| = {worst:.2e} of the bbox diagonal "
           f"({result['gpu']['renderer']})")
