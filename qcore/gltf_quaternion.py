@@ -69,11 +69,12 @@ def im_products(u: np.ndarray, w: np.ndarray) -> np.ndarray:
 
 
 def encode_quaternion_glb(space: ShapeSpace, weights, centroids=None, *, error_budget=None, extras=None,
-                          fps: float = 24.0) -> tuple[bytes, GlbInfo]:
+                          fps: float = 24.0, reference=None) -> tuple[bytes, GlbInfo]:
     """The ``basis.quaternion.glb`` of a quaternion ``space`` and its training ``weights``, in memory.
 
     ``error_budget``: the E_RMS (6.1) the file may add to ``space.decode(weights, centroids)``
-    (None: 16-bit integers).  ``extras``: more JSON values for ``mesh.extras.qshape``.
+    (None: 16-bit integers).  ``extras``: more JSON values for ``mesh.extras.qshape``;
+    ``reference``: the input frames, to measure the file against them (``GlbInfo.input_e_rms``).
     """
     w, c = check_file_args(space, weights, centroids, fps, extras)
     if not space.quaternion:
@@ -86,9 +87,9 @@ def encode_quaternion_glb(space: ShapeSpace, weights, centroids=None, *, error_b
     anim = anim.reshape(f, K, 4)
     trans32 = None if c is None else G.to_float32(c)
     Q = quantize_frames(base, space.components, anim, exact, trans32, space.masses, budget,
-                        lambda a, u: im_products(u, a), True, fold_steps=False)
+                        lambda a, u: im_products(u, a), True, fold_steps=False, reference=reference)
     if not Q["within_budget"]:  # more exact than 16-bit integers: float32 numbers, still meshopt-compressed
-        Q = _float_numbers(base, space.components, anim, exact, trans32, space.masses)
+        Q = _float_numbers(base, space.components, anim, exact, trans32, space.masses, reference)
 
     b = G.Builder()
     attribute = b.integer_attribute if Q["base_q"].dtype.kind == "i" else b.float_attribute
@@ -144,18 +145,19 @@ def encode_quaternion_glb(space: ShapeSpace, weights, centroids=None, *, error_b
     }
     data = G.glb(doc, b, True)
     return data, GlbInfo(path=None, bytes=len(data), compact="quaternion", n_targets=K, sparse_targets=0,
-                         e_rms=Q["e_rms"], max_error=Q["max_error"], bits=bits)
+                         e_rms=Q["e_rms"], max_error=Q["max_error"], bits=bits, input_e_rms=Q["input_e_rms"])
 
 
 def write_quaternion_glb(path, space: ShapeSpace, weights, centroids=None, *, error_budget=None, extras=None,
-                         fps: float = 24.0) -> GlbInfo:
+                         fps: float = 24.0, reference=None) -> GlbInfo:
     """Write :func:`encode_quaternion_glb`'s file to ``path``, atomically."""
-    data, info = encode_quaternion_glb(space, weights, centroids, error_budget=error_budget, extras=extras, fps=fps)
+    data, info = encode_quaternion_glb(space, weights, centroids, error_budget=error_budget, extras=extras, fps=fps,
+                                       reference=reference)
     path = write_bytes_atomic(path, data)
     return GlbInfo(**{**info.__dict__, "path": Path(path)})
 
 
-def _float_numbers(base, u, anim, exact, translations, masses) -> dict:
+def _float_numbers(base, u, anim, exact, translations, masses, reference) -> dict:
     """The numbers of :func:`quantize_frames` stored as float32 (scales 1, an identity mesh node)."""
     base32, u32, w32 = G.to_float32(base), G.to_float32(u), G.to_float32(anim)
     predicted = base32[None].astype(float) + im_products(u32.astype(float), w32.astype(float))
@@ -164,7 +166,8 @@ def _float_numbers(base, u, anim, exact, translations, masses) -> dict:
     err = e_rms(exact, predicted, masses)
     return {"offset": np.zeros(3), "step": 1.0, "base_q": base32, "q": u32, "steps": np.ones(len(u)),
             "anim_local": w32, "weight_bits": 23, "e_rms": err, "within_budget": False,
-            "max_error": float(np.sqrt(((exact - predicted) ** 2).sum(axis=-1)).max())}
+            "max_error": float(np.sqrt(((exact - predicted) ** 2).sum(axis=-1)).max()),
+            "input_e_rms": None if reference is None else e_rms(reference, predicted, masses)}
 
 
 # --------------------------------------------------------------------------------------------

@@ -82,7 +82,9 @@ class GlbInfo:
     and the largest vertex error of the file's frames (as the file's numbers give them) against
     ``space.decode(weights, centroids)`` -- float32 rounding for the plain file, the quantization
     error for the compact ones; ``bits``: the largest integer magnitude's bits per stored vector
-    (None for float files).  ``path`` is None for a file encoded in memory.
+    (None for float files); ``input_e_rms``: E_RMS of the file's frames against the ``reference``
+    frames it was written with (the input sequence), else None.  ``path`` is None for a file
+    encoded in memory.
     """
 
     path: Path | None
@@ -93,6 +95,7 @@ class GlbInfo:
     e_rms: float
     max_error: float
     bits: list | None = None
+    input_e_rms: float | None = None
 
 
 # --------------------------------------------------------------------------------------------
@@ -167,7 +170,8 @@ def base_and_animation(space: ShapeSpace, w: np.ndarray, flat: np.ndarray):
     return space.decode(w[:1])[0], flat - base_weights[None], base_weights, "frame0_reconstruction"
 
 
-def quantize_frames(base, vectors, anim, exact, translations, masses, budget, reconstruct, compress, fold_steps=True):
+def quantize_frames(base, vectors, anim, exact, translations, masses, budget, reconstruct, compress, fold_steps=True,
+                    reference=None):
     """Quantize a base shape and the stored ``vectors`` (M, n, d) to ``budget``; see :mod:`qcore.glb`.
 
     ``anim`` (f, M) or (f, M, 4): each vector's real or quaternion weight per frame, in input
@@ -177,7 +181,7 @@ def quantize_frames(base, vectors, anim, exact, translations, masses, budget, re
     the weights stay in input units (the quaternion file's ``scales``).  The weights are
     EXPONENTIAL-filtered when ``compress`` (the four parts of a quaternion weight sharing one
     exponent).  ``within_budget`` says whether the measured error met the budget (16-bit
-    integers cannot hold an almost exact model).  Returns a dict:
+    integers cannot hold an almost exact model); ``input_e_rms`` the error against ``reference``.  Returns a dict:
     offset and step of the base (the mesh node's translation and scale), ``base_q``, ``q``,
     ``steps`` (input units per integer, per vector), ``anim_local`` (float32 as a reader decodes
     them), ``weight_bits``, ``e_rms`` and ``max_error`` of the file's frames against ``exact``.
@@ -215,11 +219,12 @@ def quantize_frames(base, vectors, anim, exact, translations, masses, budget, re
         target = target * 0.95 * budget / err
     return {"offset": offset, "step": s, "base_q": base_q, "q": q, "steps": steps.vectors, "anim_local": w_dec,
             "weight_bits": bits, "e_rms": err, "within_budget": budget is None or err <= budget,
-            "max_error": float(np.sqrt(((exact - predicted) ** 2).sum(axis=-1)).max())}
+            "max_error": float(np.sqrt(((exact - predicted) ** 2).sum(axis=-1)).max()),
+            "input_e_rms": None if reference is None else e_rms(reference, predicted, masses)}
 
 
 def encode_basis_glb(space: ShapeSpace, weights, centroids=None, *, compact=None, error_budget=None, extras=None,
-                     fps: float = 24.0) -> tuple[bytes, GlbInfo]:
+                     fps: float = 24.0, reference=None) -> tuple[bytes, GlbInfo]:
     """The GLB of ``space`` with the training ``weights`` (and pca/qpca ``centroids``), in memory.
 
     See the module docstring for the layout.  ``compact``: None (float32), ``"quantized"``
@@ -227,7 +232,8 @@ def encode_basis_glb(space: ShapeSpace, weights, centroids=None, *, compact=None
     weights EXPONENTIAL-filtered).  ``error_budget``: the E_RMS (6.1) that quantization may add
     against ``space.decode(weights, centroids)``; the integer widths follow from it (see
     :mod:`qcore.glb`); None: 16-bit integers.  ``extras``: more JSON values for
-    ``mesh.extras.qshape``; they may not replace the keys written here.
+    ``mesh.extras.qshape``; they may not replace the keys written here.  ``reference``: the input
+    frames (f, n, 3), to measure the file against them too (``GlbInfo.input_e_rms``).
     """
     w, c = check_file_args(space, weights, centroids, fps, extras)
     if compact not in COMPACT:
@@ -249,12 +255,12 @@ def encode_basis_glb(space: ShapeSpace, weights, centroids=None, *, compact=None
     quant_info, bits = None, None
     if quantized:
         Q = quantize_frames(base, T, anim, exact, trans32, space.masses, budget,
-                            lambda a, q: (a @ q.reshape(M, -1)).reshape(f, n, 3), compress)
+                            lambda a, q: (a @ q.reshape(M, -1)).reshape(f, n, 3), compress, reference=reference)
         # a model more exact than 16-bit integers can hold keeps float32 numbers (meshopt still applies)
         quantized = Q["within_budget"]
     if quantized:
         base_store, targets_store, anim32 = Q["base_q"], Q["q"], Q["anim_local"]
-        file_erms, max_error = Q["e_rms"], Q["max_error"]
+        file_erms, max_error, input_erms = Q["e_rms"], Q["max_error"], Q["input_e_rms"]
         peaks = np.abs(targets_store).reshape(M, -1).max(axis=1) if M else np.zeros(0)
         bits = [int(math.ceil(math.log2(p + 1))) + 1 if p > 0 else 0 for p in peaks]
     else:
@@ -264,6 +270,7 @@ def encode_basis_glb(space: ShapeSpace, weights, centroids=None, *, compact=None
             predicted = predicted + trans32.astype(float)[:, None, :]
         file_erms = e_rms(exact, predicted, space.masses)
         max_error = float(np.sqrt(((exact - predicted) ** 2).sum(axis=-1)).max())
+        input_erms = None if reference is None else e_rms(reference, predicted, space.masses)
         base_store, targets_store = base32, T32
 
     # ---- geometry
@@ -324,14 +331,14 @@ def encode_basis_glb(space: ShapeSpace, weights, centroids=None, *, compact=None
         doc["extensionsRequired"] = ["KHR_mesh_quantization"]
     data = G.glb(doc, b, compress)
     return data, GlbInfo(path=None, bytes=len(data), compact=compact, n_targets=M, sparse_targets=n_sparse,
-                         e_rms=file_erms, max_error=max_error, bits=bits)
+                         e_rms=file_erms, max_error=max_error, bits=bits, input_e_rms=input_erms)
 
 
 def write_basis_glb(path, space: ShapeSpace, weights, centroids=None, *, compact=None, error_budget=None,
-                    extras=None, fps: float = 24.0) -> GlbInfo:
+                    extras=None, fps: float = 24.0, reference=None) -> GlbInfo:
     """Write :func:`encode_basis_glb`'s file to ``path``, atomically; returns its :class:`GlbInfo`."""
     data, info = encode_basis_glb(space, weights, centroids, compact=compact, error_budget=error_budget,
-                                  extras=extras, fps=fps)
+                                  extras=extras, fps=fps, reference=reference)
     path = write_bytes_atomic(path, data)
     return GlbInfo(**{**info.__dict__, "path": Path(path)})
 
@@ -437,7 +444,7 @@ def _extras(space, f, fps, names, base_kind, base_weights, centroids, quant_info
             "center": space.center, "mass_weighted": space.masses is not None,
             "subtract_mean": space.mean is not None,
             "mean": "added into the base POSITION" if space.mean is not None else None,
-            "centroids": None if centroids is None else centroids.tolist(),
+            "centroids": None if centroids is None else "the root node's translation per frame (the animation, or the quaternion file's translations)",
             "note": "frame i = U w_i (+ mean) + centroid_i; the centroid is the node translation (4.21)",
         }
     qshape["quantization"] = quant_info

@@ -231,6 +231,22 @@ class ShapeSpace:
     def __repr__(self) -> str:
         return f"ShapeSpace(method={self.method!r}, n_components={self.n_components}, n_vertices={self.n_vertices})"
 
+    def truncated(self, n_components: int) -> "ShapeSpace":
+        """pca/qpca: the space of the first ``n_components`` components (nested, section 4.1.1)."""
+        if self.sparse:
+            raise ValueError(f"{self.method}'s components are not nested: refit with fewer components instead")
+        K = self.n_components
+        if isinstance(n_components, bool) or not isinstance(n_components, numbers.Integral) or \
+                not 1 <= n_components <= K:
+            raise ValueError(f"n_components must be a whole number in 1..{K}, got {n_components!r}")
+        k = int(n_components)
+        return ShapeSpace(self.method, self.components[:k], faces=self.faces, center=self.center, masses=self.masses,
+                          mean=self.mean,
+                          eigenvalues=None if self.eigenvalues is None else self.eigenvalues[:k],
+                          explained_variance_ratio=(None if self.explained_variance_ratio is None
+                                                    else self.explained_variance_ratio[:k]),
+                          params=self.params)
+
     # ------------------------------------------------------------------ validation
     def check_frames(self, vertices) -> np.ndarray:
         """Validate frames (frames, n, 3) of this mesh: finite, right vertex count."""

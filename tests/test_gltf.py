@@ -232,7 +232,7 @@ def test_extras_describe_the_file(method, glbs):
     else:
         assert q["base"]["kind"] == "frame0_reconstruction" and len(q["base"]["weights"]) == info.n_targets
         assert len(q["eigenvalues"]) == q["n_components"]
-        assert len(q["preprocessing"]["centroids"]) == q["n_frames"]
+        assert "translation" in q["preprocessing"]["centroids"]  # the node translation, not a second copy
         assert not any("sparse" in a for a in accessors)
     compact = glb_json(glbs[(method, "quantized")][0])
     assert compact["extensionsRequired"] == ["KHR_mesh_quantization"]

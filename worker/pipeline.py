@@ -11,7 +11,9 @@ and decodes new frames) and the figures ``error_curves.png``, ``variance.png`` o
 from __future__ import annotations
 
 import hashlib
+import math
 import time
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable, Optional
@@ -20,10 +22,11 @@ import numpy as np
 
 import qcore
 from qcore.evaluation import error_curve, error_curves, kfold_splits
-from qcore.gltf_write import write_basis_glb
+from qcore.atomic import write_bytes_atomic
 from qcore.io import MeshSequence
 from qcore.methods import QUATERNION_METHODS, SPARSE_METHODS, make_estimator
 from qcore.plots import write_plots
+from qcore.rate_distortion import choose_k, encode_forms, rate_distortion
 from qcore.shape_space import ShapeSpace
 
 from .artifacts import write_json_atomic, write_npy_atomic
@@ -35,7 +38,14 @@ Progress = Callable[[str, float, Optional[int]], None]
 
 @dataclass(frozen=True)
 class DecompositionSpec:
-    """What to compute: a method name, K or an energy fraction, folds, seed and method parameters."""
+    """What to compute: a method, how many components, folds, seed and method parameters.
+
+    The number of components is given one of four ways: ``n_components`` (K), ``energy`` (the
+    fewest components explaining this variance fraction, 4.6), ``target_error`` (the smallest K
+    whose held-out E_RMS, or training E_RMS without folds, is at most this, in input units) or
+    ``max_bytes`` (the largest K whose ``basis.compact.glb`` fits in this many bytes).  The last
+    two are chosen from the rate-distortion table of every K (pca/qpca, whose components nest).
+    """
 
     method: str
     n_components: Optional[int] = None
@@ -43,13 +53,45 @@ class DecompositionSpec:
     folds: Optional[int] = None
     seed: int = 0
     params: dict = field(default_factory=dict)
+    target_error: Optional[float] = None
+    max_bytes: Optional[int] = None
 
-    def estimator(self):
-        if (self.n_components is None) == (self.energy is None):
-            raise ValueError("give exactly one of n_components (K) and energy")
+    def check(self) -> None:
+        """The request's own consistency (ValueError naming the field); sizes are checked against the data later."""
+        given = [name for name in SIZE_FIELDS if getattr(self, name) is not None]
+        if len(given) != 1:
+            raise ValueError("give exactly one of n_components (K), energy, target_error and max_bytes"
+                             + (f", not {' and '.join(given)} together" if given else ""))
         if self.energy is not None and not 0.0 < float(self.energy) <= 1.0:
             raise ValueError(f"energy must be a fraction in (0, 1], got {self.energy}")
-        k = self.n_components if self.n_components is not None else float(self.energy)
+        if self.target_error is not None:
+            if isinstance(self.target_error, bool) or not (math.isfinite(float(self.target_error)) and self.target_error > 0):
+                raise ValueError(f"target_error must be a positive E_RMS in input units, got {self.target_error}")
+        if self.max_bytes is not None:
+            if isinstance(self.max_bytes, bool) or int(self.max_bytes) != self.max_bytes or self.max_bytes < 1:
+                raise ValueError(f"max_bytes must be a positive whole number of bytes, got {self.max_bytes}")
+        if self.chooses_k and self.method in SPARSE_METHODS:
+            raise ValueError(f"target_error and max_bytes choose K among nested components (pca, qpca); {self.method}'s "
+                             "components change with K, so give n_components")
+
+    @property
+    def chooses_k(self) -> bool:
+        return self.target_error is not None or self.max_bytes is not None
+
+    def k_max(self, n_frames: int) -> int:
+        """The K a target search fits: every component the frames (or a fold's training frames) allow."""
+        if self.folds is None:
+            return int(n_frames)
+        return min(len(train) for train, _ in kfold_splits(n_frames, self.folds, self.seed))
+
+    def estimator(self, n_frames: Optional[int] = None):
+        self.check()
+        if self.chooses_k:
+            if n_frames is None:
+                raise ValueError("target_error and max_bytes need the number of frames to choose K from")
+            k = self.k_max(n_frames)
+        else:
+            k = self.n_components if self.n_components is not None else float(self.energy)
         return make_estimator(self.method, k, self.estimator_params())
 
     def estimator_params(self) -> dict:
@@ -58,6 +100,10 @@ class DecompositionSpec:
         if self.method in SPARSE_METHODS:
             params.setdefault("random_state", self.seed)
         return params
+
+
+#: the four ways of giving the number of components; exactly one per request
+SIZE_FIELDS = ("n_components", "energy", "target_error", "max_bytes")
 
 
 def _jsonable(value):
@@ -93,18 +139,29 @@ def _cv_estimator(spec: DecompositionSpec, model):
     return make_estimator(spec.method, model.n_components_, spec.estimator_params())
 
 
+def _truncate_curves(curves: dict, k: int) -> dict:
+    out = dict(curves)
+    for key in ("components", "train_erms", "test_erms", "memory_floats"):
+        if out.get(key) is not None:
+            out[key] = out[key][:k]
+    return out
+
+
 def decompose(sequence: MeshSequence, spec: DecompositionSpec, out_dir, progress: Progress | None = None) -> dict:
     """Run ``spec`` on ``sequence``, write the artifacts into ``out_dir`` and return result.json's content."""
     report = progress or (lambda stage, fraction, iteration=None: None)
-    estimator = spec.estimator()
     v, faces = sequence.vertices, sequence.faces
+    estimator = spec.estimator(v.shape[0])
     check_folds(spec, v.shape[0])
     timings = {}
 
     sparse = spec.method in SPARSE_METHODS
     report("fit", 0.0, None)
     t0 = time.perf_counter()
-    model = estimator.fit(v, faces, progress=lambda stage, fraction, it=None: report(stage, 0.5 * fraction, it))
+    with warnings.catch_warnings():
+        if spec.chooses_k:  # K_max asks for every component; a rank-limited fit keeps what the data have
+            warnings.filterwarnings("ignore", message="the data have numerical rank", category=RuntimeWarning)
+        model = estimator.fit(v, faces, progress=lambda stage, fraction, it=None: report(stage, 0.5 * fraction, it))
     timings["fit_seconds"] = time.perf_counter() - t0
 
     eigenvalues = None
@@ -116,25 +173,51 @@ def decompose(sequence: MeshSequence, spec: DecompositionSpec, out_dir, progress
 
     report("evaluation", 0.5, None)
     t0 = time.perf_counter()
+    full_train = error_curve(model, v)  # the model's own training E_RMS at K = 1..K_max (what its files reproduce)
     if spec.folds is None:
         ks = np.arange(1, model.n_components_ + 1)
         curves = {
             "components": ks.tolist(),
-            "train_erms": error_curve(model, v).tolist(),
+            "train_erms": full_train.tolist(),
             "test_erms": None,
             "folds": None,
             "memory_floats": (ks * model.floats_per_vertex * v.shape[1]).tolist(),
         }
     else:
-        curves = error_curves(_cv_estimator(spec, model), v, faces, folds=spec.folds, seed=spec.seed,
-                              progress=lambda stage, fraction, fold=None: report(stage, 0.5 + 0.45 * fraction, fold))
+        with warnings.catch_warnings():
+            if spec.chooses_k:
+                warnings.filterwarnings("ignore", message="the data have numerical rank", category=RuntimeWarning)
+            curves = error_curves(_cv_estimator(spec, model), v, faces, folds=spec.folds, seed=spec.seed,
+                                  progress=lambda stage, fraction, fold=None: report(stage, 0.5 + 0.35 * fraction, fold))
     timings["evaluation_seconds"] = time.perf_counter() - t0
+
+    report("rate_distortion", 0.85, None)
+    t0 = time.perf_counter()
+    digest = sequence_digest(sequence)
+    extras = {"input_sha256": digest}
+    space = ShapeSpace.from_model(spec.method, model, faces=faces)
+    centroids = None if sparse else model.centroids_
+    test = curves["test_erms"]
+    if test is not None and len(test) < model.n_components_:  # a fold kept fewer components: its last value on
+        test = test + [test[-1]] * (model.n_components_ - len(test))
+    table, files = rate_distortion(space, v, model.weights_, centroids, full_train, test, extras=extras)
+    timings["rate_distortion_seconds"] = time.perf_counter() - t0
+    selection = None
+    weights = model.weights_
+    if spec.chooses_k:
+        k, rule = choose_k(table, spec.target_error, spec.max_bytes)
+        selection = {"rule": rule, "target_error": spec.target_error, "max_bytes": spec.max_bytes,
+                     "k_max": int(model.n_components_), "components": int(k)}
+        if k < space.n_components:
+            space, weights = space.truncated(k), weights[:, :k]
+            curves = _truncate_curves(curves, k)
+            files = encode_forms(space, weights, centroids, full_train[k - 1], vertices=v, extras=extras)
 
     report("writing", 0.95, None)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
-    write_npy_atomic(out / "weights.npy", model.weights_.astype(np.float32))
+    write_npy_atomic(out / "weights.npy", weights.astype(np.float32))
     if not sparse:  # the training frames' centroids, so that decoding weights.npy puts them back in place
         write_npy_atomic(out / "centroids.npy", model.centroids_.astype(np.float32))
     params = {k: _jsonable(val) for k, val in model.get_params().items() if k != "n_components"}
@@ -144,23 +227,25 @@ def decompose(sequence: MeshSequence, spec: DecompositionSpec, out_dir, progress
         "n_vertices": int(v.shape[1]),
         "n_frames": int(v.shape[0]),
         "n_faces": int(faces.shape[0]),
-        "n_components": int(model.n_components_),
+        "n_components": int(space.n_components),
         "params": params,
-        "request": {"n_components": spec.n_components, "energy": spec.energy, "folds": spec.folds, "seed": spec.seed},
+        "request": {"n_components": spec.n_components, "energy": spec.energy, "target_error": spec.target_error,
+                    "max_bytes": spec.max_bytes, "folds": spec.folds, "seed": spec.seed},
+        "selection": selection,
         "error_curves": curves,
-        "input_sha256": sequence_digest(sequence),
+        "rate_distortion": table,
+        "input_sha256": digest,
         "qshape_version": qcore.__version__,
     }
-    space = ShapeSpace.from_model(spec.method, model, faces=faces)
     space.save(out / "model.npz")
     result["compression"] = space.compression(int(v.shape[0]))
-    centroids = None if sparse else model.centroids_
-    glbs = {}
-    for name, compact in (("basis.glb", None), ("basis.compact.glb", "quantized")):
-        info = write_basis_glb(out / name, space, model.weights_, centroids, compact=compact,
-                               extras={"input_sha256": result["input_sha256"]})
-        glbs[name] = {"bytes": info.bytes, "e_rms": info.e_rms, "compact": compact}
-    result["artifacts"] = glbs
+    artifacts = {}
+    for name, (data, info, seconds) in files.items():
+        write_bytes_atomic(out / name, data)
+        artifacts[name] = {"bytes": info.bytes, "e_rms": info.e_rms, "input_e_rms": info.input_e_rms,
+                           "compact": info.compact, "bits": info.bits}
+        timings[f"encode_seconds.{name}"] = seconds
+    result["artifacts"] = artifacts
     if sparse:
         result["e_sparsity"] = model.e_sparsity()
         result["laplacian_weight"] = model.laplacian_weight_

@@ -1,0 +1,120 @@
+"""Rate against distortion: what each shippable form of a shape space costs at each K, and its error.
+
+A pipeline downloads a basis to compress an animation at run time, so the numbers it chooses by
+are the bytes of the files it would ship and the E_RMS (6.1) they reproduce.  For K = 1..K_max of
+a pca/qpca model (whose components are nested, so the model at K is the first K components) and
+for the one fitted K of a sparse model, :func:`rate_distortion` encodes every form and reports
+
+* ``native``: the float32 basis, weights and what decoding needs (:meth:`ShapeSpace.compression`),
+* ``glb``: ``basis.glb``, float32 morph targets,
+* ``compact_glb``: ``basis.compact.glb``, quantized to the model's own error and meshopt-compressed,
+* ``quaternion_glb``: ``basis.quaternion.glb`` (quaternion methods), 4 n numbers per component,
+
+with the exact byte count of each encoded file, and (``file_erms``) the E_RMS of each quantized
+file's frames, as its numbers give them, against the input frames.  The quantization of a file at K may add ``QUANTIZATION_SHARE`` of the
+model's own training E_RMS at K: quantization noise is nearly orthogonal to the model's residual,
+so the file's error is about ``sqrt(1 + 0.4²) = 1.08`` times the model's, inside the 1.1 promised.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from .gltf_quaternion import encode_quaternion_glb
+from .gltf_write import encode_basis_glb
+from .shape_space import ShapeSpace
+
+__all__ = ["QUANTIZATION_SHARE", "rate_distortion", "encode_forms", "error_budget", "choose_k"]
+
+#: the E_RMS a quantized file may add, as a fraction of the model's own training E_RMS
+QUANTIZATION_SHARE = 0.4
+
+
+def error_budget(model_erms: float) -> float:
+    """The quantization budget of a file whose model reproduces its frames with ``model_erms``."""
+    return QUANTIZATION_SHARE * float(model_erms)
+
+
+def encode_forms(space: ShapeSpace, weights, centroids, model_erms: float, vertices=None, extras=None) -> dict:
+    """Every shippable file of ``space``: name -> (bytes, GlbInfo, seconds to encode); ``vertices``
+    (the input frames) to measure the files against."""
+    budget = error_budget(model_erms)
+    encoders = {"basis.glb": lambda: encode_basis_glb(space, weights, centroids, extras=extras, reference=vertices),
+                "basis.compact.glb": lambda: encode_basis_glb(space, weights, centroids, compact="meshopt",
+                                                              error_budget=budget, extras=extras, reference=vertices)}
+    if space.quaternion:
+        encoders["basis.quaternion.glb"] = lambda: encode_quaternion_glb(space, weights, centroids, error_budget=budget,
+                                                                         extras=extras, reference=vertices)
+    out = {}
+    for name, encode in encoders.items():
+        t0 = time.perf_counter()
+        data, info = encode()
+        out[name] = (data, info, time.perf_counter() - t0)
+    return out
+
+
+def _entry(space, weights, train, test, files) -> dict:
+    def of(name, field):
+        return getattr(files[name][1], field) if name in files else None
+
+    return {
+        "components": space.n_components, "train_erms": float(train), "test_erms": None if test is None else float(test),
+        "bytes": {"native": int(space.compression(len(weights))["basis"]["bytes"]), "glb": of("basis.glb", "bytes"),
+                  "compact_glb": of("basis.compact.glb", "bytes"), "quaternion_glb": of("basis.quaternion.glb", "bytes")},
+        "file_erms": {"compact_glb": of("basis.compact.glb", "input_e_rms"),
+                      "quaternion_glb": of("basis.quaternion.glb", "input_e_rms")},
+    }
+
+
+def rate_distortion(space: ShapeSpace, vertices, weights, centroids, train_erms, test_erms=None, *, keep=None,
+                    extras=None) -> tuple[list, dict]:
+    """The rate-distortion table of ``space`` and the encoded files at K = ``keep``.
+
+    ``train_erms[K-1]`` is the model's training E_RMS at K (and ``test_erms`` the held-out one, or
+    None); for a sparse ``space`` only its own K is encoded.  Returns (entries, files) where
+    ``files`` maps each form's name to (bytes, GlbInfo) at K = ``keep`` (default the largest).
+    """
+    v = np.asarray(vertices, dtype=float)
+    K_max = space.n_components
+    keep = K_max if keep is None else int(keep)
+    ks = [K_max] if space.sparse else range(1, K_max + 1)
+    entries, kept = [], {}
+    for K in ks:
+        sub = space if K == K_max else space.truncated(K)
+        w = weights[:, :K]
+        files = encode_forms(sub, w, centroids, train_erms[K - 1], vertices=v, extras=extras)
+        entries.append(_entry(sub, w, train_erms[K - 1], None if test_erms is None else test_erms[K - 1], files))
+        if K == keep:
+            kept = files
+    return entries, kept
+
+
+def choose_k(entries: list, target_error=None, max_bytes=None) -> tuple[int, str]:
+    """The K a target asks for, and the rule that chose it (a sentence for ``result.json``).
+
+    ``target_error``: the smallest K whose held-out E_RMS (training E_RMS without folds) is at
+    most the target; ``max_bytes``: the largest K whose ``basis.compact.glb`` fits.  ValueError
+    says what the data allows when no K meets the target.
+    """
+    if (target_error is None) == (max_bytes is None):
+        raise ValueError("give exactly one of target_error and max_bytes")
+    if target_error is not None:
+        held_out = entries[0]["test_erms"] is not None
+        key = "test_erms" if held_out else "train_erms"
+        for e in entries:
+            if e[key] <= target_error:
+                return e["components"], (f"the smallest K whose {'held-out' if held_out else 'training'} E_RMS "
+                                         f"{e[key]:.6g} <= target_error {target_error:.6g}")
+        best = min(entries, key=lambda e: e[key])
+        raise ValueError(f"target_error = {target_error:.6g} is below the best the data allows: "
+                         f"{'held-out' if held_out else 'training'} E_RMS {best[key]:.6g} at K = {best['components']} "
+                         f"(of K = 1..{entries[-1]['components']})")
+    fitting = [e for e in entries if e["bytes"]["compact_glb"] <= max_bytes]
+    if not fitting:
+        smallest = min(e["bytes"]["compact_glb"] for e in entries)
+        raise ValueError(f"max_bytes = {max_bytes} is too small: the smallest basis.compact.glb this data allows "
+                         f"is {smallest} bytes (K = 1)")
+    e = max(fitting, key=lambda e: e["components"])
+    return e["components"], f"the largest K whose basis.compact.glb ({e['bytes']['compact_glb']} bytes) <= max_bytes {max_bytes}"
