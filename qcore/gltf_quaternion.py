@@ -43,7 +43,7 @@ import numpy as np
 from . import glb as G
 from .atomic import write_bytes_atomic
 from .gltf_write import (GlbInfo, _extras, _version, base_and_animation, budget_of, check_file_args,
-                         quantize_frames, write_indices)
+                         frame_errors, quantize_frames, write_indices)
 from .metrics import e_rms
 from .shape_space import ShapeSpace
 
@@ -69,12 +69,13 @@ def im_products(u: np.ndarray, w: np.ndarray) -> np.ndarray:
 
 
 def encode_quaternion_glb(space: ShapeSpace, weights, centroids=None, *, error_budget=None, extras=None,
-                          fps: float = 24.0, reference=None) -> tuple[bytes, GlbInfo]:
+                          fps: float = 24.0, reference=None, exact=None) -> tuple[bytes, GlbInfo]:
     """The ``basis.quaternion.glb`` of a quaternion ``space`` and its training ``weights``, in memory.
 
     ``error_budget``: the E_RMS (6.1) the file may add to ``space.decode(weights, centroids)``
     (None: 16-bit integers).  ``extras``: more JSON values for ``mesh.extras.qshape``;
-    ``reference``: the input frames, to measure the file against them (``GlbInfo.input_e_rms``).
+    ``reference``: the input frames, to measure the file against them (``GlbInfo.input_e_rms``);
+    ``exact``: ``space.decode(weights, centroids)`` when the caller already has it.
     """
     w, c = check_file_args(space, weights, centroids, fps, extras)
     if not space.quaternion:
@@ -82,7 +83,7 @@ def encode_quaternion_glb(space: ShapeSpace, weights, centroids=None, *, error_b
     budget = budget_of(error_budget)
     f, n, K = len(w), space.n_vertices, space.n_components
     flat = w.reshape(f, 4 * K)
-    exact = space.decode(w, c)
+    exact = space.decode(w, c) if exact is None else exact
     base, anim, base_weights, base_kind = base_and_animation(space, w, flat)
     anim = anim.reshape(f, K, 4)
     trans32 = None if c is None else G.to_float32(c)
@@ -163,10 +164,9 @@ def _float_numbers(base, u, anim, exact, translations, masses, reference) -> dic
     predicted = base32[None].astype(float) + im_products(u32.astype(float), w32.astype(float))
     if translations is not None:
         predicted = predicted + translations.astype(float)[:, None, :]
-    err = e_rms(exact, predicted, masses)
+    err, max_error = frame_errors(exact, predicted, masses)
     return {"offset": np.zeros(3), "step": 1.0, "base_q": base32, "q": u32, "steps": np.ones(len(u)),
-            "anim_local": w32, "weight_bits": 23, "e_rms": err, "within_budget": False,
-            "max_error": float(np.sqrt(((exact - predicted) ** 2).sum(axis=-1)).max()),
+            "anim_local": w32, "weight_bits": 23, "e_rms": err, "within_budget": False, "max_error": max_error,
             "input_e_rms": None if reference is None else e_rms(reference, predicted, masses)}
 
 

@@ -170,6 +170,14 @@ def base_and_animation(space: ShapeSpace, w: np.ndarray, flat: np.ndarray):
     return space.decode(w[:1])[0], flat - base_weights[None], base_weights, "frame0_reconstruction"
 
 
+def frame_errors(exact, predicted, masses) -> tuple[float, float]:
+    """E_RMS (6.1) of a file's frames against the exact ones, and the largest vertex error."""
+    d = exact - predicted
+    d2 = np.einsum("fvc,fvc->fv", d, d)
+    total = d2.sum() if masses is None else float((d2 @ masses).sum()) / float(np.mean(masses))
+    return float(np.sqrt(total / d2.size)), float(np.sqrt(d2.max()))
+
+
 def quantize_frames(base, vectors, anim, exact, translations, masses, budget, reconstruct, compress, fold_steps=True,
                     reference=None):
     """Quantize a base shape and the stored ``vectors`` (M, n, d) to ``budget``; see :mod:`qcore.glb`.
@@ -191,40 +199,40 @@ def quantize_frames(base, vectors, anim, exact, translations, masses, budget, re
     lo, hi = base.min(axis=0), base.max(axis=0)
     offset = (lo + hi) / 2
     half = float(((hi - lo) / 2).max())
-    amp = np.abs(vectors).reshape(M, -1).max(axis=1) if M else np.zeros(0)
+    squares = (vectors ** 2).reshape(M, -1)
+    amp = np.sqrt(squares.max(axis=1)) if M else np.zeros(0)
     parts = anim.reshape(len(anim), M, -1)
     rms = np.sqrt(np.mean(np.sum(parts ** 2, axis=-1), axis=0)) if M else np.zeros(0)  # RMS of |w| per vector
     width = parts.shape[-1]
-    signal = float(np.sqrt(np.sum(rms ** 2 * (vectors ** 2).reshape(M, -1).mean(axis=1) * vectors.shape[-1]))) if M else 0.0
-    target = budget
+    signal = float(np.sqrt(np.sum(rms ** 2 * squares.mean(axis=1) * vectors.shape[-1]))) if M else 0.0
+    target = None if budget is None else 0.97 * budget  # the noise model is good to a few per cent
     for _ in range(4):
         steps = G.choose_steps(half, amp, rms, target)
         s = steps.base
-        base_q = np.rint((base - offset) / s).astype(np.int64)
-        q = np.rint(vectors / steps.vectors[:, None, None]).astype(np.int64)
+        base_q = np.rint((base - offset) / s)
+        q = np.rint(vectors / steps.vectors[:, None, None])  # integers, kept as floats for the GEMM
         bits = G.weight_bits(signal / s, None if budget is None else target / s)
         ratio = steps.vectors / s
         w_acc = parts * ratio[None, :, None] if fold_steps else parts
         _, w_dec = (G.exp_filter(w_acc.reshape(-1, width), bits, "Separate" if width == 1 else "SharedVector")
                     if compress and bits < 23 and w_acc.size else (None, G.to_float32(w_acc)))
         w_dec = w_dec.reshape(anim.shape)
-        local = base_q[None].astype(float) + reconstruct(w_dec.astype(float),
-                                                         q if fold_steps else q * ratio[:, None, None])
-        predicted = offset[None, None] + s * local
-        if translations is not None:
-            predicted = predicted + translations.astype(float)[:, None, :]
-        err = e_rms(exact, predicted, masses)
+        predicted = reconstruct(w_dec.astype(float), q if fold_steps else q * ratio[:, None, None])
+        predicted += base_q[None]  # in place: the frames are the largest arrays here
+        predicted *= s
+        predicted += offset[None, None] if translations is None else (offset[None] + translations)[:, None, :]
+        err, max_error = frame_errors(exact, predicted, masses)
         if budget is None or err <= budget or err == 0:
             break
         target = target * 0.95 * budget / err
-    return {"offset": offset, "step": s, "base_q": base_q, "q": q, "steps": steps.vectors, "anim_local": w_dec,
-            "weight_bits": bits, "e_rms": err, "within_budget": budget is None or err <= budget,
-            "max_error": float(np.sqrt(((exact - predicted) ** 2).sum(axis=-1)).max()),
+    return {"offset": offset, "step": s, "base_q": base_q.astype(np.int64), "q": q.astype(np.int64),
+            "steps": steps.vectors, "anim_local": w_dec,
+            "weight_bits": bits, "e_rms": err, "within_budget": budget is None or err <= budget, "max_error": max_error,
             "input_e_rms": None if reference is None else e_rms(reference, predicted, masses)}
 
 
 def encode_basis_glb(space: ShapeSpace, weights, centroids=None, *, compact=None, error_budget=None, extras=None,
-                     fps: float = 24.0, reference=None) -> tuple[bytes, GlbInfo]:
+                     fps: float = 24.0, reference=None, exact=None) -> tuple[bytes, GlbInfo]:
     """The GLB of ``space`` with the training ``weights`` (and pca/qpca ``centroids``), in memory.
 
     See the module docstring for the layout.  ``compact``: None (float32), ``"quantized"``
@@ -233,7 +241,8 @@ def encode_basis_glb(space: ShapeSpace, weights, centroids=None, *, compact=None
     against ``space.decode(weights, centroids)``; the integer widths follow from it (see
     :mod:`qcore.glb`); None: 16-bit integers.  ``extras``: more JSON values for
     ``mesh.extras.qshape``; they may not replace the keys written here.  ``reference``: the input
-    frames (f, n, 3), to measure the file against them too (``GlbInfo.input_e_rms``).
+    frames (f, n, 3), to measure the file against them too (``GlbInfo.input_e_rms``); ``exact``:
+    ``space.decode(weights, centroids)`` when the caller already has it.
     """
     w, c = check_file_args(space, weights, centroids, fps, extras)
     if compact not in COMPACT:
@@ -245,7 +254,7 @@ def encode_basis_glb(space: ShapeSpace, weights, centroids=None, *, compact=None
     T, names = basis_targets(space)
     M = len(T)
     flat = w.reshape(f, M)
-    exact = space.decode(w, c)
+    exact = space.decode(w, c) if exact is None else exact
     base, anim, base_weights, base_kind = base_and_animation(space, w, flat)
     trans32 = None if c is None else G.to_float32(c)
 
@@ -268,8 +277,7 @@ def encode_basis_glb(space: ShapeSpace, weights, centroids=None, *, compact=None
         predicted = base32[None].astype(float) + (anim32.astype(float) @ T32.reshape(M, -1).astype(float)).reshape(f, n, 3)
         if trans32 is not None:
             predicted = predicted + trans32.astype(float)[:, None, :]
-        file_erms = e_rms(exact, predicted, space.masses)
-        max_error = float(np.sqrt(((exact - predicted) ** 2).sum(axis=-1)).max())
+        file_erms, max_error = frame_errors(exact, predicted, space.masses)
         input_erms = None if reference is None else e_rms(reference, predicted, space.masses)
         base_store, targets_store = base32, T32
 
@@ -377,15 +385,18 @@ def _write_targets(b: G.Builder, space: ShapeSpace, T: np.ndarray, quantized: bo
     for k in range(space.n_components):
         block = T[q * k: q * (k + 1)]  # the q targets of component k
         kind, dtype, size = G.integer_type(block) if quantized else (G.FLOAT, "<f4", 4)
-        moved = np.flatnonzero(np.any(block != 0, axis=(0, 2)))
-        if moved.size == 0:
+        if not block.any():
             for _ in range(q):  # no bufferView: all zeros
                 out.append(b.accessor(componentType=kind, count=n, type="VEC3", min=[0] * 3 if quantized else [0.0] * 3,
                                       max=[0] * 3 if quantized else [0.0] * 3))
             continue
+        if not space.sparse:
+            out.extend(b.integer_attribute(t) if quantized else b.float_attribute(t) for t in block)
+            continue
+        moved = np.flatnonzero(np.any(block != 0, axis=(0, 2)))
         dense_row = -(-3 * size // 4) * 4
         sparse_cost = moved.size * ((2 if small else 4) + q * 3 * size)
-        if not (space.sparse and sparse_cost < q * n * dense_row):
+        if sparse_cost >= q * n * dense_row:
             out.extend(b.integer_attribute(t) if quantized else b.float_attribute(t) for t in block)
             continue
         idx = moved.astype("<u2" if small else "<u4")

@@ -41,12 +41,13 @@ def encode_forms(space: ShapeSpace, weights, centroids, model_erms: float, verti
     """Every shippable file of ``space``: name -> (bytes, GlbInfo, seconds to encode); ``vertices``
     (the input frames) to measure the files against."""
     budget = error_budget(model_erms)
-    encoders = {"basis.glb": lambda: encode_basis_glb(space, weights, centroids, extras=extras, reference=vertices),
+    shared = {"extras": extras, "reference": vertices, "exact": space.decode(weights, centroids)}
+    encoders = {"basis.glb": lambda: encode_basis_glb(space, weights, centroids, **shared),
                 "basis.compact.glb": lambda: encode_basis_glb(space, weights, centroids, compact="meshopt",
-                                                              error_budget=budget, extras=extras, reference=vertices)}
+                                                              error_budget=budget, **shared)}
     if space.quaternion:
         encoders["basis.quaternion.glb"] = lambda: encode_quaternion_glb(space, weights, centroids, error_budget=budget,
-                                                                         extras=extras, reference=vertices)
+                                                                         **shared)
     out = {}
     for name, encode in encoders.items():
         t0 = time.perf_counter()

@@ -48,6 +48,7 @@ def _checked(kind, accept, message: str):
 
 _fraction = _checked(float, lambda v: 0.0 < v <= 1.0, "--energy takes a fraction in (0, 1]")
 _positive_int = _checked(int, lambda v: v >= 1, "expected a positive integer")
+_positive_error = _checked(float, lambda v: 0.0 < v < float("inf"), "--target-error takes a positive E_RMS")
 
 
 def _word_or(kind, words: tuple[str, ...], message: str):
@@ -81,6 +82,11 @@ def _method_options(p) -> None:
     size = p.add_mutually_exclusive_group(required=True)
     size.add_argument("-k", "--components", type=_positive_int, dest="n_components", help="number of components K")
     size.add_argument("--energy", type=_fraction, help="keep the fewest components explaining this variance fraction (4.6)")
+    size.add_argument("--target-error", type=_positive_error, dest="target_error", metavar="E",
+                      help="pca/qpca: the smallest K whose held-out E_RMS (training E_RMS without --folds) is <= E, "
+                           "in input units")
+    size.add_argument("--max-bytes", type=_positive_int, dest="max_bytes", metavar="B",
+                      help="pca/qpca: the largest K whose basis.compact.glb fits in B bytes")
     p.add_argument("--folds", type=_positive_int, help="k-fold cross-validation for the test error curve")
     p.add_argument("--seed", type=int, default=0, help="seed for the fold shuffling and random initializations")
     p.add_argument("--mass", nargs="?", const="median", type=_mass_value, default=None, metavar="SAMPLE",
@@ -191,15 +197,19 @@ def build_parser() -> argparse.ArgumentParser:
     enc.add_argument("--out", metavar="WEIGHTS", help="write the weights: .npy (weights; pca/qpca centroids beside it as "
                                                       "NAME.centroids.npy) or .npz (arrays 'weights' and 'centroids'), float32")
 
-    dco = sub.add_parser("decode", parents=[client], usage="%(prog)s (JOB WEIGHTS | --model MODEL.npz WEIGHTS) --out FRAMES ...",
+    dco = sub.add_parser("decode", parents=[client],
+                         usage="%(prog)s (JOB WEIGHTS | --model MODEL.npz WEIGHTS | --model basis.quaternion.glb [WEIGHTS]) "
+                               "--out FRAMES ...",
                          help="frames from weights with a job's shape space (.npz or animated .glb)",
                          description="Turn weights back into frames of a job's mesh: on the server (JOB WEIGHTS) or locally "
                                      "(--model MODEL.npz WEIGHTS). The output's suffix picks the format: .npz (vertices, faces) "
-                                     "or .glb (morph targets animated by the weights). Prints a JSON summary with the "
-                                     "compression ratio.")
-    dco.add_argument("inputs", nargs="+", metavar="[JOB] WEIGHTS",
+                                     "or .glb (morph targets animated by the weights). With --model basis.quaternion.glb "
+                                     "the quaternion file is decoded itself (its own frames, or WEIGHTS) into an .npz. "
+                                     "Prints a JSON summary with the compression ratio.")
+    dco.add_argument("inputs", nargs="*", metavar="[JOB] WEIGHTS",
                      help="job id (without --model) and weights: .npy (frames, K) or (frames, K, 4), or an .npz from encode")
-    dco.add_argument("--model", metavar="MODEL.npz", help="decode locally with this shape space (a job's model.npz)")
+    dco.add_argument("--model", metavar="MODEL", help="decode locally with this shape space: a job's model.npz, or its "
+                                                      "basis.quaternion.glb (QSHAPE_quaternion_basis)")
     dco.add_argument("--centroids", metavar="C.npy", help="pca/qpca: per-frame centroids (frames, 3) (default: WEIGHTS' "
                                                           "NAME.centroids.npy if present; without: frames centred at the origin)")
     dco.add_argument("--out", required=True, metavar="FRAMES", help="output: .npz or .glb")
@@ -353,8 +363,11 @@ def _decompose(args) -> int:
 
     own, top = _method_params(args)
     params = {**own, **top}
-    spec = DecompositionSpec(args.method, n_components=args.n_components, energy=args.energy, folds=args.folds, seed=args.seed, params=params)
-    spec.estimator()  # validate parameters before reading the input
+    spec = DecompositionSpec(args.method, n_components=args.n_components, energy=args.energy, folds=args.folds,
+                             seed=args.seed, params=params, target_error=args.target_error, max_bytes=args.max_bytes)
+    spec.check()
+    if not spec.chooses_k:
+        spec.estimator()  # validate parameters before reading the input
     sequence = load_sequence(args.input)
     result = decompose(sequence, spec, args.out)
     if not args.quiet:
@@ -367,6 +380,8 @@ def _decompose(args) -> int:
             "train_erms": curves["train_erms"][-1],
             "test_erms": None if curves["test_erms"] is None else curves["test_erms"][-1],
             "fit_seconds": round(result["timings"]["fit_seconds"], 4),
+            "bytes": {name: a["bytes"] for name, a in result["artifacts"].items()},
+            "selection": None if result["selection"] is None else result["selection"]["rule"],
             "out": str(args.out),
         }
         print(json.dumps(summary))

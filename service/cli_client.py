@@ -71,9 +71,10 @@ def _size(job: dict) -> str:
     spec = job.get("spec") or {}
     if job.get("n_components"):
         return f"K={job['n_components']}"
-    if spec.get("n_components"):
-        return f"K={spec['n_components']}"
-    return f"energy={spec.get('energy')}"
+    for key in ("n_components", "energy", "target_error", "max_bytes"):
+        if spec.get(key) is not None:
+            return f"K={spec[key]}" if key == "n_components" else f"{key}={spec[key]}"
+    return "K=?"
 
 
 def _follow(qs: QShapeClient, job: dict, args) -> int:
@@ -117,7 +118,8 @@ def submit(args) -> int:
             _say(args, f"uploaded {dataset}: {_describe_dataset(d)}")
             dataset = d["id"]
         job = qs.submit(dataset, args.method, n_components=args.n_components, energy=args.energy, folds=args.folds,
-                        seed=args.seed, mass=top.get("mass"), center=top.get("center", "centroid"), params=own)
+                        seed=args.seed, mass=top.get("mass"), center=top.get("center", "centroid"), params=own,
+                        target_error=args.target_error, max_bytes=args.max_bytes)
         _say(args, f"job {job['id']} {job['state']} ({args.method}, {_size(job)}, dataset {dataset})")
         if not args.wait:
             _print_json(job) if args.json else print(job["id"])
@@ -278,7 +280,38 @@ def _read_weights(path: str, centroids_path: str | None) -> tuple[np.ndarray, np
     return weights, centroids, source
 
 
+def _decode_quaternion_file(args) -> int:
+    """`qshape decode --model basis.quaternion.glb [WEIGHTS] --out frames.npz`: the file's own decoder."""
+    from qcore.atomic import write_bytes_atomic
+    from qcore.gltf_quaternion import decode_quaternion_frames, read_quaternion_basis
+
+    out = Path(args.out)
+    if out.suffix.lower() != ".npz":
+        raise ValueError(f"{out}: decoding basis.quaternion.glb writes frames as .npz (vertices, faces)")
+    if len(args.inputs) > 1:
+        raise ValueError("with --model basis.quaternion.glb give at most WEIGHTS (default: the file's own frames)")
+    qf = read_quaternion_basis(args.model)
+    weights = centroids = None
+    if args.inputs:
+        weights, centroids, source = _read_weights(args.inputs[0], args.centroids)
+        if source is not None and args.centroids is None:
+            print(f"qshape: using the centroids in {source}", file=sys.stderr)
+    frames = decode_quaternion_frames(qf, weights, centroids)
+    buf = io.BytesIO()
+    arrays = {"vertices": frames.astype(np.float32)}
+    if qf.faces is not None:
+        arrays["faces"] = qf.faces.astype(np.int32)
+    np.savez(buf, **arrays)
+    write_bytes_atomic(out, buf.getvalue())
+    print(json.dumps({"model": str(args.model), "n_frames": int(frames.shape[0]), "n_vertices": int(frames.shape[1]),
+                      "n_components": int(qf.components.shape[0]), "weights": "the file's" if weights is None else
+                      str(args.inputs[0]), "format": "npz", "out": str(out)}))
+    return 0
+
+
 def decode(args) -> int:
+    if args.model is not None and Path(args.model).suffix.lower() in (".glb", ".gltf"):
+        return _decode_quaternion_file(args)
     job, weights_path = _split(args, "WEIGHTS")
     out = Path(args.out)
     fmt = out.suffix.lower().lstrip(".")

@@ -270,10 +270,13 @@ class QShapeClient:
     # ------------------------------------------------------------------ jobs
     def submit(self, dataset_id: str, method: str, *, n_components: Optional[int] = None, energy: Optional[float] = None,
                folds: Optional[int] = None, seed: int = 0, mass=None, center: str = "centroid",
-               params: Optional[dict] = None) -> dict:
-        """POST /v1/jobs; returns the job (state ``queued``)."""
+               params: Optional[dict] = None, target_error: Optional[float] = None,
+               max_bytes: Optional[int] = None) -> dict:
+        """POST /v1/jobs; returns the job (state ``queued``).  Give one of n_components, energy,
+        target_error and max_bytes."""
         body = {"dataset_id": dataset_id, "method": method, "seed": seed, "center": center, "params": params or {}}
-        for key, value in (("n_components", n_components), ("energy", energy), ("folds", folds), ("mass", mass)):
+        for key, value in (("n_components", n_components), ("energy", energy), ("target_error", target_error),
+                           ("max_bytes", max_bytes), ("folds", folds), ("mass", mass)):
             if value is not None:
                 body[key] = value
         return self._json("POST", "/v1/jobs", json=body)

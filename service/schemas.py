@@ -124,8 +124,14 @@ MassSample = Annotated[
 
 class JobCreateBase(Strict):
     dataset_id: str = Field(..., max_length=40, description="id of an uploaded dataset")
-    n_components: Optional[int] = Field(None, ge=1, le=1_000_000, description="number of components K (or give energy)")
+    n_components: Optional[int] = Field(None, ge=1, le=1_000_000,
+                                        description="number of components K (or give energy, target_error or max_bytes)")
     energy: Optional[Finite] = Field(None, gt=0, le=1, description="keep the fewest components explaining this variance fraction (4.6)")
+    target_error: Optional[Finite] = Field(
+        None, gt=0, description="pca/qpca: choose the smallest K whose held-out E_RMS (training E_RMS without folds) is at most "
+                                "this, in the dataset's units; give one of n_components, energy, target_error and max_bytes")
+    max_bytes: Optional[int] = Field(None, ge=1, le=10**12,
+                                     description="pca/qpca: choose the largest K whose basis.compact.glb fits in this many bytes")
     folds: Optional[int] = Field(None, ge=2, le=1_000_000, description="k-fold cross-validation for the test error curve (2..frames)")
     seed: int = Field(0, ge=0, le=2**63 - 1, description="seed of the fold shuffling and of random initializations")
     mass: MassSample = Field(
@@ -169,7 +175,8 @@ class JobOut(BaseModel):
     error: Optional[str] = None
     timings: Timings
     attempts: int = Field(..., description="how many times a worker started this job")
-    spec: dict[str, Any] = Field(..., description="what runs: method, n_components or energy, folds, seed, params")
+    spec: dict[str, Any] = Field(..., description="what runs: method, n_components, energy, target_error or max_bytes, folds, "
+                                                  "seed, params")
     n_components: Optional[int] = Field(None, description="components kept (known once succeeded)")
     artifacts: list[str] = Field(default_factory=list, description="artifact names, once succeeded")
 

@@ -12,7 +12,7 @@ from starlette.concurrency import run_in_threadpool
 
 from qcore.methods import SPARSE_METHODS, method_parameters
 from qcore.shape_space import ShapeSpace
-from worker.pipeline import DecompositionSpec, check_folds
+from worker.pipeline import SIZE_FIELDS, DecompositionSpec, check_folds
 
 from .. import codec, lifecycle
 from ..auth import Principal
@@ -61,8 +61,15 @@ def _get_job(svc: Services, who: Principal, job_id: str) -> Job:
 def job_spec(body: JobCreateBase, dataset: Dataset) -> dict:
     """The ``DecompositionSpec`` fields of a request, checked against its dataset (422 naming the field)."""
     problems = []
-    if (body.n_components is None) == (body.energy is None):
-        problems.append(field("n_components", "give exactly one of n_components (K) and energy"))
+    given = [name for name in SIZE_FIELDS if getattr(body, name) is not None]
+    if len(given) != 1:
+        message = ("give exactly one of n_components (K), energy, target_error and max_bytes"
+                   + (f", not {' and '.join(given)} together" if given else ""))
+        problems += [field(name, message) for name in (given or ["n_components"])]
+    if body.method in SPARSE_METHODS:
+        problems += [field(name, f"{name} chooses K among nested components (pca, qpca); {body.method}'s components "
+                                 "change with K, so give n_components") for name in ("target_error", "max_bytes")
+                     if getattr(body, name) is not None]
     if body.folds is not None and body.folds > dataset.n_frames:
         problems.append(field("folds", f"must be between 2 and the dataset's number of frames ({dataset.n_frames}), got {body.folds}"))
     mass = body.mass
@@ -86,10 +93,10 @@ def job_spec(body: JobCreateBase, dataset: Dataset) -> dict:
     if problems:
         raise ApiError.fields(problems)
     spec = {"method": body.method, "n_components": body.n_components, "energy": body.energy, "folds": body.folds,
-            "seed": body.seed, "params": params}
+            "seed": body.seed, "params": params, "target_error": body.target_error, "max_bytes": body.max_bytes}
     try:  # what the fit would reject about these parameters and the dataset's sizes, before queueing
         decomposition = DecompositionSpec(**spec)
-        decomposition.estimator().check_sizes(dataset.n_frames, dataset.n_vertices)
+        decomposition.estimator(dataset.n_frames).check_sizes(dataset.n_frames, dataset.n_vertices)
         check_folds(decomposition, dataset.n_frames)
     except ValueError as exc:
         raise ApiError.fields([field(_field_of(str(exc), body), str(exc))]) from None
@@ -109,7 +116,7 @@ def _iteration_problems(params: dict, folds) -> list:
 
 def _field_of(message: str, body: JobCreateBase) -> str:
     """The request field a qcore parameter error is about (its messages start with or name it)."""
-    for name in ("energy", "n_components", *TOP_LEVEL_PARAMS):
+    for name in ("energy", "n_components", "target_error", "max_bytes", *TOP_LEVEL_PARAMS):
         if message.startswith(name) or f" {name} " in message or f"({name})" in message:
             return name
     for name in type(body.params).model_fields:
