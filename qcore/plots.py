@@ -7,6 +7,9 @@
   and its cumulative sum, the quantity of (4.6), like Figure 6.3.
 * :func:`plot_convergence` -- ``convergence.png`` (sparse methods): the data, sparsity and
   Laplacian terms and the total objective per recorded iteration, like Figure 7.7.
+* :func:`plot_rate_distortion` -- ``rate_distortion.png``: E_RMS against the bytes of each shippable
+  form (native float32 basis, ``basis.glb``, ``basis.compact.glb``, ``basis.quaternion.glb``), one
+  point per K of the result's ``rate_distortion`` table.
 * :func:`write_plots` -- the ones that apply to a result, into a folder.
 
 Drawing uses matplotlib's Agg canvas on a private Figure (no pyplot state, safe in a worker
@@ -24,9 +27,12 @@ import numpy as np
 
 from .atomic import write_bytes_atomic
 
-__all__ = ["plot_error_curves", "plot_variance", "plot_convergence", "write_plots", "PLOT_FILES"]
+__all__ = ["plot_error_curves", "plot_variance", "plot_convergence", "plot_rate_distortion", "write_plots", "PLOT_FILES"]
 
-PLOT_FILES = ("error_curves.png", "variance.png", "convergence.png")
+PLOT_FILES = ("error_curves.png", "variance.png", "convergence.png", "rate_distortion.png")
+#: (bytes key, E_RMS: the file's own or the model's, label) of each form in ``rate_distortion``
+_FORMS = (("native", None, "native float32 basis"), ("glb", None, "basis.glb"),
+          ("compact_glb", "compact_glb", "basis.compact.glb"), ("quaternion_glb", "quaternion_glb", "basis.quaternion.glb"))
 _DPI = 100
 _PNG_METADATA = {"Software": None}
 _STYLE = {"font.size": 9, "axes.grid": True, "grid.alpha": 0.3, "savefig.dpi": _DPI, "svg.hashsalt": "qshape",
@@ -221,9 +227,43 @@ def plot_convergence(result, path) -> Path:
     return _save(fig, path)
 
 
+@_styled
+def plot_rate_distortion(result, path) -> Path:
+    """``rate_distortion.png``: training E_RMS (6.1) of each form's frames against its bytes.
+
+    The float forms reproduce the model's own training E_RMS; the quantized files their measured
+    ``file_erms``.  Held-out E_RMS, when the result has folds, is drawn for the compact file.
+    """
+    result = _check_result(result)
+    table = result.get("rate_distortion") or []
+    if not table:
+        raise ValueError("result.json has no rate_distortion table")
+    fig = _figure(6.0, 3.8)
+    ax = fig.subplots(1, 1)
+    for i, (key, erms_key, label) in enumerate(_FORMS):
+        rows = [e for e in table if e["bytes"].get(key) is not None]
+        if not rows:
+            continue
+        x = _numbers([e["bytes"][key] for e in rows], f"rate_distortion bytes.{key}", "rate_distortion")
+        y = _numbers([e["train_erms"] if erms_key is None else e["file_erms"][erms_key] for e in rows],
+                     f"rate_distortion E_RMS of {key}", "rate_distortion")
+        ax.plot(x, y, color=f"C{i}", marker="o", markersize=2.5, linewidth=1.2, label=f"{label} (training)")
+        if key == "compact_glb" and rows[0].get("test_erms") is not None:
+            ax.plot(x, [e["test_erms"] for e in rows], color=f"C{i}", linestyle="--", marker="s", markersize=2.5,
+                    linewidth=1.0, label=f"{label} (held-out, model)")
+    ax.set_xscale("log")
+    ax.set_yscale("log")
+    ax.set_xlabel("bytes")
+    ax.set_ylabel("E_RMS (6.1)")
+    ax.set_title(f"{_label(result)}: error against size, K = {table[0]['components']}..{table[-1]['components']}")
+    ax.legend(fontsize=7)
+    return _save(fig, path)
+
+
 def write_plots(result: dict, out_dir) -> list[Path]:
     """Write the figures that apply to ``result`` into ``out_dir``: error curves always, variance
-    for pca/qpca, convergence for the sparse methods.  Returns the paths written."""
+    for pca/qpca, convergence for the sparse methods, rate-distortion when the result has its
+    table.  Returns the paths written."""
     result = _check_result(result)
     out = Path(out_dir)
     paths = [plot_error_curves(result, out / "error_curves.png")]
@@ -231,4 +271,6 @@ def write_plots(result: dict, out_dir) -> list[Path]:
         paths.append(plot_variance(result, out / "variance.png"))
     if result.get("history"):
         paths.append(plot_convergence(result, out / "convergence.png"))
+    if result.get("rate_distortion"):
+        paths.append(plot_rate_distortion(result, out / "rate_distortion.png"))
     return paths

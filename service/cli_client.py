@@ -296,6 +296,8 @@ def _decode_quaternion_file(args) -> int:
         weights, centroids, source = _read_weights(args.inputs[0], args.centroids)
         if source is not None and args.centroids is None:
             print(f"qshape: using the centroids in {source}", file=sys.stderr)
+        if centroids is None and qf.translations is not None:
+            print("qshape: no centroids given: the frames are centred at the origin", file=sys.stderr)
     frames = decode_quaternion_frames(qf, weights, centroids)
     buf = io.BytesIO()
     arrays = {"vertices": frames.astype(np.float32)}

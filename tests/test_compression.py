@@ -1,0 +1,301 @@
+"""Runtime compression: files quantized to the model's own error, the quaternion file, rate-distortion, K by target.
+
+The compact file (meshopt) and ``basis.quaternion.glb`` must replay every training frame within
+1.1 x the model's E_RMS, the quaternion file at a fraction of the compact file's bytes; the
+rate-distortion table's bytes are those of the files actually written; ``target_error`` and
+``max_bytes`` pick the K they promise; the Khronos validator and three.js accept the files.
+"""
+
+from __future__ import annotations
+
+import json
+import struct
+import subprocess
+
+import numpy as np
+import pytest
+
+from conftest import require
+from qcore import PCA, QPCA
+from qcore.gltf_quaternion import (EXTENSION, decode_quaternion_frames, encode_quaternion_glb, im_products,
+                                   read_quaternion_basis, write_quaternion_glb)
+from qcore.gltf_write import encode_basis_glb, read_basis_extras, read_basis_frames, write_basis_glb
+from qcore.io import MeshSequence
+from qcore.metrics import e_rms
+from qcore.quaternion import QArray
+from qcore.rate_distortion import QUANTIZATION_SHARE, choose_k, error_budget
+from qcore.shape_space import ShapeSpace
+from qcore.synthetic import articulated_tube
+from service.cli import main as cli
+from test_gltf import TOOLS, node_ready
+from worker.pipeline import DecompositionSpec, decompose
+
+
+@pytest.fixture(scope="module")
+def tube():
+    v, f = articulated_tube(24, n_around=12, n_along=24, seed=3)
+    return v, f
+
+
+def fit(method, k, v, f):
+    model = (QPCA if method == "qpca" else PCA)(k).fit(v)
+    return model, ShapeSpace.from_model(method, model, faces=f)
+
+
+def glb_json(data: bytes) -> dict:
+    length = struct.unpack_from("<I", data, 12)[0]
+    return json.loads(data[20:20 + length])
+
+
+# ------------------------------------------------------------------------------ quantization to the error
+
+
+@pytest.mark.parametrize("method", ["pca", "qpca"])
+def test_compact_file_replays_within_1_1_of_the_models_error(tmp_path, tube, method):
+    v, f = tube
+    model, space = fit(method, 5, v, f)
+    model_erms = e_rms(v, space.decode(model.weights_, model.centroids_))
+    path = tmp_path / "compact.glb"
+    info = write_basis_glb(path, space, model.weights_, model.centroids_, compact="meshopt",
+                           error_budget=error_budget(model_erms), reference=v)
+    frames = read_basis_frames(path)  # meshoptimizer's decoder, pygltflib, the node transforms
+    assert e_rms(v, frames) <= 1.1 * model_erms
+    assert e_rms(v, frames) == pytest.approx(info.input_e_rms, rel=1e-6)
+    assert info.e_rms <= QUANTIZATION_SHARE * model_erms
+    doc = glb_json(path.read_bytes())
+    assert "EXT_meshopt_compression" in doc["extensionsRequired"]
+    filters = {v["extensions"]["EXT_meshopt_compression"].get("filter") for v in doc["bufferViews"] if "extensions" in v}
+    assert "EXPONENTIAL" in filters  # the animated weights
+    assert read_basis_extras(path)["qshape"]["quantization"]["error_budget"] == pytest.approx(QUANTIZATION_SHARE * model_erms)
+
+
+def test_bits_follow_the_budget(tube):
+    """A coarser model needs fewer bits: the file shrinks as the budget grows, and its error stays within it."""
+    v, f = tube
+    model, space = fit("pca", 5, v, f)
+    sizes, bits = [], []
+    for budget in (2e-4, 2e-3, 2e-2):
+        data, info = encode_basis_glb(space, model.weights_, model.centroids_, compact="meshopt", error_budget=budget)
+        assert info.e_rms <= budget
+        sizes.append(len(data))
+        bits.append(max(info.bits))
+    assert sizes[0] > sizes[1] > sizes[2] and bits[0] > bits[1] > bits[2]
+    assert bits[0] >= 12 and bits[2] <= 8  # int8 targets where 8 bits suffice
+
+
+def test_a_model_finer_than_16_bits_keeps_float32(tube):
+    """An exact model (K = rank) cannot be met by 16-bit integers: the file stores float32, still compressed."""
+    v, f = tube
+    model, space = fit("pca", 24, v, f)
+    data, info = encode_basis_glb(space, model.weights_, model.centroids_, compact="meshopt", error_budget=1e-12)
+    assert info.bits is None and info.e_rms < 1e-5
+    doc = glb_json(data)
+    assert "KHR_mesh_quantization" not in doc.get("extensionsUsed", [])
+    assert doc["accessors"][doc["meshes"][0]["primitives"][0]["attributes"]["POSITION"]]["componentType"] == 5126
+
+
+# ------------------------------------------------------------------------------ the quaternion file
+
+
+def test_im_products_is_the_hamilton_product(tube):
+    rng = np.random.default_rng(0)
+    u, w = rng.standard_normal((3, 7, 4)), rng.standard_normal((5, 3, 4))
+    expected = sum((QArray.from_array(u[k])[None] * QArray.from_array(w[:, k])[:, None]).to_array()[..., 1:]
+                   for k in range(3))
+    np.testing.assert_allclose(im_products(u, w), expected, atol=1e-12)
+
+
+@pytest.mark.parametrize("budget", [None, "model"])
+def test_quaternion_file_round_trip(tmp_path, tube, budget):
+    v, f = tube
+    model, space = fit("qpca", 5, v, f)
+    exact = space.decode(model.weights_, model.centroids_)
+    model_erms = e_rms(v, exact)
+    b = None if budget is None else error_budget(model_erms)
+    path = tmp_path / "basis.quaternion.glb"
+    info = write_quaternion_glb(path, space, model.weights_, model.centroids_, error_budget=b, reference=v)
+    frames = decode_quaternion_frames(path)
+    assert e_rms(exact, frames) == pytest.approx(info.e_rms, rel=1e-6)
+    assert e_rms(v, frames) <= (1.1 if b else 1.0001) * model_erms
+    # the model's absolute weights and centroids decode to the same frames, but for the weights' quantization
+    again = decode_quaternion_frames(path, model.weights_, model.centroids_)
+    assert e_rms(v, again) <= (1.1 if b else 1.0001) * model_erms
+    assert e_rms(frames, again) <= (0.5 * b if b else 1e-5 * model_erms)
+    doc = glb_json(path.read_bytes())
+    assert EXTENSION in doc["extensionsUsed"] and EXTENSION not in doc["extensionsRequired"]
+    ext = doc["meshes"][0]["primitives"][0]["extensions"][EXTENSION]
+    assert len(ext["components"]) == len(ext["scales"]) == 5
+    assert doc["accessors"][ext["weights"]]["count"] == len(v) * 5
+    assert all(doc["accessors"][a]["type"] == "VEC4" and doc["accessors"][a]["count"] == v.shape[1]
+               for a in ext["components"])
+    assert "targets" not in doc["meshes"][0]["primitives"][0]
+
+
+def test_quaternion_file_costs_a_fraction_of_the_compact_one(tube):
+    v, f = tube
+    model, space = fit("qpca", 6, v, f)
+    budget = error_budget(e_rms(v, space.decode(model.weights_, model.centroids_)))
+    compact, _ = encode_basis_glb(space, model.weights_, model.centroids_, compact="meshopt", error_budget=budget)
+    quaternion, _ = encode_quaternion_glb(space, model.weights_, model.centroids_, error_budget=budget)
+    assert len(quaternion) < 0.5 * len(compact)
+
+
+def test_the_quaternion_file_needs_a_quaternion_method(tube):
+    v, f = tube
+    model, space = fit("pca", 3, v, f)
+    with pytest.raises(ValueError, match="real method"):
+        encode_quaternion_glb(space, model.weights_, model.centroids_)
+
+
+def _edited(tmp_path, data: bytes, edit) -> str:
+    """The GLB with its JSON chunk edited (same BIN chunk)."""
+    length = struct.unpack_from("<I", data, 12)[0]
+    doc = json.loads(data[20:20 + length])
+    edit(doc)
+    text = json.dumps(doc).encode()
+    text += b" " * (-len(text) % 4)
+    rest = data[20 + length:]
+    out = struct.pack("<4sII", b"glTF", 2, 20 + len(text) + len(rest)) + struct.pack("<II", len(text), 0x4E4F534A) + text + rest
+    path = tmp_path / f"edited{abs(hash(text))}.glb"
+    path.write_bytes(out)
+    return str(path)
+
+
+def _ext(doc):
+    return doc["meshes"][0]["primitives"][0]["extensions"][EXTENSION]
+
+
+BAD_FILES = [
+    (lambda d: d["meshes"][0]["primitives"][0].pop("extensions"), "no QSHAPE_quaternion_basis extension"),
+    (lambda d: _ext(d).update(components=[]), "non-empty list"),
+    (lambda d: _ext(d).update(scales=[1.0]), "finite numbers, one per component"),
+    (lambda d: d["accessors"][_ext(d)["weights"]].update(count=7), "count frames x components"),
+    (lambda d: d["accessors"][_ext(d)["components"][1]].update(type="VEC3"), "component 1"),
+    (lambda d: d["accessors"][_ext(d)["translations"]].update(count=3), "translations must be VEC3 with count 24"),
+    (lambda d: _ext(d).pop("times"), "no 'times' accessor"),
+    (lambda d: _ext(d).update(weights=999), "accessor 999 does not exist"),
+]
+
+
+@pytest.mark.parametrize("edit, needle", BAD_FILES)
+def test_decode_refuses_inconsistent_quaternion_files(tmp_path, tube, edit, needle, capsys):
+    v, f = tube
+    model, space = fit("qpca", 3, v, f)
+    data, _ = encode_quaternion_glb(space, model.weights_, model.centroids_)
+    path = _edited(tmp_path, data, edit)
+    with pytest.raises(ValueError, match=needle):
+        read_quaternion_basis(path)
+    out = tmp_path / "frames.npz"
+    assert cli(["decode", "--model", path, "--out", str(out)]) == 2
+    assert needle in capsys.readouterr().err and not out.exists()
+
+
+def test_cli_decodes_the_quaternion_file(tmp_path, tube, capsys):
+    v, f = tube
+    np.savez(tmp_path / "tube.npz", vertices=v, faces=f)
+    assert cli(["decompose", str(tmp_path / "tube.npz"), "--method", "qpca", "-k", "4", "--out", str(tmp_path / "out"),
+                "--quiet"]) == 0
+    out = tmp_path / "out"
+    assert cli(["decode", "--model", str(out / "basis.quaternion.glb"), "--out", str(tmp_path / "f.npz")]) == 0
+    with np.load(tmp_path / "f.npz") as z:
+        frames, faces = z["vertices"], z["faces"]
+    result = json.loads((out / "result.json").read_text())
+    assert e_rms(v, frames) == pytest.approx(result["artifacts"]["basis.quaternion.glb"]["input_e_rms"], rel=1e-4)
+    np.testing.assert_array_equal(np.sort(faces, axis=1)[np.lexsort(np.sort(faces, axis=1).T)],
+                                  np.sort(f, axis=1)[np.lexsort(np.sort(f, axis=1).T)])
+    assert cli(["decode", "--model", str(out / "basis.quaternion.glb"), str(out / "weights.npy"),
+                "--centroids", str(out / "centroids.npy"), "--out", str(tmp_path / "g.npz")]) == 0
+    with np.load(tmp_path / "g.npz") as z:
+        assert e_rms(v, z["vertices"]) <= 1.1 * result["rate_distortion"][-1]["train_erms"]
+    assert cli(["decode", "--model", str(out / "basis.quaternion.glb"), "--out", str(tmp_path / "x.glb")]) == 2
+    assert "writes frames as .npz" in capsys.readouterr().err
+
+
+# ------------------------------------------------------------------------------ rate-distortion and K by target
+
+
+@pytest.fixture(scope="module")
+def qpca_result(tmp_path_factory, tube):
+    v, f = tube
+    out = tmp_path_factory.mktemp("rd")
+    return decompose(MeshSequence(v, f), DecompositionSpec("qpca", n_components=6, folds=3), out), out
+
+
+def test_rate_distortion_lists_every_k_with_the_bytes_of_real_files(qpca_result, tube):
+    result, out = qpca_result
+    table = result["rate_distortion"]
+    assert [e["components"] for e in table] == list(range(1, 7))
+    last = table[-1]
+    for key, name in (("glb", "basis.glb"), ("compact_glb", "basis.compact.glb"), ("quaternion_glb", "basis.quaternion.glb")):
+        assert last["bytes"][key] == (out / name).stat().st_size == result["artifacts"][name]["bytes"]
+    assert last["bytes"]["native"] == result["compression"]["basis"]["bytes"]
+    for e in table:
+        assert e["file_erms"]["compact_glb"] <= 1.1 * e["train_erms"]
+        assert e["file_erms"]["quaternion_glb"] <= 1.1 * e["train_erms"]
+        assert e["test_erms"] is not None
+        assert e["bytes"]["quaternion_glb"] < e["bytes"]["compact_glb"] < e["bytes"]["glb"]
+    assert [e["bytes"]["compact_glb"] for e in table] == sorted(e["bytes"]["compact_glb"] for e in table)
+    np.testing.assert_allclose([e["test_erms"] for e in table], result["error_curves"]["test_erms"])
+    assert (out / "rate_distortion.png").stat().st_size > 0
+
+
+def test_choose_k_rules():
+    table = [{"components": k, "train_erms": 1.0 / k, "test_erms": 2.0 / k,
+              "bytes": {"compact_glb": 1000 * k}} for k in range(1, 6)]
+    assert choose_k(table, target_error=0.5)[0] == 4  # held-out 2/k <= 0.5
+    assert choose_k(table, max_bytes=3500)[0] == 3
+    with pytest.raises(ValueError, match="below the best the data allows: held-out E_RMS 0.4 at K = 5"):
+        choose_k(table, target_error=0.1)
+    with pytest.raises(ValueError, match="smallest basis.compact.glb this data allows is 1000 bytes"):
+        choose_k(table, max_bytes=999)
+
+
+@pytest.mark.parametrize("method", ["pca", "qpca"])
+def test_target_error_and_max_bytes_choose_k(tmp_path, tube, method):
+    v, f = tube
+    seq = MeshSequence(v, f)
+    free = decompose(seq, DecompositionSpec(method, n_components=12), tmp_path / "all")
+    table = free["rate_distortion"]
+    target = table[4]["train_erms"] * 1.0001  # K = 5 meets it, K = 4 does not
+    r = decompose(seq, DecompositionSpec(method, target_error=target), tmp_path / "t")
+    assert r["n_components"] == 5 and r["selection"]["components"] == 5 and "smallest K" in r["selection"]["rule"]
+    assert len(r["error_curves"]["train_erms"]) == 5 and np.load(tmp_path / "t" / "weights.npy").shape[1] == 5
+    budget = table[6]["bytes"]["compact_glb"]
+    r = decompose(seq, DecompositionSpec(method, max_bytes=budget), tmp_path / "b")
+    assert r["n_components"] == 7 and (tmp_path / "b" / "basis.compact.glb").stat().st_size <= budget
+    with pytest.raises(ValueError, match="too small"):
+        decompose(seq, DecompositionSpec(method, max_bytes=100), tmp_path / "none")
+    assert not (tmp_path / "none").exists()
+
+
+def test_cli_target_errors_exit_2(tmp_path, tube, capsys):
+    v, f = tube
+    np.savez(tmp_path / "tube.npz", vertices=v, faces=f)
+    assert cli(["decompose", str(tmp_path / "tube.npz"), "--method", "pca", "--target-error", "1e-30",
+                "--out", str(tmp_path / "o")]) == 2
+    assert "below the best the data allows" in capsys.readouterr().err and not (tmp_path / "o").exists()
+    assert cli(["decompose", str(tmp_path / "tube.npz"), "--method", "splocs", "--max-bytes", "100000",
+                "--out", str(tmp_path / "o")]) == 2
+    assert "nested components" in capsys.readouterr().err
+
+
+# ------------------------------------------------------------------------------ consumers: validator, three.js
+
+
+def test_validator_and_three_accept_the_shipped_files(qpca_result):
+    ok, reason = node_ready()
+    require(ok, reason)
+    _, out = qpca_result
+    files = [str(out / name) for name in ("basis.compact.glb", "basis.quaternion.glb")]
+    proc = subprocess.run(["node", str(TOOLS / "check.mjs"), "--frames", *files], capture_output=True, text=True,
+                          timeout=300)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    report = {item["file"]: item for item in json.loads(proc.stdout)["files"]}
+    for name in files:
+        assert report[name]["validator"]["errors"] == 0, report[name]["validator"]["messages"]
+        assert report[name]["three"]["ok"], report[name]["three"].get("error")
+    compact = report[files[0]]["three"]
+    replayed = np.asarray(compact["frames"], dtype=float).reshape(len(compact["frames"]), -1, 3)
+    np.testing.assert_allclose(replayed, read_basis_frames(files[0]), atol=1e-6 * np.abs(replayed).max())
+    quaternion = report[files[1]]["three"]
+    assert quaternion["morphTargets"] == 0 and quaternion["vertices"] == read_quaternion_basis(files[1]).base.shape[0]
