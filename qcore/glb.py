@@ -168,26 +168,44 @@ class Builder:
         self.accessors.append({k: v for k, v in fields.items() if v is not None})
         return len(self.accessors) - 1
 
+    def attributes(self, values: np.ndarray, *, integer: bool, vertex: bool = True) -> list[int]:
+        """Dense VEC3/VEC4 attributes, one accessor and view per ``values[m]`` ((M, count, 3|4)).
+
+        ``integer``: the values are integers, stored in the smallest of int8 and int16 that holds
+        each (rows padded to 4 bytes, as vertex attributes must be); else float32.  Each row
+        stride and min/max is computed once for the whole stack.
+        """
+        M, count, width = values.shape
+        lo, hi = values.min(axis=1), values.max(axis=1)  # (M, width)
+        if integer:
+            small = np.maximum(-lo, hi).max(axis=1) <= 127
+            kinds = [(BYTE, "<i1", 1) if s else (SHORT, "<i2", 2) for s in small]
+        else:
+            kinds = [(FLOAT, "<f4", 4)] * M
+        rows = {}
+        for kind, dtype, size in set(kinds):  # one padded array per storage type, filled in one pass
+            pick = [m for m in range(M) if kinds[m][0] == kind]
+            stride = -(-width * size // 4) * 4
+            padded = np.zeros((len(pick), count, stride // size), dtype=dtype)
+            padded[:, :, :width] = values[pick]
+            rows.update({m: (padded[i], stride) for i, m in enumerate(pick)})
+        out = []
+        for m in range(M):
+            kind, _, _ = kinds[m]
+            data, stride = rows[m]
+            view = self.view(data.tobytes(), target=ARRAY_BUFFER if vertex else None, stride=stride,
+                             meshopt=("ATTRIBUTES", stride, count, None))
+            out.append(self.accessor(bufferView=view, componentType=kind, count=count, type=f"VEC{width}",
+                                     min=bound(lo[m], integer), max=bound(hi[m], integer)))
+        return out
+
     def float_attribute(self, values: np.ndarray, *, vertex: bool = True) -> int:
         """A dense float32 VEC3/VEC4 attribute (values (count, 3|4))."""
-        width = values.shape[1]
-        data = np.ascontiguousarray(values, dtype="<f4")
-        view = self.view(data.tobytes(), target=ARRAY_BUFFER if vertex else None, stride=4 * width,
-                         meshopt=("ATTRIBUTES", 4 * width, len(values), None))
-        return self.accessor(bufferView=view, componentType=FLOAT, count=len(values), type=f"VEC{width}",
-                             min=bound(values.min(axis=0), False), max=bound(values.max(axis=0), False))
+        return self.attributes(np.asarray(values)[None], integer=False, vertex=vertex)[0]
 
     def integer_attribute(self, q: np.ndarray, *, vertex: bool = True) -> int:
-        """A dense VEC3/VEC4 attribute of integers (q (count, 3|4)), int8 or int16, rows padded to 4 bytes."""
-        width = q.shape[1]
-        kind, dtype, size = integer_type(q)
-        stride = -(-width * size // 4) * 4
-        rows = np.zeros((len(q), stride // size), dtype=dtype)
-        rows[:, :width] = q
-        view = self.view(rows.tobytes(), target=ARRAY_BUFFER if vertex else None, stride=stride,
-                         meshopt=("ATTRIBUTES", stride, len(q), None))
-        return self.accessor(bufferView=view, componentType=kind, count=len(q), type=f"VEC{width}",
-                             min=bound(q.min(axis=0), True), max=bound(q.max(axis=0), True))
+        """A dense VEC3/VEC4 attribute of integers (q (count, 3|4)), int8 or int16."""
+        return self.attributes(np.asarray(q)[None], integer=True, vertex=vertex)[0]
 
     def filtered_floats(self, values: np.ndarray, bits: int, mode: str, compress: bool) -> tuple[int, np.ndarray]:
         """A float accessor (SCALAR, VEC3 or VEC4 by the width of ``values`` (count, width)),

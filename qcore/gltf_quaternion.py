@@ -84,7 +84,7 @@ def encode_quaternion_glb(space: ShapeSpace, weights, centroids=None, *, error_b
     f, n, K = len(w), space.n_vertices, space.n_components
     flat = w.reshape(f, 4 * K)
     exact = space.decode(w, c) if exact is None else exact
-    base, anim, base_weights, base_kind = base_and_animation(space, w, flat)
+    base, anim, base_weights, base_kind = base_and_animation(space, w, flat, exact, c)
     anim = anim.reshape(f, K, 4)
     trans32 = None if c is None else G.to_float32(c)
     Q = quantize_frames(base, space.components, anim, exact, trans32, space.masses, budget,
@@ -98,7 +98,7 @@ def encode_quaternion_glb(space: ShapeSpace, weights, centroids=None, *, error_b
                  "mode": 4 if space.faces is not None else 0}
     if space.faces is not None:
         primitive["indices"] = write_indices(b, space.faces, n, True)
-    components = [attribute(Q["q"][k], vertex=False) for k in range(K)]
+    components = b.attributes(Q["q"], integer=Q["q"].dtype.kind == "i", vertex=False)
     w_acc, _ = b.filtered_floats(Q["anim_local"].reshape(-1, 4), Q["weight_bits"], "SharedVector", True)
     times = (np.arange(f) / float(fps)).astype(np.float32)
     t_view = b.view(times.tobytes(), meshopt=("ATTRIBUTES", 4, f, None))
@@ -111,9 +111,7 @@ def encode_quaternion_glb(space: ShapeSpace, weights, centroids=None, *, error_b
         ext["translations"], _ = b.filtered_floats(trans32, 23, "Separate", False)
         root["translation"] = [float(x) for x in trans32[0]]
     primitive["extensions"] = {EXTENSION: ext}
-    peaks = np.abs(Q["q"]).reshape(K, -1).max(axis=1)
-    bits = ([int(np.ceil(np.log2(p + 1))) + 1 if p > 0 else 0 for p in peaks] if Q["q"].dtype.kind == "i"
-            else [32] * K)
+    bits = Q["bits"] if Q["q"].dtype.kind == "i" else None
 
     names = [f"c{k}" for k in range(K)]
     qshape = _extras(space, f, fps, names, base_kind, base_weights, c, None, 0, "meshopt")
@@ -166,7 +164,7 @@ def _float_numbers(base, u, anim, exact, translations, masses, reference) -> dic
         predicted = predicted + translations.astype(float)[:, None, :]
     err, max_error = frame_errors(exact, predicted, masses)
     return {"offset": np.zeros(3), "step": 1.0, "base_q": base32, "q": u32, "steps": np.ones(len(u)),
-            "anim_local": w32, "weight_bits": 23, "e_rms": err, "within_budget": False, "max_error": max_error,
+            "anim_local": w32, "weight_bits": 23, "bits": None, "e_rms": err, "within_budget": False, "max_error": max_error,
             "input_e_rms": None if reference is None else e_rms(reference, predicted, masses)}
 
 

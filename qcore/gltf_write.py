@@ -155,19 +155,26 @@ def budget_of(error_budget) -> float | None:
     return float(error_budget)
 
 
-def base_and_animation(space: ShapeSpace, w: np.ndarray, flat: np.ndarray):
+def base_and_animation(space: ShapeSpace, w: np.ndarray, flat: np.ndarray, exact: np.ndarray, c):
     """The shape every file shows with zero weights, and the weights its animation plays.
 
     Sparse methods: the rest shape and their own weights (frames are rest + U W, 5.27).
     pca/qpca: zero weights would give the zero shape (the first component carries the mean shape,
     section 6.2.2), so the base is training frame 0 reconstructed (centred) and the animation
     holds ``w_i - w_0``; by linearity ``base + Σ (w_i - w_0) t = U w_i``.
-    Returns (base (n, 3), animated weights like ``flat``, w_0 or None, base kind).
+    ``exact`` is ``space.decode(w, c)``.  Returns (base (n, 3), animated weights like ``flat``, w_0
+    or None, base kind).
     """
     if space.sparse:
         return space.rest_shape, flat, None, "rest_shape"
     base_weights = flat[0].copy()
-    return space.decode(w[:1])[0], flat - base_weights[None], base_weights, "frame0_reconstruction"
+    base = exact[0] if c is None else exact[0] - c[0]  # U w_0 (+ mean): frame 0 without its centroid
+    return base, flat - base_weights[None], base_weights, "frame0_reconstruction"
+
+
+def _bits(peaks) -> list:
+    """Bits of a signed integer whose largest magnitude is each of ``peaks`` (0 for all zeros)."""
+    return [int(math.ceil(math.log2(p + 1))) + 1 if p > 0 else 0 for p in peaks]
 
 
 def frame_errors(exact, predicted, masses) -> tuple[float, float]:
@@ -199,12 +206,13 @@ def quantize_frames(base, vectors, anim, exact, translations, masses, budget, re
     lo, hi = base.min(axis=0), base.max(axis=0)
     offset = (lo + hi) / 2
     half = float(((hi - lo) / 2).max())
-    squares = (vectors ** 2).reshape(M, -1)
-    amp = np.sqrt(squares.max(axis=1)) if M else np.zeros(0)
+    flat_vectors = vectors.reshape(M, -1)
+    amp = np.abs(flat_vectors).max(axis=1) if M else np.zeros(0)
+    mean_squares = np.einsum("mi,mi->m", flat_vectors, flat_vectors) / max(flat_vectors.shape[1], 1)
     parts = anim.reshape(len(anim), M, -1)
     rms = np.sqrt(np.mean(np.sum(parts ** 2, axis=-1), axis=0)) if M else np.zeros(0)  # RMS of |w| per vector
     width = parts.shape[-1]
-    signal = float(np.sqrt(np.sum(rms ** 2 * squares.mean(axis=1) * vectors.shape[-1]))) if M else 0.0
+    signal = float(np.sqrt(np.sum(rms ** 2 * mean_squares * vectors.shape[-1]))) if M else 0.0
     target = None if budget is None else 0.97 * budget  # the noise model is good to a few per cent
     for _ in range(4):
         steps = G.choose_steps(half, amp, rms, target)
@@ -226,13 +234,13 @@ def quantize_frames(base, vectors, anim, exact, translations, masses, budget, re
             break
         target = target * 0.95 * budget / err
     return {"offset": offset, "step": s, "base_q": base_q.astype(np.int64), "q": q.astype(np.int64),
-            "steps": steps.vectors, "anim_local": w_dec,
+            "steps": steps.vectors, "anim_local": w_dec, "bits": _bits(np.abs(q.reshape(M, -1)).max(axis=1)),
             "weight_bits": bits, "e_rms": err, "within_budget": budget is None or err <= budget, "max_error": max_error,
             "input_e_rms": None if reference is None else e_rms(reference, predicted, masses)}
 
 
 def encode_basis_glb(space: ShapeSpace, weights, centroids=None, *, compact=None, error_budget=None, extras=None,
-                     fps: float = 24.0, reference=None, exact=None) -> tuple[bytes, GlbInfo]:
+                     fps: float = 24.0, reference=None, exact=None, measure: bool = True) -> tuple[bytes, GlbInfo]:
     """The GLB of ``space`` with the training ``weights`` (and pca/qpca ``centroids``), in memory.
 
     See the module docstring for the layout.  ``compact``: None (float32), ``"quantized"``
@@ -242,7 +250,9 @@ def encode_basis_glb(space: ShapeSpace, weights, centroids=None, *, compact=None
     :mod:`qcore.glb`); None: 16-bit integers.  ``extras``: more JSON values for
     ``mesh.extras.qshape``; they may not replace the keys written here.  ``reference``: the input
     frames (f, n, 3), to measure the file against them too (``GlbInfo.input_e_rms``); ``exact``:
-    ``space.decode(weights, centroids)`` when the caller already has it.
+    ``space.decode(weights, centroids)`` when the caller already has it.  ``measure=False`` skips
+    measuring a float32 file's rounding error (``e_rms`` and ``max_error`` are then NaN) when only
+    its bytes are wanted; quantized files are always measured (their steps depend on it).
     """
     w, c = check_file_args(space, weights, centroids, fps, extras)
     if compact not in COMPACT:
@@ -255,7 +265,7 @@ def encode_basis_glb(space: ShapeSpace, weights, centroids=None, *, compact=None
     M = len(T)
     flat = w.reshape(f, M)
     exact = space.decode(w, c) if exact is None else exact
-    base, anim, base_weights, base_kind = base_and_animation(space, w, flat)
+    base, anim, base_weights, base_kind = base_and_animation(space, w, flat, exact, c)
     trans32 = None if c is None else G.to_float32(c)
 
     quantized = compact in ("quantized", "meshopt")
@@ -270,15 +280,18 @@ def encode_basis_glb(space: ShapeSpace, weights, centroids=None, *, compact=None
     if quantized:
         base_store, targets_store, anim32 = Q["base_q"], Q["q"], Q["anim_local"]
         file_erms, max_error, input_erms = Q["e_rms"], Q["max_error"], Q["input_e_rms"]
-        peaks = np.abs(targets_store).reshape(M, -1).max(axis=1) if M else np.zeros(0)
-        bits = [int(math.ceil(math.log2(p + 1))) + 1 if p > 0 else 0 for p in peaks]
+        bits = Q["bits"]
     else:
         base32, T32, anim32 = G.to_float32(base), G.to_float32(T), G.to_float32(anim)
-        predicted = base32[None].astype(float) + (anim32.astype(float) @ T32.reshape(M, -1).astype(float)).reshape(f, n, 3)
-        if trans32 is not None:
-            predicted = predicted + trans32.astype(float)[:, None, :]
-        file_erms, max_error = frame_errors(exact, predicted, space.masses)
-        input_erms = None if reference is None else e_rms(reference, predicted, space.masses)
+        file_erms = max_error = math.nan
+        input_erms = None
+        if measure:
+            predicted = (anim32.astype(float) @ T32.reshape(M, -1).astype(float)).reshape(f, n, 3)
+            predicted += base32[None]
+            if trans32 is not None:
+                predicted += trans32.astype(float)[:, None, :]
+            file_erms, max_error = frame_errors(exact, predicted, space.masses)
+            input_erms = None if reference is None else e_rms(reference, predicted, space.masses)
         base_store, targets_store = base32, T32
 
     # ---- geometry
@@ -391,13 +404,13 @@ def _write_targets(b: G.Builder, space: ShapeSpace, T: np.ndarray, quantized: bo
                                       max=[0] * 3 if quantized else [0.0] * 3))
             continue
         if not space.sparse:
-            out.extend(b.integer_attribute(t) if quantized else b.float_attribute(t) for t in block)
+            out.extend(b.attributes(block, integer=quantized))
             continue
         moved = np.flatnonzero(np.any(block != 0, axis=(0, 2)))
         dense_row = -(-3 * size // 4) * 4
         sparse_cost = moved.size * ((2 if small else 4) + q * 3 * size)
         if sparse_cost >= q * n * dense_row:
-            out.extend(b.integer_attribute(t) if quantized else b.float_attribute(t) for t in block)
+            out.extend(b.attributes(block, integer=quantized))
             continue
         idx = moved.astype("<u2" if small else "<u4")
         i_view = b.view(idx.tobytes())

@@ -37,12 +37,14 @@ def error_budget(model_erms: float) -> float:
     return QUANTIZATION_SHARE * float(model_erms)
 
 
-def encode_forms(space: ShapeSpace, weights, centroids, model_erms: float, vertices=None, extras=None) -> dict:
+def encode_forms(space: ShapeSpace, weights, centroids, model_erms: float, vertices=None, extras=None,
+                 measure_plain: bool = True) -> dict:
     """Every shippable file of ``space``: name -> (bytes, GlbInfo, seconds to encode); ``vertices``
-    (the input frames) to measure the files against."""
+    (the input frames) to measure the files against; ``measure_plain=False`` leaves the float32
+    file's rounding error unmeasured (the table needs only its bytes)."""
     budget = error_budget(model_erms)
     shared = {"extras": extras, "reference": vertices, "exact": space.decode(weights, centroids)}
-    encoders = {"basis.glb": lambda: encode_basis_glb(space, weights, centroids, **shared),
+    encoders = {"basis.glb": lambda: encode_basis_glb(space, weights, centroids, measure=measure_plain, **shared),
                 "basis.compact.glb": lambda: encode_basis_glb(space, weights, centroids, compact="meshopt",
                                                               error_budget=budget, **shared)}
     if space.quaternion:
@@ -85,7 +87,7 @@ def rate_distortion(space: ShapeSpace, vertices, weights, centroids, train_erms,
     for K in ks:
         sub = space if K == K_max else space.truncated(K)
         w = weights[:, :K]
-        files = encode_forms(sub, w, centroids, train_erms[K - 1], vertices=v, extras=extras)
+        files = encode_forms(sub, w, centroids, train_erms[K - 1], vertices=v, extras=extras, measure_plain=K == keep)
         entries.append(_entry(sub, w, train_erms[K - 1], None if test_erms is None else test_erms[K - 1], files))
         if K == keep:
             kept = files
