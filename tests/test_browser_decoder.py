@@ -1,16 +1,16 @@
 """clients/three/quaternion-basis.js decodes basis.quaternion.glb on a GPU as qcore does.
 
-A small articulated tube (12 frames, 1282 vertices: K n = 5128 texels, two rows of the
-components' texture) is fitted with QPCA(4) and written by
-:func:`qcore.gltf_quaternion.write_quaternion_glb` three ways: the default (16-bit integer
-components, meshopt-compressed), a coarse error budget (8- and 16-bit integers, weights through
-meshopt's EXPONENTIAL filter) and a budget finer than 16 bits allow (float32, meshopt); a fourth
-file is written here by hand from the contract alone (float32, no compression, no scales, no
-centroids, a scaled and moved mesh node).  A local HTTP server (a thread) serves
+A small articulated tube (12 frames, 1282 vertices: K n = 5128 texels, two rows of the components'
+texture) is fitted with QPCA(4) and written by :func:`qcore.gltf_quaternion.write_quaternion_glb`
+three ways: the default (16-bit integer components, meshopt-compressed), a coarse error budget (8-
+and 16-bit integers, weights through meshopt's EXPONENTIAL filter) and a budget finer than 16 bits
+allow (float32, meshopt); a fourth file is written here by hand from the contract alone (float32, no
+compression, no scales, no centroids, a scaled and moved mesh node), and a fifth is the artifact of
+``qshape decompose --method qpca -k 4``.  A local HTTP server (a thread) serves
 ``tools/gltf/readback.html``, the module and three.js; ``tools/gltf/browser.mjs`` opens every file
-in Debian's headless Chromium (playwright-core, WebGL2 on SwiftShader), which reads back the
-world positions computed on the GPU for every frame (a point per vertex into a float render
-target, through the module's own material patch).  They must match
+in Debian's headless Chromium (playwright-core, WebGL2 on SwiftShader), which reads back the world
+positions computed on the GPU for every frame (a point per vertex into a float render target,
+through the module's own material patch).  They must match
 :func:`qcore.gltf_quaternion.decode_quaternion_frames` to 1e-5 of the bounding box's diagonal.
 
 Needs Node, ``npm ci --prefix tools/gltf`` (three, playwright-core) and /usr/bin/chromium (or
@@ -26,6 +26,7 @@ import os
 import shutil
 import struct
 import subprocess
+import sys
 import threading
 import time
 from pathlib import Path
@@ -43,7 +44,7 @@ TOOLS = REPO / "tools" / "gltf"
 CHROMIUM = Path(os.environ.get("CHROMIUM", "/usr/bin/chromium"))
 TOLERANCE = 1e-5  # of the bounding box's diagonal
 K = 4
-CASES = ("default", "coarse", "float32", "contract")
+CASES = ("default", "coarse", "float32", "contract", "cli")
 
 
 def browser_ready() -> tuple[bool, str]:
@@ -131,6 +132,14 @@ def files(tmp_path_factory):
     path = root / "contract.glb"
     expected = write_contract_glb(path, faces, vertices.shape[1], len(vertices))
     out["contract"] = (path, decode_quaternion_frames(path), expected)
+    # the artifact itself: what `qshape decompose --method qpca` writes
+    np.savez(root / "sequence.npz", vertices=vertices, faces=faces)
+    proc = subprocess.run([sys.executable, "-m", "service.cli", "decompose", str(root / "sequence.npz"),
+                           "--method", "qpca", "-k", str(K), "--out", str(root / "cli")],
+                          capture_output=True, text=True, timeout=300, cwd=REPO)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    path = root / "cli" / "basis.quaternion.glb"
+    out["cli"] = (path, decode_quaternion_frames(path), None)
     return out
 
 
@@ -141,7 +150,7 @@ def server(files, tmp_path_factory):
     (site / "tools").mkdir()
     (site / "tools" / "gltf").symlink_to(TOOLS, target_is_directory=True)
     (site / "clients").symlink_to(REPO / "clients", target_is_directory=True)
-    (site / "files").symlink_to(next(iter(files.values()))[0].parent, target_is_directory=True)
+    (site / "files").symlink_to(files["default"][0].parent, target_is_directory=True)
 
     class Handler(http.server.SimpleHTTPRequestHandler):
         extensions_map = {**http.server.SimpleHTTPRequestHandler.extensions_map,
@@ -169,7 +178,8 @@ def gpu(files, server):
     """case -> the page's report (tools/gltf/readback.mjs) for that file, one Chromium for all."""
     ok, reason = browser_ready()
     require(ok, reason)
-    urls = [f"{server}/tools/gltf/readback.html?glb=/files/{files[c][0].name}" for c in CASES]
+    root = files["default"][0].parent
+    urls = [f"{server}/tools/gltf/readback.html?glb=/files/{files[c][0].relative_to(root).as_posix()}" for c in CASES]
     started = time.perf_counter()
     proc = subprocess.run(["node", str(TOOLS / "browser.mjs"), "--timeout", "120", "--chromium", str(CHROMIUM),
                            *urls], capture_output=True, text=True, timeout=300)
@@ -201,6 +211,7 @@ def test_the_files_cover_the_formats(files):
     assert 5120 in types and "EXPONENTIAL" in filters and scales and translations  # BYTE, filtered weights
     assert kinds("float32")[0] == {5126} and kinds("float32")[1]   # FLOAT, compressed
     assert kinds("contract") == ({5126}, set(), False, False)      # plain: no meshopt, no scales, no c_t
+    assert kinds("cli")[2:] == (True, True)
 
 
 @pytest.mark.parametrize("case", CASES)
