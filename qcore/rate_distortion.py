@@ -22,11 +22,12 @@ import time
 
 import numpy as np
 
+from . import glb as G
 from .gltf_quaternion import encode_quaternion_glb
-from .gltf_write import encode_basis_glb
+from .gltf_write import encode_basis_glb, write_indices
 from .shape_space import ShapeSpace
 
-__all__ = ["QUANTIZATION_SHARE", "rate_distortion", "encode_forms", "error_budget", "choose_k"]
+__all__ = ["QUANTIZATION_SHARE", "rate_distortion", "encode_forms", "error_budget", "choose_k", "smallest_compact_bytes"]
 
 #: the E_RMS a quantized file may add, as a fraction of the model's own training E_RMS
 QUANTIZATION_SHARE = 0.4
@@ -121,3 +122,12 @@ def choose_k(entries: list, target_error=None, max_bytes=None) -> tuple[int, str
                          f"is {smallest} bytes (K = 1)")
     e = max(fitting, key=lambda e: e["components"])
     return e["components"], f"the largest K whose basis.compact.glb ({e['bytes']['compact_glb']} bytes) <= max_bytes {max_bytes}"
+
+
+def smallest_compact_bytes(faces, n_vertices: int) -> int:
+    """Bytes that every ``basis.compact.glb`` of this mesh holds whatever K and its error: the
+    triangles as the file stores them (vertex-cache order, meshopt-compressed) and the GLB's
+    headers.  A ``max_bytes`` below it is refused before any fit."""
+    b = G.Builder()
+    write_indices(b, np.asarray(faces), int(n_vertices), True)
+    return len(G.apply_meshopt({}, b)) + 28  # GLB header (12) and two chunk headers (8 each)

@@ -27,6 +27,7 @@ MEDIA_TYPES = {
     ".glb": "model/gltf-binary",
     ".gltf": "model/gltf+json",
     ".npz": "application/octet-stream",
+    ".png": "image/png",
 }
 
 
@@ -102,6 +103,13 @@ class Store:
             _remove(tmp)
             raise
         return f"datasets/{dataset_id}/sequence.npz"
+
+    def dataset_faces(self, relative: str):
+        """The faces (m, 3) of a stored dataset, read alone from its ``sequence.npz``."""
+        import numpy as np
+
+        with np.load(self.path(relative), allow_pickle=False) as data:
+            return data["faces"]
 
     def delete_dataset(self, dataset_id: str) -> None:
         _remove(self.root / "datasets" / dataset_id)

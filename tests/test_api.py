@@ -309,6 +309,31 @@ def test_sparse_job_matches_qshape_decompose(client, tmp_path, method, params, f
     assert result["history"] and "e_sparsity" in result and result["params"]["random_state"] == 3
 
 
+def test_jobs_choose_k_by_target_error_or_max_bytes(client, dataset):
+    """pca/qpca jobs pick K from their rate-distortion table; a target the data cannot meet fails the job, saying
+    the best it allows."""
+    first = wait_for_job(client.get, client.post("/v1/jobs", json={"dataset_id": dataset["id"], "method": "qpca",
+                                                                   "n_components": 8}).json()["id"])
+    table = client.get(f"/v1/jobs/{first['id']}/artifacts/result.json").json()["rate_distortion"]
+    target = table[2]["train_erms"] * 1.0001
+    r = client.post("/v1/jobs", json={"dataset_id": dataset["id"], "method": "qpca", "target_error": target})
+    assert r.status_code == 202, r.text
+    done = wait_for_job(client.get, r.json()["id"])
+    assert done["state"] == "succeeded" and done["n_components"] <= 3 and done["spec"]["target_error"] == target
+    result = client.get(f"/v1/jobs/{done['id']}/artifacts/result.json").json()
+    assert result["selection"]["components"] == done["n_components"] and "basis.quaternion.glb" in done["artifacts"]
+    budget = table[4]["bytes"]["compact_glb"]
+    done = wait_for_job(client.get, client.post("/v1/jobs", json={"dataset_id": dataset["id"], "method": "qpca",
+                                                                  "max_bytes": budget}).json()["id"])
+    assert done["state"] == "succeeded" and done["n_components"] >= 4
+    assert len(client.get(f"/v1/jobs/{done['id']}/artifacts/basis.compact.glb").content) <= budget
+    own = client.get(f"/v1/jobs/{done['id']}/artifacts/result.json").json()["rate_distortion"]
+    assert all(e["bytes"]["compact_glb"] > budget for e in own[done["n_components"]:])  # the largest K that fits
+    failed = wait_for_job(client.get, client.post("/v1/jobs", json={"dataset_id": dataset["id"], "method": "pca",
+                                                                    "target_error": 1e-30}).json()["id"])
+    assert failed["state"] == "failed" and "below the best the data allows" in failed["error"]
+
+
 def test_energy_job_and_list_filters(client, dataset):
     r = client.post("/v1/jobs", json={"dataset_id": dataset["id"], "method": "qpca", "energy": 0.9})
     assert r.status_code == 202
@@ -361,6 +386,7 @@ BAD_JOBS = [
     ({"method": "pca", "n_components": None, "energy": 0.9, "max_bytes": 10**6}, "energy", "exactly one"),
     ({"method": "pca", "n_components": None, "max_bytes": 0}, "max_bytes", "greater than or equal to 1"),
     ({"method": "pca", "n_components": None, "max_bytes": 1.5}, "max_bytes", "valid integer"),
+    ({"method": "pca", "n_components": None, "max_bytes": 20}, "max_bytes", "bytes that the mesh's triangles take"),
     ({"method": "splocs", "n_components": None, "target_error": 0.1}, "target_error", "nested components"),
     ({"method": "qsplocs", "n_components": None, "max_bytes": 10**6}, "max_bytes", "nested components"),
     ({"method": "qpca", "params": {"subtract_mean": "maybe"}}, "params.subtract_mean", "boolean"),

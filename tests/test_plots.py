@@ -8,7 +8,7 @@ import pytest
 
 from qcore.io import MeshSequence
 from qcore.methods import SPARSE_METHODS
-from qcore.plots import plot_convergence, plot_error_curves, plot_variance, write_plots
+from qcore.plots import plot_convergence, plot_error_curves, plot_rate_distortion, plot_variance, write_plots
 from shape_cases import SPARSE_PARAMS, data
 from worker.pipeline import DecompositionSpec, decompose
 
@@ -40,7 +40,8 @@ def is_png(path) -> bool:
 def test_write_plots_writes_the_figures_that_apply(method, results, tmp_path):
     paths = write_plots(results[method], tmp_path)
     names = sorted(p.name for p in paths)
-    expected = ["convergence.png", "error_curves.png"] if method in SPARSE_METHODS else ["error_curves.png", "variance.png"]
+    expected = sorted((["convergence.png"] if method in SPARSE_METHODS else ["variance.png"])
+                      + ["error_curves.png", "rate_distortion.png"])
     assert names == expected
     assert sorted(p.name for p in tmp_path.iterdir()) == expected  # nothing else (no temporaries)
     assert all(is_png(p) for p in paths)
@@ -50,6 +51,12 @@ def test_plots_are_deterministic(results, tmp_path):
     a = plot_error_curves(results["qpca"], tmp_path / "a.png").read_bytes()
     b = plot_error_curves(results["qpca"], tmp_path / "b.png").read_bytes()
     assert a == b
+
+
+def test_rate_distortion_needs_its_table(results, tmp_path):
+    assert is_png(plot_rate_distortion(results["qpca"], tmp_path / "rd.png"))
+    with pytest.raises(ValueError, match="no rate_distortion table"):
+        plot_rate_distortion({k: v for k, v in results["pca"].items() if k != "rate_distortion"}, tmp_path / "x.png")
 
 
 def test_error_curves_overlay_several_results(results, tmp_path):

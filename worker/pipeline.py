@@ -26,7 +26,7 @@ from qcore.atomic import write_bytes_atomic
 from qcore.io import MeshSequence
 from qcore.methods import QUATERNION_METHODS, SPARSE_METHODS, make_estimator
 from qcore.plots import write_plots
-from qcore.rate_distortion import choose_k, encode_forms, rate_distortion
+from qcore.rate_distortion import choose_k, encode_forms, rate_distortion, smallest_compact_bytes
 from qcore.shape_space import ShapeSpace
 
 from .artifacts import write_json_atomic, write_npy_atomic
@@ -132,6 +132,16 @@ def check_folds(spec: DecompositionSpec, n_frames: int) -> None:
                          f"with folds = {spec.folds}; use at most {smallest_train} components or fewer folds")
 
 
+def check_max_bytes(spec: DecompositionSpec, faces, n_vertices: int) -> None:
+    """Reject, before any fitting, a ``max_bytes`` below what any basis.compact.glb of the mesh holds."""
+    if spec.max_bytes is None:
+        return
+    floor = smallest_compact_bytes(faces, n_vertices)
+    if spec.max_bytes < floor:
+        raise ValueError(f"max_bytes = {spec.max_bytes} is less than the {floor} bytes that the mesh's triangles take "
+                         "in any basis.compact.glb (meshopt-compressed), before any component")
+
+
 def _cv_estimator(spec: DecompositionSpec, model):
     """The estimator each fold fits: the request's energy fraction, else the K the full fit kept."""
     if spec.energy is not None:
@@ -153,6 +163,7 @@ def decompose(sequence: MeshSequence, spec: DecompositionSpec, out_dir, progress
     v, faces = sequence.vertices, sequence.faces
     estimator = spec.estimator(v.shape[0])
     check_folds(spec, v.shape[0])
+    check_max_bytes(spec, faces, v.shape[1])
     timings = {}
 
     sparse = spec.method in SPARSE_METHODS

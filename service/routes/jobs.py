@@ -12,7 +12,7 @@ from starlette.concurrency import run_in_threadpool
 
 from qcore.methods import SPARSE_METHODS, method_parameters
 from qcore.shape_space import ShapeSpace
-from worker.pipeline import SIZE_FIELDS, DecompositionSpec, check_folds
+from worker.pipeline import SIZE_FIELDS, DecompositionSpec, check_folds, check_max_bytes
 
 from .. import codec, lifecycle
 from ..auth import Principal
@@ -58,7 +58,7 @@ def _get_job(svc: Services, who: Principal, job_id: str) -> Job:
     return job
 
 
-def job_spec(body: JobCreateBase, dataset: Dataset) -> dict:
+def job_spec(body: JobCreateBase, dataset: Dataset, svc: Services) -> dict:
     """The ``DecompositionSpec`` fields of a request, checked against its dataset (422 naming the field)."""
     problems = []
     given = [name for name in SIZE_FIELDS if getattr(body, name) is not None]
@@ -98,6 +98,8 @@ def job_spec(body: JobCreateBase, dataset: Dataset) -> dict:
         decomposition = DecompositionSpec(**spec)
         decomposition.estimator(dataset.n_frames).check_sizes(dataset.n_frames, dataset.n_vertices)
         check_folds(decomposition, dataset.n_frames)
+        if decomposition.max_bytes is not None:
+            check_max_bytes(decomposition, svc.store.dataset_faces(dataset.path), dataset.n_vertices)
     except ValueError as exc:
         raise ApiError.fields([field(_field_of(str(exc), body), str(exc))]) from None
     return spec
@@ -132,7 +134,7 @@ def create_job(response: Response, body: Annotated[JobCreate, Body()], who: Prin
     dataset = get_dataset(svc, who, body.dataset_id)
     if dataset is None:
         raise ApiError.fields([field("dataset_id", f"no dataset {body.dataset_id}")])
-    spec = job_spec(body, dataset)
+    spec = job_spec(body, dataset, svc)
     job = Job(id=new_id("job"), tenant_id=who.tenant_id, dataset_id=dataset.id, method=body.method, spec=spec, state="queued",
               progress_fraction=0.0, progress_stage="queued", attempt=0)
     with svc.db.session() as s:
