@@ -23,7 +23,7 @@ from qcore.gltf_write import encode_basis_glb, read_basis_extras, read_basis_fra
 from qcore.io import MeshSequence
 from qcore.metrics import e_rms
 from qcore.quaternion import QArray
-from qcore.rate_distortion import QUANTIZATION_SHARE, choose_k, error_budget
+from qcore.rate_distortion import QUANTIZATION_SHARE, choose_k, error_budget, smallest_compact_bytes
 from qcore.shape_space import ShapeSpace
 from qcore.synthetic import articulated_tube
 from service.cli import main as cli
@@ -262,9 +262,14 @@ def test_target_error_and_max_bytes_choose_k(tmp_path, tube, method):
     assert len(r["error_curves"]["train_erms"]) == 5 and np.load(tmp_path / "t" / "weights.npy").shape[1] == 5
     budget = table[6]["bytes"]["compact_glb"]
     r = decompose(seq, DecompositionSpec(method, max_bytes=budget), tmp_path / "b")
-    assert r["n_components"] == 7 and (tmp_path / "b" / "basis.compact.glb").stat().st_size <= budget
-    with pytest.raises(ValueError, match="too small"):
-        decompose(seq, DecompositionSpec(method, max_bytes=100), tmp_path / "none")
+    K = r["n_components"]  # 7, unless the K_max fit's seventh file is a few bytes larger than the K = 12 fit's
+    assert K in (6, 7) and (tmp_path / "b" / "basis.compact.glb").stat().st_size <= budget
+    assert all(e["bytes"]["compact_glb"] > budget for e in r["rate_distortion"][K:])  # the largest K that fits
+    floor = smallest_compact_bytes(f, v.shape[1])
+    with pytest.raises(ValueError, match=f"less than the {floor} bytes that the mesh's triangles take"):
+        decompose(seq, DecompositionSpec(method, max_bytes=floor - 1), tmp_path / "none")
+    with pytest.raises(ValueError, match="too small: the smallest basis.compact.glb this data allows is"):
+        decompose(seq, DecompositionSpec(method, max_bytes=floor), tmp_path / "none")
     assert not (tmp_path / "none").exists()
 
 
