@@ -93,12 +93,12 @@ def encode_quaternion_glb(space: ShapeSpace, weights, centroids=None, *, error_b
         Q = _float_numbers(base, space.components, anim, exact, trans32, space.masses, reference)
 
     b = G.Builder()
-    attribute = b.integer_attribute if Q["base_q"].dtype.kind == "i" else b.float_attribute
+    attribute = b.integer_attribute if Q["integer"] else b.float_attribute
     primitive = {"attributes": {"POSITION": attribute(Q["base_q"])},
                  "mode": 4 if space.faces is not None else 0}
     if space.faces is not None:
         primitive["indices"] = write_indices(b, space.faces, n, True)
-    components = b.attributes(Q["q"], integer=Q["q"].dtype.kind == "i", vertex=False)
+    components = b.attributes(Q["q"], integer=Q["integer"], vertex=False)
     w_acc, _ = b.filtered_floats(Q["anim_local"].reshape(-1, 4), Q["weight_bits"], "SharedVector", True)
     times = (np.arange(f) / float(fps)).astype(np.float32)
     t_view = b.view(times.tobytes(), meshopt=("ATTRIBUTES", 4, f, None))
@@ -111,7 +111,7 @@ def encode_quaternion_glb(space: ShapeSpace, weights, centroids=None, *, error_b
         ext["translations"], _ = b.filtered_floats(trans32, 23, "Separate", False)
         root["translation"] = [float(x) for x in trans32[0]]
     primitive["extensions"] = {EXTENSION: ext}
-    bits = Q["bits"] if Q["q"].dtype.kind == "i" else None
+    bits = Q["bits"] if Q["integer"] else None
 
     names = [f"c{k}" for k in range(K)]
     qshape = _extras(space, f, fps, names, base_kind, base_weights, c, None, 0, "meshopt")
@@ -164,7 +164,8 @@ def _float_numbers(base, u, anim, exact, translations, masses, reference) -> dic
         predicted = predicted + translations.astype(float)[:, None, :]
     err, max_error = frame_errors(exact, predicted, masses)
     return {"offset": np.zeros(3), "step": 1.0, "base_q": base32, "q": u32, "steps": np.ones(len(u)),
-            "anim_local": w32, "weight_bits": 23, "bits": None, "e_rms": err, "within_budget": False, "max_error": max_error,
+            "anim_local": w32, "weight_bits": 23, "bits": None, "integer": False, "e_rms": err, "within_budget": False,
+            "max_error": max_error,
             "input_e_rms": None if reference is None else e_rms(reference, predicted, masses)}
 
 

@@ -199,7 +199,8 @@ def quantize_frames(base, vectors, anim, exact, translations, masses, budget, re
     integers cannot hold an almost exact model); ``input_e_rms`` the error against ``reference``.  Returns a dict:
     offset and step of the base (the mesh node's translation and scale), ``base_q``, ``q``,
     ``steps`` (input units per integer, per vector), ``anim_local`` (float32 as a reader decodes
-    them), ``weight_bits``, ``e_rms`` and ``max_error`` of the file's frames against ``exact``.
+    them), ``weight_bits``, ``e_rms`` and ``max_error`` of the file's frames against ``exact``;
+    ``base_q`` and ``q`` are whole numbers held as floats, ``bits`` their signed widths.
     Measured, not estimated: when the first steps exceed the budget they are refined once more.
     """
     M = len(vectors)
@@ -233,8 +234,8 @@ def quantize_frames(base, vectors, anim, exact, translations, masses, budget, re
         if budget is None or err <= budget or err == 0:
             break
         target = target * 0.95 * budget / err
-    return {"offset": offset, "step": s, "base_q": base_q.astype(np.int64), "q": q.astype(np.int64),
-            "steps": steps.vectors, "anim_local": w_dec, "bits": _bits(np.abs(q.reshape(M, -1)).max(axis=1)),
+    return {"offset": offset, "step": s, "base_q": base_q, "q": q, "integer": True,
+            "steps": steps.vectors, "anim_local": w_dec, "bits": _bits(np.rint(amp / steps.vectors)),
             "weight_bits": bits, "e_rms": err, "within_budget": budget is None or err <= budget, "max_error": max_error,
             "input_e_rms": None if reference is None else e_rms(reference, predicted, masses)}
 
