@@ -4,6 +4,25 @@ For K = 1..K_max the frames are projected on the first K components and E_RMS (6
 measured on the training frames and, with k-fold cross-validation, on the held-out frames,
 averaged over the folds.  Memory is the number of floats that store K components: 3n per
 real component, 4n per quaternion component (section 6.2.1).
+
+Two paths compute the same curves:
+
+* :func:`refit_error_curves` fits every fold and reconstructs every frame at every K -- the
+  reference, and the only path of the sparse methods;
+* :func:`gram_error_curves` (pca and qpca on x, y, z frames) needs nothing but the Gram matrix of
+  all frames, which the fit already made.  The Gram matrix of a fold's training frames is a
+  block of it (4.7, 4.13; the mean frame of the fold, if subtracted, is removed in Gram space),
+  a held-out frame's weights on the fold's basis ``u_k = Y_T v_k / sqrt(λ_k)`` (4.9, 4.15) are
+  ``w_k = v_k* G_Th / sqrt(λ_k)`` (4.17), and its squared error is
+  ``||y_h||² - Σ_k |w_k|²`` (orthonormal components).  A quaternion reconstruction keeps only
+  the vector part of ``U W`` (section 4.3), which removes ``|Re(U W)|²`` from that error; with
+  ``U W = Y_T β``, ``β = Σ_k c_k w_k``, the real part is linear in the frames' coordinates and its
+  squared norm a quadratic form in the weights with a 4K x 4K matrix built from the 3f x 3f
+  coordinate Gram matrix (:meth:`qcore.pca.QPCA._gram`).  Cost: O(folds f³) and no pass over
+  the vertices, against folds fits plus K reconstructions of every frame.
+
+Every fold weights vertices with the masses of the whole sequence (the mass matrix belongs to
+the mesh; a fold's own "median" frame would give each fold a different metric).
 """
 
 from __future__ import annotations
@@ -13,8 +32,10 @@ import numbers
 import numpy as np
 
 from .metrics import e_rms
+from .quaternion import QArray
 
-__all__ = ["kfold_splits", "clone", "error_curve", "error_curves"]
+__all__ = ["kfold_splits", "clone", "error_curve", "error_curves", "refit_error_curves", "gram_error_curves",
+           "fold_of_frame", "supports_gram_curves"]
 
 
 def clone(estimator):
@@ -54,29 +75,62 @@ def _pad(curve: np.ndarray, length: int) -> np.ndarray:
     return curve if len(curve) >= length else np.concatenate([curve, np.full(length - len(curve), curve[-1])])
 
 
-def error_curves(estimator, vertices, faces=None, folds=None, seed=0, masses="model", progress=None) -> dict:
-    """Training and (with ``folds``) test E_RMS against the number of components and memory.
+def fold_of_frame(n_frames: int, folds: int, seed=0) -> list:
+    """The fold (0-based) in which each frame is held out by :func:`kfold_splits`."""
+    out = np.empty(n_frames, dtype=int)
+    for i, (_, test) in enumerate(kfold_splits(n_frames, folds, seed)):
+        out[test] = i
+    return out.tolist()
+
+
+def _fixed_masses(estimator, vertices, faces):
+    """``estimator`` with the masses of the whole sequence (None when it weights nothing)."""
+    if getattr(estimator, "mass", None) is None or not hasattr(estimator, "centred_gram"):
+        return estimator
+    from .preprocessing import vertex_masses
+
+    params = estimator.get_params()
+    params["mass"] = vertex_masses(estimator.mass, np.asarray(vertices), faces)
+    return type(estimator)(**params)
+
+
+def _result(train, test, folds, n_frames, seed, floats_per_vertex, n_vertices) -> dict:
+    ks = np.arange(1, len(train) + 1)
+    return {
+        "components": ks.tolist(),
+        "train_erms": np.asarray(train).tolist(),
+        "test_erms": None if test is None else np.asarray(test).tolist(),
+        "folds": None if folds is None else int(folds),
+        "fold_of_frame": None if folds is None else fold_of_frame(n_frames, folds, seed),
+        "memory_floats": (ks * floats_per_vertex * n_vertices).tolist(),
+    }
+
+
+def refit_error_curves(estimator, vertices, faces=None, folds=None, seed=0, masses="model", progress=None) -> dict:
+    """Training and (with ``folds``) test E_RMS against the number of components and memory,
+    by fitting every fold and reconstructing its frames: the reference path.
 
     Returns the ``error_curves`` object of ``result.json``: ``components`` [1..K],
-    ``train_erms``, ``test_erms`` (None without folds), ``folds``, ``memory_floats`` (floats
-    of K dense components).  ``progress(stage, fraction, fold)`` is called before each fit.
+    ``train_erms``, ``test_erms`` (None without folds), ``folds``, ``fold_of_frame`` (the fold
+    holding each frame out, None without folds), ``memory_floats`` (floats of K dense
+    components).  ``progress(stage, fraction, fold)`` is called before each fit.
     Every fold of a sparse method subtracts the rest shape of the whole sequence
     (``with_rest_shape_of``): the first frame, or the frame of the given index, even where
     that frame is one of the fold's held-out frames (a model keeps its rest shape, the glTF
-    base, whatever frames it encodes).
+    base, whatever frames it encodes); every fold of pca/qpca weights by the whole sequence's masses.
     """
     v = np.asarray(vertices)
     report = progress or (lambda stage, fraction, iteration=None: None)
     if folds is None:
         report("evaluation", 0.0, None)
         model = clone(estimator).fit(v, faces)
-        k = model.n_components_
         train, test = error_curve(model, v, masses), None
     else:
         models, trains, tests = [], [], []
         splits = kfold_splits(v.shape[0], folds, seed)
         if hasattr(estimator, "with_rest_shape_of"):
             estimator = estimator.with_rest_shape_of(v)
+        estimator = _fixed_masses(estimator, v, faces)
         for i, (tr, te) in enumerate(splits):
             report("evaluation", i / folds, i)
             model = clone(estimator).fit(v[tr], faces)
@@ -86,11 +140,134 @@ def error_curves(estimator, vertices, faces=None, folds=None, seed=0, masses="mo
         k = max(m.n_components_ for m in models)
         train = np.mean([_pad(c, k) for c in trains], axis=0)
         test = np.mean([_pad(c, k) for c in tests], axis=0)
-    ks = np.arange(1, k + 1)
-    return {
-        "components": ks.tolist(),
-        "train_erms": train.tolist(),
-        "test_erms": None if test is None else test.tolist(),
-        "folds": None if folds is None else int(folds),
-        "memory_floats": (ks * estimator.floats_per_vertex * v.shape[1]).tolist(),
-    }
+    return _result(train, test, folds, v.shape[0], seed, estimator.floats_per_vertex, v.shape[1])
+
+
+def supports_gram_curves(estimator, vertices) -> bool:
+    """Whether :func:`gram_error_curves` applies: pca or qpca on (frames, n, 3) frames."""
+    from .pca import _ShapePCA
+
+    return isinstance(estimator, _ShapePCA) and np.ndim(vertices) == 3 and np.shape(vertices)[-1] == 3
+
+
+def error_curves(estimator, vertices, faces=None, folds=None, seed=0, masses="model", progress=None,
+                 model=None) -> dict:
+    """The ``error_curves`` of ``result.json`` (see :func:`refit_error_curves`): from the Gram
+    matrix (:func:`gram_error_curves`) for pca/qpca, by refitting every fold otherwise.
+    ``model``: the estimator already fitted on all ``vertices``, whose Gram matrix is reused."""
+    if supports_gram_curves(estimator, vertices) and (isinstance(masses, str) and masses == "model"):
+        return gram_error_curves(estimator, vertices, faces, folds, seed, model=model)
+    return refit_error_curves(estimator, vertices, faces, folds, seed, masses, progress)
+
+
+# --------------------------------------------------------------------------------------------
+# the Gram-matrix path
+
+
+def _centred(C4, rows, cols, train, subtract_mean):
+    """The block (rows, cols) of the Gram matrix ``C4`` (d, f, d, f) of frames centred by the mean
+    of the ``train`` frames: ``<y_a - μ, y_b - μ> = G_ab - mean_t G_at - mean_t G_tb + mean_ts G_ts``."""
+    block = C4[:, rows][:, :, :, cols]
+    if not subtract_mean:
+        return block
+    row_means = C4[:, rows][:, :, :, train].mean(axis=3)  # (d, a, e)
+    col_means = C4[:, train][:, :, :, cols].mean(axis=1)  # (d, e, b)
+    both = C4[:, train][:, :, :, train].mean(axis=(1, 3))  # (d, e)
+    return block - row_means[..., None] - col_means[:, None] + both[:, None, :, None]
+
+
+def _flat(block):
+    d, a, e, b = block.shape
+    return block.reshape(d * a, e * b)
+
+
+def _quaternion_product_matrix(C: QArray) -> np.ndarray:
+    """L with ``vec(c w)_d = Σ_q L[d, q] w_q`` for every entry c of ``C`` (m, K): shape (3, m, K, 4)."""
+    c0, c1, c2, c3 = C.w, C.x, C.y, C.z
+    return np.stack([np.stack([c1, c0, -c3, c2], -1),
+                     np.stack([c2, c3, c0, -c1], -1),
+                     np.stack([c3, -c2, c1, c0], -1)])
+
+
+def _real_part_norms(Ctt, C: QArray, W: QArray) -> np.ndarray:
+    """``|Re(Σ_{k<=K} u_k w_k)|²_M`` (summed over the frames of ``W``) for K = 1..k: the part of a
+    quaternion reconstruction's error that dropping the real part removes (section 4.3).
+
+    With ``u_k = Y_T c_k`` the real part at vertex v is ``-Σ_{t,d} y_tvd vec(β_t)_d``,
+    ``β = Σ_k c_k w_k``, so its squared M-norm is ``bᵀ C_TT b`` with ``b = A ω``: ``A`` (3m x 4k)
+    from ``c`` (:func:`_quaternion_product_matrix`), ``ω`` the 4k parts of the weights.
+    """
+    m, k = C.shape
+    A = _quaternion_product_matrix(C).reshape(3 * m, 4 * k)
+    N = (A.T @ (Ctt @ A)).reshape(k, 4, k, 4)
+    omega = W.T.to_array()  # (frames, k, 4)
+    P = np.einsum("hjq,jqlr,hlr->jl", omega, N, omega)  # summed over frames
+    return np.diagonal(P.cumsum(axis=0).cumsum(axis=1)).copy()
+
+
+def _fold_sums(estimator, C4, n_vertices, train, test, subtract_mean):
+    """Squared-error sums (M-norm) of one fold's training frames and (``test`` not None) held-out
+    frames for K = 1..k, from the Gram matrix ``C4`` (d, f, d, f) alone; k is what a fit of the
+    training frames keeps (:meth:`qcore.pca._ShapePCA._kept`)."""
+    from . import preprocessing as pre
+    from .pca import QPCA, quaternion_gram_block
+
+    quaternion = isinstance(estimator, QPCA)
+    m = len(train)
+    Ctt = _centred(C4, train, train, train, subtract_mean)
+    G = quaternion_gram_block(Ctt) if quaternion else _flat(Ctt)
+    total = estimator._trace(G)
+    mode, value = pre.check_n_components(estimator.n_components, estimator._max_rank(m, n_vertices))
+    lam, V = estimator._eig(G, estimator._max_rank(m, n_vertices) if mode == "energy" else value)
+    lam, k, rank = estimator._kept(lam, total, mode, value, m)
+    k = min(k, rank)
+    lam, V = lam[:k], V[:, :k]
+    C = V / np.sqrt(lam)  # u_k = Y_T c_k (4.9, 4.15)
+    train_sum = total - np.cumsum(lam)  # Σ_t ||y_t||² - Σ_k λ_k: the weights of u_k have squared norm λ_k
+    if quaternion:
+        train_sum = train_sum - _real_part_norms(_flat(Ctt), C, C.H @ G)
+    if test is None:
+        return np.clip(train_sum, 0.0, None), None
+    Chh = _centred(C4, test, test, train, subtract_mean)
+    norms = float(np.einsum("dhdh->", Chh))  # Σ_h ||y_h - μ||²_M
+    Cth = _centred(C4, train, test, train, subtract_mean)
+    if quaternion:
+        W = C.H @ quaternion_gram_block(Cth)  # w_k = c_k* Y_T* M y_h (4.17), (k, h)
+        test_sum = norms - np.cumsum(W.norm2().sum(axis=1)) - _real_part_norms(_flat(Ctt), C, W)
+    else:
+        W = C.T @ _flat(Cth)
+        test_sum = norms - np.cumsum(np.sum(W * W, axis=1))
+    return np.clip(train_sum, 0.0, None), np.clip(test_sum, 0.0, None)
+
+
+def gram_error_curves(estimator, vertices, faces=None, folds=None, seed=0, model=None) -> dict:
+    """:func:`refit_error_curves` of pca/qpca from the one Gram matrix of all frames (see the module
+    docstring): the same curves, without refitting a fold or reconstructing a frame.
+
+    ``model``: ``estimator`` fitted on ``vertices`` (with ``faces``); its Gram matrix
+    (:attr:`gram_`) and masses are reused when it was fitted by snapshots without subtracting
+    the mean frame, else the Gram matrix is made once here.
+    """
+    v = np.asarray(vertices)
+    f, n = v.shape[:2]
+    reuse = (model is not None and getattr(model, "gram_", None) is not None and not model.subtract_mean
+             and isinstance(model.gram_, np.ndarray))
+    if reuse:
+        gram, masses = model.gram_, model.masses_
+    else:
+        gram, masses = estimator.centred_gram(v, faces)
+    d = gram.shape[0] // f
+    C4 = gram.reshape(d, f, d, f)
+    scale = float(f and (n if masses is None else np.sum(masses)))
+    if folds is None:
+        train, _ = _fold_sums(estimator, C4, n, np.arange(f), None, estimator.subtract_mean)
+        return _result(np.sqrt(train / (f * scale)), None, None, f, seed, estimator.floats_per_vertex, n)
+    trains, tests = [], []
+    for tr, te in kfold_splits(f, folds, seed):
+        a, b = _fold_sums(estimator, C4, n, tr, te, estimator.subtract_mean)
+        trains.append(np.sqrt(a / (len(tr) * scale)))
+        tests.append(np.sqrt(b / (len(te) * scale)))
+    k = max(len(c) for c in trains)
+    train = np.mean([_pad(c, k) for c in trains], axis=0)
+    test = np.mean([_pad(c, k) for c in tests], axis=0)
+    return _result(train, test, folds, f, seed, estimator.floats_per_vertex, n)

@@ -29,8 +29,9 @@ from . import preprocessing as pre
 from .qfactor import qcholesky, qsolve_triangular
 from .qlinalg import qeigh, qeigvalsh
 from .quaternion import QArray
+from .threads import fit_threads
 
-__all__ = ["PCA", "QPCA"]
+__all__ = ["PCA", "QPCA", "quaternion_gram", "quaternion_gram_block"]
 
 SOLVERS = ("auto", "snapshots", "covariance")
 
@@ -104,6 +105,30 @@ class _ShapePCA:
         return block
 
     # ---------------------------------------------------------------- fitting
+    def _kept(self, lam, total, mode, value, rows):
+        """Eigenvalues clipped at 0, the number of components the parameters keep (K, or the
+        fewest reaching the energy fraction of 4.6) and the numerical rank: eigenvalues below
+        ``rtol * rows * eps * λ_1`` are at the Gram matrix's rounding level.  The one rule of the
+        fit and of the cross-validation (:mod:`qcore.evaluation`)."""
+        lam = np.clip(lam, 0.0, None)
+        k = value
+        if mode == "energy":
+            ratio = np.cumsum(lam) / total if total > 0 else np.ones_like(lam)
+            k = int(min(len(lam), np.searchsorted(ratio, value - 1e-12) + 1))
+        floor = self._rank_rtol * rows * np.finfo(float).eps * max(lam[0], np.finfo(float).tiny)
+        return lam, int(k), int(np.count_nonzero(lam > floor))
+
+    def centred_gram(self, vertices, faces=None):
+        """The Gram matrix of the centroid-centred (never mean-subtracted), mass-weighted frames in
+        the form :attr:`gram_` holds, and the vertex masses: what the cross-validation of
+        :mod:`qcore.evaluation` takes every fold's Gram matrix from (one pass over the vertices)."""
+        self._check_params()
+        v = self._check_data(vertices)
+        masses = pre.vertex_masses(self.mass, v, faces)
+        c = pre.centroids(v, self.center, masses)
+        sqrt_m = None if masses is None else np.sqrt(masses)
+        return self._gram(self._blocks(v, c, None), v.shape[0], sqrt_m), masses
+
     def check_sizes(self, n_frames: int, n_vertices: int) -> None:
         """Raise the ValueError that :meth:`fit` would raise about K for frames of these sizes
         (for a service to reject a request before the data are loaded)."""
@@ -114,6 +139,10 @@ class _ShapePCA:
 
         ``progress(stage, fraction, iteration)``, if given, is called as the fit advances.
         """
+        with fit_threads():
+            return self._fit(vertices, faces, progress)
+
+    def _fit(self, vertices, faces, progress):
         if progress is not None:
             progress("fit", 0.0, None)
         v, masses, c, mean = self._prepare(vertices, faces)
@@ -126,23 +155,19 @@ class _ShapePCA:
         sqrt_m = None if masses is None else np.sqrt(masses)
 
         blocks = self._blocks(v, c, mean)
+        stored = None
         if solver == "snapshots":
-            G = self._gram(blocks, f, sqrt_m)
+            stored = self._gram(blocks, f, sqrt_m)
+            G = self._solve_form(stored)
             total = self._trace(G)
-            k = max_rank if mode == "energy" else value
-            lam, V = self._eig(G, k)
+            lam, V = self._eig(G, max_rank if mode == "energy" else value)
         else:
             weights = None
             Gamma = self._covariance(blocks, sqrt_m)
             total = self._trace(Gamma)
-            k = max_rank if mode == "energy" else value
-            lam, V = self._eig(Gamma, k)
+            lam, V = self._eig(Gamma, max_rank if mode == "energy" else value)
 
-        lam = np.clip(lam, 0.0, None)
-        if mode == "energy":
-            ratio = np.cumsum(lam) / total if total > 0 else np.ones_like(lam)
-            k = int(min(len(lam), np.searchsorted(ratio, value - 1e-12) + 1))
-        rank = int(np.count_nonzero(lam > self._rank_rtol * f * np.finfo(float).eps * max(lam[0], np.finfo(float).tiny)))
+        lam, k, rank = self._kept(lam, total, mode, value, f)
         offsets = n * float(np.sum(c**2)) + (f * float(np.sum(mean**2)) if mean is not None else 0.0)
         if rank == 0 or total <= 100 * np.finfo(float).eps * (total + offsets):
             raise ValueError("the centred frames do not vary (zero up to rounding): there is nothing to decompose")
@@ -168,6 +193,7 @@ class _ShapePCA:
         components, phase = self._canonical(components)
 
         self.masses_ = masses
+        self.gram_ = stored
         self.centroids_ = c
         self.mean_ = mean
         self.solver_ = solver
@@ -263,18 +289,26 @@ class _ShapePCA:
         for rec in self.partial_reconstructions(weights):
             yield rec + c[:, None, -3:]
 
-    def spectrum(self, vertices, faces=None) -> np.ndarray:
+    def spectrum(self, vertices=None, faces=None) -> np.ndarray:
         """All eigenvalues (descending) of the Gram or covariance matrix these parameters fit.
 
         This is the full variance distribution of Figure 6.3, of length min(f, rank bound);
-        :meth:`fit` computes only the ones it keeps.
+        :meth:`fit` computes only the ones it keeps.  Without ``vertices``: the spectrum of the
+        frames the model was fitted on, from the Gram matrix the fit kept (:attr:`gram_`, no pass
+        over the data; a ``covariance`` fit keeps none and needs the frames again).
         """
+        if vertices is None:
+            self._check_fitted()
+            if self.gram_ is None:
+                raise ValueError("this model was fitted with the covariance solver and kept no Gram matrix; "
+                                 "pass the vertices it was fitted on")
+            return np.clip(self._eigvals(self._solve_form(self.gram_)), 0.0, None)
         v, masses, c, mean = self._prepare(vertices, faces)
         f, n = v.shape[:2]
         sqrt_m = None if masses is None else np.sqrt(masses)
         blocks = self._blocks(v, c, mean)
         if f <= self._covariance_size(n):
-            return np.clip(self._eigvals(self._gram(blocks, f, sqrt_m)), 0.0, None)
+            return np.clip(self._eigvals(self._solve_form(self._gram(blocks, f, sqrt_m))), 0.0, None)
         return np.clip(self._eigvals(self._covariance(blocks, sqrt_m)), 0.0, None)[:f]
 
     def projector(self) -> np.ndarray | QArray:
@@ -329,6 +363,11 @@ class PCA(_ShapePCA):
             A = block.reshape(f, -1)
             G += A @ A.T
         return G
+
+    @staticmethod
+    def _solve_form(gram):
+        """The matrix the snapshot solver diagonalizes from the Gram matrix :meth:`_gram` made."""
+        return gram
 
     def _covariance(self, blocks, sqrt_m):
         """The covariance ``M^1/2 Y Y^T M^1/2`` (3n x 3n)."""
@@ -504,27 +543,28 @@ class QPCA(_ShapePCA):
         return QArray(block[0].T + 1j * block[1].T, block[2].T + 1j * block[3].T)
 
     def _gram(self, blocks, f, sqrt_m):
-        """The quaternion Gram matrix ``Y* M Y`` (4.7, 4.13), accumulated over vertex blocks."""
+        """The Gram matrix of the frames over vertex blocks: for pure frames the real 3f x 3f
+        *coordinate* Gram ``C[(d, a), (e, b)] = Σ_v m_v y_vad y_vbe`` (index d f + a for coordinate
+        d of frame a), from which :func:`quaternion_gram` gives ``Y* M Y`` (4.7, 4.13) and the
+        cross-validation also the real parts that a reconstruction drops; for general (w, x, y, z)
+        frames the quaternion Gram matrix itself."""
         C = None
-        G = QArray(np.zeros((f, f), complex), np.zeros((f, f), complex))
+        G = None
         for sl, block in blocks:
             if sqrt_m is not None:
                 block = block * sqrt_m[sl]
             if block.shape[0] == 4:
                 Y = self._as_quaternions(block)
-                G = G + Y.H @ Y
+                G = Y.H @ Y if G is None else G + Y.H @ Y
                 continue
-            # pure frames: G_ab = Σ_v <y_va, y_vb> - y_va x y_vb, from the 3f x 3f Gram of the coordinates
             B = block.reshape(3 * f, -1)
             C = B @ B.T if C is None else C + B @ B.T
-        if C is None:
-            return G
-        X, Y, Z = slice(0, f), slice(f, 2 * f), slice(2 * f, 3 * f)
-        S = C[X, X] + C[Y, Y] + C[Z, Z]
-        gx = C[Z, Y] - C[Y, Z]
-        gy = C[X, Z] - C[Z, X]
-        gz = C[Y, X] - C[X, Y]
-        return QArray(S + 1j * gx, gy + 1j * gz)
+        return C if C is not None else G
+
+    @staticmethod
+    def _solve_form(gram) -> QArray:
+        """The quaternion Gram matrix ``Y* M Y`` the snapshot solver diagonalizes."""
+        return gram if isinstance(gram, QArray) else quaternion_gram(gram)
 
     def _covariance(self, blocks, sqrt_m):
         """The quaternion covariance ``M^1/2 Y Y* M^1/2`` (n x n, 4.2 and 4.11)."""
@@ -666,3 +706,21 @@ class QPCA(_ShapePCA):
         U = self.basis
         P = U @ U.H
         return P if self.masses_ is None else P * self.masses_[None, :]
+
+
+def quaternion_gram_block(C4: np.ndarray) -> QArray:
+    """The block ``Y_a* M Y_b`` of (4.7, 4.13) for pure quaternion frames a and b from their
+    coordinate Gram block ``C4`` (3, a, 3, b) (see :meth:`QPCA._gram`): for pure ``p, q``,
+    ``conj(p) q = p . q - p x q``, so ``G_ab = Σ_v m_v (y_va . y_vb - y_va x y_vb)``."""
+    X, Y, Z = 0, 1, 2
+    S = C4[0, :, 0] + C4[1, :, 1] + C4[2, :, 2]
+    gx = C4[Z, :, Y] - C4[Y, :, Z]
+    gy = C4[X, :, Z] - C4[Z, :, X]
+    gz = C4[Y, :, X] - C4[X, :, Y]
+    return QArray(S + 1j * gx, gy + 1j * gz)
+
+
+def quaternion_gram(C: np.ndarray) -> QArray:
+    """``Y* M Y`` of pure quaternion frames from their 3f x 3f coordinate Gram matrix."""
+    f = C.shape[0] // 3
+    return quaternion_gram_block(C.reshape(3, f, 3, f))

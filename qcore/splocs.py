@@ -28,7 +28,6 @@ from __future__ import annotations
 import numbers
 
 import numpy as np
-from threadpoolctl import threadpool_limits
 
 from . import admm_kernels as kernels
 from . import preprocessing as pre
@@ -37,6 +36,7 @@ from .laplacian_solver import LaplacianSolver
 from .row_threads import row_product
 from .operators import HeatGeodesics, vertex_masses
 from .sparse_algebra import QuaternionAlgebra, RealAlgebra
+from .threads import fit_threads
 
 __all__ = ["SPLOCS", "QSPLOCS", "e_sparsity", "MAX_STRENGTH", "RHO_RANGE"]
 
@@ -445,7 +445,16 @@ class _SparseComponents:
 
     # ------------------------------------------------------------------ fit
     def fit(self, vertices, faces, progress=None):
-        """Fit K sparse components to the frames ``vertices`` (frames, n, 3) of mesh ``faces``."""
+        """Fit K sparse components to the frames ``vertices`` (frames, n, 3) of mesh ``faces``.
+
+        BLAS runs single-threaded (:func:`qcore.threads.fit_threads`): the products here are tall
+        and skinny (n x K by K x K), a second BLAS thread gains little on them, and its
+        spin-waiting between calls takes the core the parallel sparse solves (5.18) need; the
+        large products are split over the kernels' threads (:mod:`qcore.row_threads`)."""
+        with fit_threads(blas=1):
+            return self._fit(vertices, faces, progress)
+
+    def _fit(self, vertices, faces, progress):
         self._check_params()
         v = pre.check_vertices(vertices)
         if faces is None:
@@ -495,11 +504,7 @@ class _SparseComponents:
         self.history_ = []
         if not A.vertex_energy(Y).max() > 0:
             raise ValueError("the frames do not move away from the rest shape: there are no deformations to decompose")
-        # the products here are tall and skinny (n x K by K x K): a second BLAS thread gains little
-        # on them, and its spin-waiting between calls takes the core the parallel sparse solves
-        # (5.18) need; single-threaded BLAS measured 1.2-1.6x faster overall (bench_splocs.py)
-        with threadpool_limits(limits=1, user_api="blas"):
-            U, W, centres = self._optimize(Y, geo, state, n, K, rng)
+        U, W, centres = self._optimize(Y, geo, state, n, K, rng)
 
         order = self._energy_order(U, W)
         U, W, centres = A.take_columns(U, order), W[order], centres[order]

@@ -21,13 +21,14 @@ from typing import Callable, Optional
 import numpy as np
 
 import qcore
-from qcore.evaluation import error_curve, error_curves, kfold_splits
+from qcore.evaluation import error_curve, error_curves, kfold_splits, supports_gram_curves
 from qcore.atomic import write_bytes_atomic
 from qcore.io import MeshSequence
 from qcore.methods import QUATERNION_METHODS, SPARSE_METHODS, make_estimator
 from qcore.plots import write_plots
 from qcore.rate_distortion import choose_k, encode_forms, rate_distortion, smallest_compact_bytes
 from qcore.shape_space import ShapeSpace
+from qcore.threads import fit_threads
 
 from .artifacts import write_json_atomic, write_npy_atomic
 
@@ -149,6 +150,12 @@ def _cv_estimator(spec: DecompositionSpec, model):
     return make_estimator(spec.method, model.n_components_, spec.estimator_params())
 
 
+def _pad_to(curve, k: int) -> list:
+    """A curve of a rank-limited fit, extended to K = k with its last value."""
+    curve = list(curve)
+    return curve + [curve[-1]] * (k - len(curve))
+
+
 def _truncate_curves(curves: dict, k: int) -> dict:
     out = dict(curves)
     for key in ("components", "train_erms", "test_erms", "memory_floats"):
@@ -158,7 +165,14 @@ def _truncate_curves(curves: dict, k: int) -> dict:
 
 
 def decompose(sequence: MeshSequence, spec: DecompositionSpec, out_dir, progress: Progress | None = None) -> dict:
-    """Run ``spec`` on ``sequence``, write the artifacts into ``out_dir`` and return result.json's content."""
+    """Run ``spec`` on ``sequence``, write the artifacts into ``out_dir`` and return result.json's content.
+
+    Everything runs with the process's thread setting (:mod:`qcore.threads`)."""
+    with fit_threads():
+        return _decompose(sequence, spec, out_dir, progress)
+
+
+def _decompose(sequence: MeshSequence, spec: DecompositionSpec, out_dir, progress: Progress | None) -> dict:
     report = progress or (lambda stage, fraction, iteration=None: None)
     v, faces = sequence.vertices, sequence.faces
     estimator = spec.estimator(v.shape[0])
@@ -179,12 +193,19 @@ def decompose(sequence: MeshSequence, spec: DecompositionSpec, out_dir, progress
     if not sparse:
         report("spectrum", 0.5, None)
         t0 = time.perf_counter()
-        eigenvalues = model.spectrum(v, faces)
+        # from the Gram matrix the fit kept (a covariance fit kept none: one more pass)
+        eigenvalues = model.spectrum() if model.gram_ is not None else model.spectrum(v, faces)
         timings["spectrum_seconds"] = time.perf_counter() - t0
 
     report("evaluation", 0.5, None)
     t0 = time.perf_counter()
-    full_train = error_curve(model, v)  # the model's own training E_RMS at K = 1..K_max (what its files reproduce)
+    cv_estimator = _cv_estimator(spec, model)
+    # the model's own training E_RMS at K = 1..K_max (what its files reproduce)
+    if supports_gram_curves(cv_estimator, v):
+        full = error_curves(cv_estimator, v, faces, model=model)
+        full_train = np.asarray(_pad_to(full["train_erms"], model.n_components_))
+    else:
+        full_train = error_curve(model, v)
     if spec.folds is None:
         ks = np.arange(1, model.n_components_ + 1)
         curves = {
@@ -192,13 +213,14 @@ def decompose(sequence: MeshSequence, spec: DecompositionSpec, out_dir, progress
             "train_erms": full_train.tolist(),
             "test_erms": None,
             "folds": None,
+            "fold_of_frame": None,
             "memory_floats": (ks * model.floats_per_vertex * v.shape[1]).tolist(),
         }
     else:
         with warnings.catch_warnings():
             if spec.chooses_k:
                 warnings.filterwarnings("ignore", message="the data have numerical rank", category=RuntimeWarning)
-            curves = error_curves(_cv_estimator(spec, model), v, faces, folds=spec.folds, seed=spec.seed,
+            curves = error_curves(cv_estimator, v, faces, folds=spec.folds, seed=spec.seed, model=model,
                                   progress=lambda stage, fraction, fold=None: report(stage, 0.5 + 0.35 * fraction, fold))
     timings["evaluation_seconds"] = time.perf_counter() - t0
 
