@@ -19,6 +19,7 @@ quaternion reconstruction ``U W`` drops its real part (section 4.3).
 
 from __future__ import annotations
 
+import numbers
 import warnings
 
 import numpy as np
@@ -29,6 +30,7 @@ from . import preprocessing as pre
 from .qfactor import qcholesky, qsolve_triangular
 from .qlinalg import qeigh, qeigvalsh
 from .quaternion import QArray
+from .memory import check_memory, human_bytes, memory_budget
 from .threads import fit_threads
 
 __all__ = ["PCA", "QPCA", "quaternion_gram", "quaternion_gram_block"]
@@ -130,9 +132,43 @@ class _ShapePCA:
         return self._gram(self._blocks(v, c, None), v.shape[0], sqrt_m), masses
 
     def check_sizes(self, n_frames: int, n_vertices: int) -> None:
-        """Raise the ValueError that :meth:`fit` would raise about K for frames of these sizes
-        (for a service to reject a request before the data are loaded)."""
+        """Raise the ValueError that :meth:`fit` would raise about K and memory for frames of these
+        sizes (for a service to reject a request before the data are loaded)."""
+        self._check_params()
         pre.check_n_components(self.n_components, self._max_rank(n_frames, n_vertices))
+        solver = self.solver_for(n_frames, n_vertices)
+        hint = "use fewer frames or vertices"
+        if solver == "covariance":
+            hint = (f"solver='snapshots' needs {human_bytes(self.memory_bytes(n_frames, n_vertices, 'snapshots'))} "
+                    "(it grows with the frames squared, not the vertices)")
+        check_memory(self.memory_bytes(n_frames, n_vertices, solver),
+                     f"= '{solver}' on {n_frames} frames x {n_vertices} vertices", "solver", hint)
+
+    def solver_for(self, n_frames: int, n_vertices: int) -> str:
+        """The solver a fit of these sizes runs: ``solver``, or for "auto" the smaller problem,
+        snapshots whenever the covariance matrix would not fit the memory budget."""
+        if self.solver != "auto":
+            return self.solver
+        if n_frames <= self._covariance_size(n_vertices):
+            return "snapshots"
+        within = self.memory_bytes(n_frames, n_vertices, "covariance") <= memory_budget()
+        return "covariance" if within else "snapshots"
+
+    def memory_bytes(self, n_frames: int, n_vertices: int, solver: str | None = None) -> int:
+        """Bytes of the working set of a fit (beyond the input frames), stated before it runs.
+
+        Snapshots: the Gram matrix and its eigensolver's copies, O(f²) (:meth:`_gram_bytes`),
+        plus a vertex block and the components; covariance: the (3n)² or quaternion n² matrix
+        and its eigensolver's copies, plus the centred frames in one piece."""
+        f, n = int(n_frames), int(n_vertices)
+        solver = self.solver_for(f, n) if solver in (None, "auto") else solver
+        k = self._max_rank(f, n) if not isinstance(self.n_components, numbers.Integral) else int(self.n_components)
+        components = 2 * k * n * 8 * self.floats_per_vertex  # the basis and its Cholesky QR copy
+        block = 2 * min(f * n * 3 * 8, 2 * pre.BLOCK_BYTES)  # a centred block and its weighted copy
+        if solver == "snapshots":
+            return self._gram_bytes(f) + block + components + 2 * f * k * 16
+        return self._covariance_bytes(n) + 2 * f * n * 3 * 8 + components
+
 
     def fit(self, vertices, faces=None, progress=None):
         """Fit the subspace to the frames ``vertices`` (frames, n, 3); ``faces`` for mass weighting.
@@ -149,9 +185,8 @@ class _ShapePCA:
         f, n = v.shape[:2]
         max_rank = self._max_rank(f, n)
         mode, value = pre.check_n_components(self.n_components, max_rank)
-        solver = self.solver
-        if solver == "auto":
-            solver = "snapshots" if f <= self._covariance_size(n) else "covariance"
+        self.check_sizes(f, n)  # K and the memory budget, before anything is allocated
+        solver = self.solver_for(f, n)
         sqrt_m = None if masses is None else np.sqrt(masses)
 
         blocks = self._blocks(v, c, mean)
@@ -351,6 +386,16 @@ class PCA(_ShapePCA):
     def _max_rank(self, f, n):
         return min(f, 3 * n)
 
+    @staticmethod
+    def _gram_bytes(f):
+        # G, the eigensolver's copy and workspace
+        return 3 * f * f * 8
+
+    @staticmethod
+    def _covariance_bytes(n):
+        # the 3n x 3n covariance, the eigensolver's copy and its workspace
+        return 3 * (3 * n) ** 2 * 8
+
     def _covariance_size(self, n):
         return 3 * n
 
@@ -508,6 +553,17 @@ class QPCA(_ShapePCA):
 
     def _max_rank(self, f, n):
         return min(f, n)
+
+    @staticmethod
+    def _gram_bytes(f):
+        # the 3f x 3f coordinate Gram (72 f²), the quaternion Gram (32 f²), its 2f x 2f complex
+        # adjoint (64 f²) and the eigensolver's copy of it
+        return (72 + 32 + 64 + 64) * f * f
+
+    @staticmethod
+    def _covariance_bytes(n):
+        # the n x n quaternion covariance (32 n²), its 2n x 2n complex adjoint and the eigensolver's copy
+        return (32 + 64 + 64) * n * n
 
     def _covariance_size(self, n):
         return n

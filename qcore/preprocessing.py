@@ -123,7 +123,11 @@ def centroids(vertices: np.ndarray, center: str, masses: np.ndarray | None) -> n
     return vertices.mean(axis=1, dtype=float)
 
 
-def vertex_blocks(n_vertices: int, n_frames: int, width: int = 3, budget_bytes: int = 32 * 2**20):
+#: the bytes of one float64 block of centred frames over vertices (:func:`vertex_blocks`)
+BLOCK_BYTES = 32 * 2**20
+
+
+def vertex_blocks(n_vertices: int, n_frames: int, width: int = 3, budget_bytes: int = BLOCK_BYTES):
     """Slices over vertices so that one float64 block (frames, b, width) stays within the budget."""
     b = max(256, budget_bytes // max(1, n_frames * width * 8))
     return [slice(s, min(s + b, n_vertices)) for s in range(0, n_vertices, b)]

@@ -36,6 +36,7 @@ from .laplacian_solver import LaplacianSolver
 from .row_threads import row_product
 from .operators import HeatGeodesics, vertex_masses
 from .sparse_algebra import QuaternionAlgebra, RealAlgebra
+from .memory import check_memory
 from .threads import fit_threads
 
 __all__ = ["SPLOCS", "QSPLOCS", "e_sparsity", "MAX_STRENGTH", "RHO_RANGE"]
@@ -202,12 +203,23 @@ class _SparseComponents:
             if not np.all(np.isfinite(positions)):
                 raise ValueError("rest_shape positions contain non-finite coordinates")
 
+    def memory_bytes(self, n_frames: int, n_vertices: int) -> int:
+        """Bytes of the working set of a fit (beyond the input frames), stated before it runs: the
+        normalized frames and the residual (2 f x n x 3 doubles), the ADMM state of the K
+        components -- U, Z, the multipliers, the supports, their single-precision copies and the
+        shrink's scratch, about a dozen n x K x d arrays (d = 3 or 4) -- and the Laplacian
+        factor, the geodesic fields and the operators, a few hundred bytes per vertex."""
+        f, n, K, d = int(n_frames), int(n_vertices), int(self.n_components), self.floats_per_vertex
+        return 2 * f * n * 3 * 8 + 12 * n * K * d * 8 + 2 * f * K * d * 8 + 512 * n
+
     def check_sizes(self, n_frames: int, n_vertices: int) -> None:
-        """Raise the ValueError that :meth:`fit` would raise about K and the rest shape for frames of
-        these sizes (for a service to reject a request before the data are loaded)."""
+        """Raise the ValueError that :meth:`fit` would raise about K, the rest shape and memory for
+        frames of these sizes (for a service to reject a request before the data are loaded)."""
         K, rest = int(self.n_components), self.rest_shape
         if K > n_vertices:
             raise ValueError(f"n_components must be at most the number of vertices ({n_vertices}), got {K}")
+        check_memory(self.memory_bytes(n_frames, n_vertices), f"= {K} on {n_frames} frames x {n_vertices} vertices",
+                     "n_components", "use fewer components")
         if isinstance(rest, numbers.Integral) and not -n_frames <= rest < n_frames:
             raise ValueError(f"rest_shape frame index {rest} is outside {-n_frames}..{n_frames - 1} "
                              f"({n_frames} frames)")

@@ -330,7 +330,7 @@ def test_jobs_choose_k_by_target_error_or_max_bytes(client, dataset):
     own = client.get(f"/v1/jobs/{done['id']}/artifacts/result.json").json()["rate_distortion"]
     assert all(e["bytes"]["compact_glb"] > budget for e in own[done["n_components"]:])  # the largest K that fits
     failed = wait_for_job(client.get, client.post("/v1/jobs", json={"dataset_id": dataset["id"], "method": "pca",
-                                                                    "target_error": 1e-30}).json()["id"])
+                                                                    "target_error": 1e-30, "folds": 2}).json()["id"])
     assert failed["state"] == "failed" and "below the best the data allows" in failed["error"]
 
 
@@ -430,6 +430,22 @@ def test_bad_job_requests_name_the_field(client, svc, dataset, patch, field, nee
     assert r.status_code == 422, r.text
     assert field in error_fields(r), r.json()
     assert needle in r.json()["detail"]
+    with svc.db.session() as s:
+        assert s.execute(select(func.count()).select_from(Job)).scalar_one() == before
+
+
+def test_jobs_beyond_the_memory_budget_are_refused(client, svc, dataset, monkeypatch):
+    """A solver or a job whose working set exceeds QSHAPE_MEMORY_BUDGET is a 422 naming the field and
+    the bytes, before anything is queued."""
+    monkeypatch.setenv("QSHAPE_MEMORY_BUDGET", "4K")
+    with svc.db.session() as s:
+        before = s.execute(select(func.count()).select_from(Job)).scalar_one()
+    r = client.post("/v1/jobs", json={"dataset_id": dataset["id"], "method": "pca", "n_components": 2,
+                                      "params": {"solver": "covariance"}})
+    assert r.status_code == 422 and error_fields(r) == ["params.solver"], r.text
+    assert "bytes" in r.json()["detail"] and "QSHAPE_MEMORY_BUDGET" in r.json()["detail"]
+    r = client.post("/v1/jobs", json={"dataset_id": dataset["id"], "method": "splocs", "n_components": 2})
+    assert r.status_code == 422 and error_fields(r) == ["n_components"], r.text
     with svc.db.session() as s:
         assert s.execute(select(func.count()).select_from(Job)).scalar_one() == before
 

@@ -277,7 +277,7 @@ def test_cli_target_errors_exit_2(tmp_path, tube, capsys):
     v, f = tube
     np.savez(tmp_path / "tube.npz", vertices=v, faces=f)
     assert cli(["decompose", str(tmp_path / "tube.npz"), "--method", "pca", "--target-error", "1e-30",
-                "--out", str(tmp_path / "o")]) == 2
+                "--folds", "2", "--out", str(tmp_path / "o")]) == 2
     assert "below the best the data allows" in capsys.readouterr().err and not (tmp_path / "o").exists()
     assert cli(["decompose", str(tmp_path / "tube.npz"), "--method", "splocs", "--max-bytes", "100000",
                 "--out", str(tmp_path / "o")]) == 2

@@ -27,12 +27,13 @@ from qcore.io import MeshSequence
 from qcore.methods import QUATERNION_METHODS, SPARSE_METHODS, make_estimator
 from qcore.plots import write_plots
 from qcore.rate_distortion import choose_k, encode_forms, rate_distortion, smallest_compact_bytes
+from qcore.memory import check_memory
 from qcore.shape_space import ShapeSpace
 from qcore.threads import fit_threads
 
 from .artifacts import write_json_atomic, write_npy_atomic
 
-__all__ = ["DecompositionSpec", "decompose"]
+__all__ = ["DecompositionSpec", "decompose", "job_memory_bytes", "check_job_memory"]
 
 Progress = Callable[[str, float, Optional[int]], None]
 
@@ -143,6 +144,33 @@ def check_max_bytes(spec: DecompositionSpec, faces, n_vertices: int) -> None:
                          "in any basis.compact.glb (meshopt-compressed), before any component")
 
 
+def job_memory_bytes(spec: DecompositionSpec, n_frames: int, n_vertices: int) -> int:
+    """Bytes a job's working set takes at its peak, stated before it runs: the frames in double
+    precision, the fit's own working set (``memory_bytes`` of the estimator), and the files'
+    encoding, which holds the exact, the predicted and the difference frames (f x n x 3 each)
+    beside the morph targets of K components (3 or 12 numbers per vertex each) in three forms.
+    Folds add nothing: pca/qpca evaluate every fold from the fit's Gram matrix, the sparse methods
+    fit one fold after another."""
+    f, n = int(n_frames), int(n_vertices)
+    estimator = spec.estimator(f)
+    k = estimator.n_components if isinstance(estimator.n_components, int) else min(f, n)
+    per_component = 12 if spec.method in QUATERNION_METHODS else 3
+    frames = f * n * 3 * 8
+    return frames + estimator.memory_bytes(f, n) + 3 * frames + 3 * k * per_component * n * 8
+
+
+def check_job_memory(spec: DecompositionSpec, n_frames: int, n_vertices: int) -> None:
+    """Refuse, before any work, a job whose working set (:func:`job_memory_bytes`) exceeds the memory
+    budget (:mod:`qcore.memory`), and a fit whose own solver would (``check_sizes``)."""
+    estimator = spec.estimator(n_frames)
+    estimator.check_sizes(n_frames, n_vertices)
+    field = "n_components" if spec.n_components is not None else next(
+        name for name in SIZE_FIELDS if getattr(spec, name) is not None)
+    check_memory(job_memory_bytes(spec, n_frames, n_vertices),
+                 f"({spec.method}, {n_frames} frames x {n_vertices} vertices) makes a job that", field,
+                 "use fewer components, frames or vertices")
+
+
 def _cv_estimator(spec: DecompositionSpec, model):
     """The estimator each fold fits: the request's energy fraction, else the K the full fit kept."""
     if spec.energy is not None:
@@ -176,6 +204,7 @@ def _decompose(sequence: MeshSequence, spec: DecompositionSpec, out_dir, progres
     report = progress or (lambda stage, fraction, iteration=None: None)
     v, faces = sequence.vertices, sequence.faces
     estimator = spec.estimator(v.shape[0])
+    check_job_memory(spec, v.shape[0], v.shape[1])
     check_folds(spec, v.shape[0])
     check_max_bytes(spec, faces, v.shape[1])
     timings = {}

@@ -12,7 +12,7 @@ from starlette.concurrency import run_in_threadpool
 
 from qcore.methods import SPARSE_METHODS, method_parameters
 from qcore.shape_space import ShapeSpace
-from worker.pipeline import SIZE_FIELDS, DecompositionSpec, check_folds, check_max_bytes
+from worker.pipeline import SIZE_FIELDS, DecompositionSpec, check_folds, check_job_memory, check_max_bytes
 
 from .. import codec, lifecycle
 from ..auth import Principal
@@ -96,7 +96,7 @@ def job_spec(body: JobCreateBase, dataset: Dataset, svc: Services) -> dict:
             "seed": body.seed, "params": params, "target_error": body.target_error, "max_bytes": body.max_bytes}
     try:  # what the fit would reject about these parameters and the dataset's sizes, before queueing
         decomposition = DecompositionSpec(**spec)
-        decomposition.estimator(dataset.n_frames).check_sizes(dataset.n_frames, dataset.n_vertices)
+        check_job_memory(decomposition, dataset.n_frames, dataset.n_vertices)  # K, the solver's and the job's memory
         check_folds(decomposition, dataset.n_frames)
         if decomposition.max_bytes is not None:
             check_max_bytes(decomposition, svc.store.dataset_faces(dataset.path), dataset.n_vertices)
