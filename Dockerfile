@@ -28,6 +28,9 @@ COPY --from=build /wheels /wheels
 RUN pip install --no-cache-dir /wheels/*.whl && rm -rf /wheels
 USER qshape
 WORKDIR /home/qshape
+# the compiled kernels, built once here into NUMBA_CACHE_DIR so that no container compiles them
+# (docker-compose.yml mounts a volume there, which Docker fills from this layer)
+RUN qshape warmup
 VOLUME ["/data"]
 EXPOSE 8000
 CMD ["qshape", "serve", "--host", "0.0.0.0", "--port", "8000"]

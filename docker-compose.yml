@@ -1,5 +1,6 @@
 # qshape as a service: the API, any number of workers, Redis as the broker, PostgreSQL for the
-# records, and one volume that the API and every worker share for datasets and artifacts.
+# records, one volume that the API and every worker share for datasets and artifacts, and one for
+# the compiled kernels' cache.
 #
 #   docker compose build
 #   docker compose run --rm api qshape keys create --tenant me   # prints the API key once
@@ -32,6 +33,7 @@ services:
       - "8000:8000"
     volumes:
       - artifacts:/data
+      - kernels:/home/qshape/.cache/numba
     depends_on: *qshape-depends
     healthcheck:
       test: ["CMD", "python", "-c", "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8000/readyz', timeout=3)"]
@@ -47,6 +49,7 @@ services:
     environment: *qshape-env
     volumes:
       - artifacts:/data
+      - kernels:/home/qshape/.cache/numba
     depends_on: *qshape-depends
     deploy:
       replicas: 2
@@ -82,5 +85,8 @@ services:
 
 volumes:
   artifacts: {}
+  # the compiled kernels: filled from the image's cache, and kept for a host whose CPU the image's
+  # build machine did not match (numba keys its cache on the CPU), so they compile once, not per container
+  kernels: {}
   pgdata: {}
   redisdata: {}

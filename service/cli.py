@@ -238,6 +238,8 @@ def build_parser() -> argparse.ArgumentParser:
     kr.add_argument("key_id", help="the key id (the part after 'qsk_', as in `qshape keys list`)")
     _data_dir_option(kr)
 
+    sub.add_parser("warmup", help="compile the sparse methods' kernels into the disk cache (NUMBA_CACHE_DIR) now, "
+                                  "as an image build does; serve and worker do it before taking jobs")
     sch = sub.add_parser("schema", help="write the OpenAPI document of the HTTP API")
     sch.add_argument("--out", help="file to write (default: stdout)")
     sch.add_argument("--check", action="store_true", help="exit 1 if --out differs from the generated document")
@@ -298,11 +300,29 @@ def _worker(args) -> int:
     logs.configure(settings.log_level, settings.log_format)
     Database(settings.resolved_database_url).create_all()
     app = make_celery(settings)
+    _warm_worker_kernels(args.pool)
     app.worker_main([
         "worker", "--queues", settings.queue, "--concurrency", str(settings.worker_concurrency), "--pool", args.pool,
         "--hostname", f"qshape-{os.getpid()}@%h", "--loglevel", settings.log_level, "--without-gossip", "--without-mingle",
     ])
     return 0
+
+
+def _warm_worker_kernels(pool: str) -> None:
+    """Compile the kernels (or load them) before the worker takes a task (:mod:`qcore.warmup`): in a
+    process of its own, which fills the disk cache without starting kernel threads in a process
+    that will fork, then in each process that runs tasks (this one, or each prefork child)."""
+    import subprocess
+
+    from celery.signals import worker_process_init
+
+    from qcore.warmup import warm_kernels
+
+    subprocess.run([sys.executable, "-m", "qcore.warmup"], check=True)
+    if pool == "prefork":
+        worker_process_init.connect(lambda **_: warm_kernels(), weak=False)
+    else:
+        warm_kernels()
 
 
 def _keys(args) -> int:
@@ -402,6 +422,11 @@ def main(argv=None) -> int:
             return _keys(args)
         if args.command == "schema":
             return _schema(args)
+        if args.command == "warmup":
+            from qcore.warmup import main as warmup
+
+            warmup()
+            return 0
         from .cli_client import COMMANDS, run
 
         if args.command in COMMANDS:

@@ -11,6 +11,15 @@ import pytest
 REPO = Path(__file__).resolve().parents[1]
 
 
+def pytest_sessionstart(session):
+    """Warm the compiled kernels once, as a server does before it reports ready (qcore.warmup): on a
+    clean checkout this compiles them into the disk cache (about two minutes), which the servers
+    the tests start then load in a second, so no job waits on a compiler."""
+    from qcore.warmup import warm_kernels
+
+    warm_kernels()
+
+
 def datasets_dir() -> Path:
     """``$QSHAPE_DATASETS``, else ``../shared/datasets`` beside the checkout."""
     return Path(os.environ.get("QSHAPE_DATASETS", REPO.parent / "shared" / "datasets"))

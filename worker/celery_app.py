@@ -59,6 +59,8 @@ def make_celery(settings: Settings) -> Celery:
     app = Celery("qshape", broker=settings.resolved_broker_url, set_as_current=False)
     conf = {
         "task_acks_late": True,
+        # a prefork child loads the compiled kernels before it reports alive (qshape worker, qcore.warmup)
+        "worker_proc_alive_timeout": 60.0,
         "task_reject_on_worker_lost": True,
         "task_acks_on_failure_or_timeout": True,
         "worker_prefetch_multiplier": 1,

@@ -25,6 +25,8 @@ from celery.worker import WorkController
 from kombu.transport import TRANSPORT_ALIASES
 from kombu.transport.sqlalchemy import Transport as _SQLATransport
 
+from qcore.warmup import kernels_warm, warm_kernels
+
 __all__ = ["Transport", "EmbeddedWorker", "SCHEME"]
 
 #: broker URLs ``qshape-sqla+sqlite:///...`` use :class:`Transport`
@@ -70,10 +72,16 @@ class EmbeddedWorker:
         # when other apps live in the same process (tests)
         self.app.set_current()
         try:
+            seconds = warm_kernels()  # before the first task: no job pays for compiling (readiness waits)
+            log.info("compiled kernels ready in %.1f s", seconds)
             self._controller.start()
         except BaseException as exc:  # pragma: no cover - reported by alive() and readiness
             self._error = exc
             log.exception("embedded worker stopped")
+
+    def ready(self) -> bool:
+        """Alive, and the compiled kernels are warm (:mod:`qcore.warmup`), so that it takes tasks."""
+        return self.alive() and kernels_warm()
 
     def alive(self) -> bool:
         return self._thread is not None and self._thread.is_alive()

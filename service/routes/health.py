@@ -35,6 +35,9 @@ def _check_broker(svc: Services) -> None:
 def _check_worker(svc: Services) -> None:
     if svc.embedded_worker is None or not svc.embedded_worker.alive():
         raise RuntimeError("the in-process worker is not running")
+    if not svc.embedded_worker.ready():
+        raise RuntimeError("warming the compiled kernels (once per machine it compiles them, about two "
+                           "minutes; then they load from the disk cache in about a second)")
 
 
 async def _run(fn, svc) -> str:
