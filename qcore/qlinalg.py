@@ -7,6 +7,11 @@ adjoint's two columns ``x = [z1; -conj z2]`` and ``J x = [z2; conj z1]``.  :func
 LAPACK on ``chi(H)`` and turns each pair back into one quaternion eigenvector; when quaternion
 eigenvalues repeat, the complex eigenvectors of a cluster are arbitrary mixtures, and a
 pivoted quaternion Gram–Schmidt inside the cluster picks an orthonormal quaternion basis of it.
+
+Only the top K eigenpairs of a large matrix (the Gram matrix of many frames, with K components
+kept) come from a block Krylov method on the quaternion matrix itself (:func:`_krylov_top`):
+its cost grows like f² K per cycle instead of the (2f)³ of reducing the adjoint to tridiagonal
+form, and it hands back to LAPACK when it does not converge in a few cycles.
 """
 
 from __future__ import annotations
@@ -87,6 +92,95 @@ def _quaternion_eigenvectors(w: np.ndarray, X: np.ndarray, H_adj: np.ndarray):
     return np.concatenate(values), np.concatenate(columns, axis=1)
 
 
+#: quaternion matrices at least this large, asked for at most 1/8 of their eigenpairs, get their top
+#: eigenpairs from the block Krylov solver (:func:`_krylov_top`) instead of LAPACK on the adjoint
+KRYLOV_MIN_SIZE = 512
+#: Ritz pairs are accepted when every residual ``|H v - v θ|`` is at most this times ``θ_1``
+KRYLOV_TOL = 1e-11
+KRYLOV_MAX_CYCLES = 12
+
+
+def _qcat(blocks) -> QArray:
+    return QArray(np.concatenate([b.z1 for b in blocks], axis=1), np.concatenate([b.z2 for b in blocks], axis=1))
+
+
+def _orthonormal_block(Y: QArray, Q: QArray | None, rtol: float = 1e-12) -> QArray:
+    """An orthonormal quaternion basis of the part of span(Y) orthogonal to span(Q) (Q orthonormal).
+
+    Classical Gram–Schmidt applied twice ("twice is enough": orthogonal to rounding without
+    forming Y* Y, which would square the condition number), first against Q as one block, then
+    column by column within Y.  A column whose remaining norm is at most ``rtol`` times its own
+    norm before is rounding, not a new direction, and is dropped, so a Krylov space that stops
+    growing ends.
+    """
+    before = np.sqrt(Y.norm2().sum(axis=0))
+    if Q is not None:
+        for _ in range(2):
+            Y = Y - Q @ (Q.H @ Y)
+    chosen: list[QArray] = []
+    for c in range(Y.shape[1]):
+        v = Y[:, c : c + 1]
+        for _ in range(2 if chosen else 0):
+            C = _qcat(chosen)
+            v = v - C @ (C.H @ v)
+        norm = float(np.sqrt(v.norm2().sum()))
+        if norm > rtol * before[c]:
+            chosen.append(v * (1.0 / norm))
+    return _qcat(chosen) if chosen else Y[:, :0]
+
+
+def _krylov_top(H: QArray, k: int):
+    """The ``k`` largest eigenpairs of the quaternion Hermitian ``H`` (f x f) by a block Krylov
+    method with thick restarts, in quaternion arithmetic on ``H`` itself.
+
+    Right multiplication by quaternion scalars leaves a quaternion subspace invariant, so a
+    Krylov space ``span{X, HX, H²X, ...}`` of quaternion vectors holds each quaternion eigenvector
+    once (the complex adjoint would hold each eigenvalue twice).  Each cycle builds ``depth``
+    orthonormal blocks of ``p = k + max(4, k/2)`` columns, diagonalizes ``T = Q* H Q``
+    (Rayleigh–Ritz, with :func:`qeigh` on the small T) and restarts from the top ``p`` Ritz
+    vectors, until every one of the top ``k`` residuals ``|H v - v θ|`` is at most
+    :data:`KRYLOV_TOL` θ_1.  A product ``H X`` costs 16 f² p real multiply–adds against the
+    16/3 (2f)³ of tridiagonalizing the adjoint.  Returns None when it has not converged within
+    a few cycles (at most :data:`KRYLOV_MAX_CYCLES`); the caller then runs LAPACK.
+    """
+    f = H.shape[0]
+    p = min(f, k + max(4, k // 2))
+    depth = max(2, min(3, f // (4 * p)))
+    rng = np.random.default_rng(0)
+    X = QArray(rng.standard_normal((f, p)) + 1j * rng.standard_normal((f, p)),
+               rng.standard_normal((f, p)) + 1j * rng.standard_normal((f, p)))
+    scale = float(np.abs(np.real(np.diagonal(H.z1))).max(initial=0.0))  # >= |entries| of a PSD H, <= its norm
+    if scale == 0.0:
+        return None
+    X = _orthonormal_block(X, None)
+    # spectra that decay as shapes' do converge in a few cycles (four on horse-gallop tiled to
+    # 800 and 1600 frames); one that does not is left to LAPACK after KRYLOV_MAX_CYCLES, about a
+    # third of what LAPACK then takes
+    for _ in range(KRYLOV_MAX_CYCLES):
+        basis, products = [X], []
+        for level in range(depth):
+            HX = H @ basis[-1]
+            products.append(HX)
+            if level == depth - 1:
+                break
+            nxt = _orthonormal_block(HX, _qcat(basis))
+            if nxt.shape[1] == 0:  # the space is invariant: its Ritz pairs are exact
+                break
+            basis.append(nxt)
+        Q, HQ = _qcat(basis), _qcat(products)
+        T = Q.H @ HQ
+        T = (T + T.H) * 0.5
+        theta, S = qeigh(T, check=False)
+        if len(theta) < k:
+            return None
+        V, HV = Q @ S[:, :p], HQ @ S[:, :p]
+        residual = np.sqrt((HV[:, :k] - V[:, :k] * theta[:k]).norm2().sum(axis=0))
+        if residual.max() <= KRYLOV_TOL * max(abs(theta[0]), scale):
+            return theta[:k], V[:, :k]
+        X = V
+    return None
+
+
 def qeigh(H: QArray, k: int | None = None, *, check: bool = True):
     """Eigendecomposition ``H = U diag(w) U*`` of a quaternion Hermitian matrix (4.3).
 
@@ -115,6 +209,10 @@ def qeigh(H: QArray, k: int | None = None, *, check: bool = True):
     k = f if k is None else int(k)
     if not 0 < k <= f:
         raise ValueError(f"k must be in 1..{f}, got {k}")
+    if k < f and f >= KRYLOV_MIN_SIZE and 8 * k <= f:
+        top = _krylov_top(H, k)
+        if top is not None:
+            return top[0], _orthonormalized(top[1])
     A = complex_adjoint(H)
     N = 2 * f
     want = N if 2 * k + 4 >= N else 2 * k + 4

@@ -106,6 +106,39 @@ def test_top_k_with_a_cluster_across_the_cut(rng):
     assert residual(H, w, U) < 1e-10
 
 
+KRYLOV_CASES = {
+    "decaying": np.geomspace(1e4, 1e-8, 192),
+    "repeated at the top and across the cut": np.r_[[50.0] * 3, [20.0] * 2, [9.0, 9.0, 9.0], np.geomspace(5, 1e-2, 184)],
+    "slowly decaying": np.linspace(10, 1, 192),
+    "rank-deficient": np.r_[np.geomspace(100, 1, 12), np.zeros(180)],
+}
+
+
+@pytest.mark.parametrize("case", sorted(KRYLOV_CASES))
+def test_krylov_top_k_agrees_with_lapack(rng, monkeypatch, case):
+    """The block Krylov solver for the top k (large matrices, small k) gives LAPACK's eigenvalues
+    and eigenspaces: to 1e-10 relative, clusters and zero eigenvalues included; when it does not
+    converge, LAPACK answers instead."""
+    from qcore import qlinalg
+
+    values = KRYLOV_CASES[case]
+    H = hermitian_with_spectrum(rng, values)
+    k = 13 if case == "rank-deficient" else 8  # 12 nonzero eigenvalues, then a null vector
+    reference, U_ref = qeigh(H, k=k)  # LAPACK: 192 is below KRYLOV_MIN_SIZE
+    monkeypatch.setattr(qlinalg, "KRYLOV_MIN_SIZE", 128)
+    top = qlinalg._krylov_top(H, k)
+    if case != "slowly decaying":  # gaps of 1 % at the cut: LAPACK's turn
+        assert top is not None
+    w, U = qeigh(H, k=k)
+    np.testing.assert_allclose(w, reference, rtol=1e-10, atol=1e-10 * values[0])
+    assert orthonormality_error(U) < 1e-12 and residual(H, w, U) < 1e-9 * values[0]
+    cut = {"repeated at the top and across the cut": 5, "rank-deficient": 12}.get(case, k)  # whole eigenspaces
+    assert (U[:, :cut] @ U[:, :cut].H).allclose(U_ref[:, :cut] @ U_ref[:, :cut].H, atol=1e-9)
+    monkeypatch.setattr(qlinalg, "KRYLOV_MAX_CYCLES", 0)
+    assert qlinalg._krylov_top(H, k) is None
+    np.testing.assert_allclose(qeigh(H, k=k)[0], reference, rtol=1e-10, atol=1e-10 * values[0])
+
+
 def test_rejects_non_hermitian_and_bad_k(rng):
     A = random_q(rng, (4, 4))
     with pytest.raises(ValueError, match="Hermitian"):
