@@ -401,13 +401,12 @@ class PCA(_ShapePCA):
 
     def _gram(self, blocks, f, sqrt_m):
         """The Gram matrix ``Y^T M Y`` (f x f), accumulated over vertex blocks."""
-        G = np.zeros((f, f))
+        G = np.zeros((f, f), order="F")
         for sl, block in blocks:
             if sqrt_m is not None:
                 block = block * sqrt_m[sl, None]
-            A = block.reshape(f, -1)
-            G += A @ A.T
-        return G
+            _add_outer(G, block.reshape(f, -1))
+        return _symmetric(G)
 
     @staticmethod
     def _solve_form(gram):
@@ -613,9 +612,10 @@ class QPCA(_ShapePCA):
                 Y = self._as_quaternions(block)
                 G = Y.H @ Y if G is None else G + Y.H @ Y
                 continue
-            B = block.reshape(3 * f, -1)
-            C = B @ B.T if C is None else C + B @ B.T
-        return C if C is not None else G
+            if C is None:
+                C = np.zeros((3 * f, 3 * f), order="F")
+            _add_outer(C, block.reshape(3 * f, -1))
+        return _symmetric(C) if C is not None else G
 
     @staticmethod
     def _solve_form(gram) -> QArray:
@@ -762,6 +762,22 @@ class QPCA(_ShapePCA):
         U = self.basis
         P = U @ U.H
         return P if self.masses_ is None else P * self.masses_[None, :]
+
+
+def _add_outer(C: np.ndarray, A: np.ndarray) -> None:
+    """``C += A Aᵀ`` on C's upper triangle, in place (BLAS syrk: half the products of a GEMM and no
+    temporary the size of C).  C is Fortran-ordered; A C-ordered, so that Aᵀ is passed as is."""
+    A = np.ascontiguousarray(A, dtype=float)
+    out = blas.dsyrk(1.0, A.T, beta=1.0, c=C, trans=1, lower=0, overwrite_c=1)
+    if out is not C:  # pragma: no cover - the wrapper copies only a C it cannot write
+        C[...] = out
+
+
+def _symmetric(C: np.ndarray) -> np.ndarray:
+    """The symmetric matrix whose upper triangle C holds and whose strict lower triangle is zero
+    (what :func:`_add_outer` accumulated into zeros), in place."""
+    C += np.triu(C, 1).T
+    return C
 
 
 def quaternion_gram_block(C4: np.ndarray) -> QArray:
