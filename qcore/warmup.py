@@ -12,7 +12,8 @@ answers ready, ``qshape worker`` before it takes a task), and the container imag
 kernels are those of the process's thread setting:
 
 1. a small fit of every sparse method, which compiles each kernel in the types a fit passes it;
-2. the sparse substitution for every block width :func:`~qcore.sparse_kernels.block_width` can
+2. the row-split products of large matrices, in both precisions;
+3. the sparse substitution for every block width :func:`~qcore.sparse_kernels.block_width` can
    return at this thread count, in the two precisions a fit runs it in, since its kernel is
    compiled per width and a fit's widths follow from its K.
 """
@@ -76,6 +77,19 @@ def _solve_every_width() -> None:
         single.admm_step(B, single.dual_variable(k), np.empty_like(B))
 
 
+def _split_products() -> None:
+    """The row-split products (:mod:`qcore.row_threads`), which only matrices of at least
+    :data:`~qcore.row_threads.SPLIT_ENTRIES` entries reach (not the small fits above)."""
+    from .row_threads import SPLIT_ENTRIES, cross_product, row_product
+    from .sparse_kernels import FLOATS
+
+    rows = SPLIT_ENTRIES // 8 + 1
+    X = np.ones((rows, 8))
+    cross_product(X)
+    for dtype in FLOATS:
+        row_product(X, np.ones((8, 8)), np.empty((rows, 8), dtype=dtype))
+
+
 def warm_kernels() -> float:
     """Compile or load every kernel a sparse fit uses (see the module docstring); the seconds it
     took.  Safe to call from several threads and more than once: later calls return 0."""
@@ -88,6 +102,7 @@ def warm_kernels() -> float:
         with fit_threads(blas=1):
             _fit_every_sparse_method()
             _solve_every_width()
+            _split_products()
         _done.set()
         return time.perf_counter() - start
 

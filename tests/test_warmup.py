@@ -35,8 +35,8 @@ def test_a_sparse_fit_after_the_warmup_compiles_nothing():
     assert warmup.kernels_warm()
     before = _compiled_signatures()
     assert before > 0
-    V, F = articulated_tube_with_n_vertices(300, 8, seed=0)
-    for method, k in zip(sorted(SPARSE_METHODS), (7, 13, 30, 41)):  # other K, so other block widths
+    V, F = articulated_tube_with_n_vertices(9000, 8, seed=0)  # n x 3K > SPLIT_ENTRIES: row-split products
+    for method, k in zip(sorted(SPARSE_METHODS), (7, 13, 41, 41)):  # other K than the warm-up's: other widths
         make_estimator(method, k, {"n_iter": 2, "n_admm_iter": 3}).fit(V, F)
     assert _compiled_signatures() == before
     assert warmup.warm_kernels() == 0.0
