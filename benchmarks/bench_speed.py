@@ -92,7 +92,7 @@ def embedded_job():
 
     print("\n== 2. a qpca job (K = 20, 5 folds) on horse-gallop POSTed to an embedded server")
     data = (DATASETS / "horse-gallop.npz").read_bytes()
-    with tempfile.TemporaryDirectory() as tmp, TestClient(create_app(Settings(data_dir=tmp))) as client:
+    with tempfile.TemporaryDirectory() as tmp, TestClient(create_app(Settings(data_dir=tmp)), base_url="http://127.0.0.1") as client:
         ds = client.post("/v1/datasets", files={"file": ("horse-gallop.npz", io.BytesIO(data))}).json()
         for attempt in range(2):  # the second run is the steady one (imports, first plots warmed)
             t0 = time.perf_counter()

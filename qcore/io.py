@@ -789,6 +789,23 @@ def _sniff(path: Path) -> str | None:
     return _BY_SUFFIX.get(path.suffix.lower())
 
 
+def input_format(path) -> str:
+    """The format of an input file from its content: 'npz', 'zip', 'glb', 'gltf', 'ply', 'off' or
+    'obj' (the reader's own recognition, :func:`load_sequence`), 'unknown' if none."""
+    p = Path(path)
+    kind = _sniff(p)
+    if kind == "archive":
+        try:
+            with zipfile.ZipFile(p) as archive:
+                return "npz" if "vertices" in _npz_members(archive) else "zip"
+        except (zipfile.BadZipFile, OSError):
+            return "unknown"
+    if kind == "gltf":
+        with open(p, "rb") as fh:
+            return "glb" if fh.read(4) == b"glTF" else "gltf"
+    return kind or "unknown"
+
+
 def _load_archive(path: Path, limits: ReadLimits) -> MeshSequence:
     """A zip: an npz if it holds ``vertices.npy``, otherwise a zip of frames."""
     kind = ".npz archive" if path.suffix.lower() == ".npz" else "zip archive"

@@ -21,6 +21,7 @@ from worker.celery_app import make_celery
 
 from .deps import Services
 from .errors import install_handlers
+from .guard import RequestGuard
 from .logs import bind, log_event
 from .metrics import Metrics
 from .routes import datasets, health, jobs
@@ -123,5 +124,6 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.include_router(datasets.router)
     app.include_router(jobs.router)
     app.include_router(health.router)
+    app.add_middleware(RequestGuard, services=svc)  # inner: host, origin, key and body size, before any route
     app.add_middleware(_RequestContext, services=svc)
     return app

@@ -132,26 +132,37 @@ _bearer = HTTPBearer(auto_error=False, description="an API key from `qshape keys
 _UNAUTHORIZED = {"WWW-Authenticate": "Bearer"}
 
 
-async def principal(
-    request: Request,
-    credentials: Optional[HTTPAuthorizationCredentials] = Depends(_bearer),
-    svc: Services = Depends(services),
-) -> Principal:
-    """The tenant of the request: from its bearer key, or ``local`` on a keyless loopback server.
+async def resolve_principal(svc: Services, authorization: Optional[str]) -> Principal:
+    """The tenant of a request from its ``Authorization`` header: its bearer key, or ``local`` on
+    a keyless loopback server; :class:`ApiError` 401 otherwise.  The one rule, applied by
+    :class:`service.guard.RequestGuard` before a body is read and reused by :func:`principal`.
 
     Answers are remembered for ``QSHAPE_AUTH_CACHE_SECONDS`` (a revoked key stops working, and a
     first key starts being required, within that time).
     """
-    if credentials is None:
-        if request.headers.get("authorization"):
-            raise ApiError(401, "authorization: use 'Authorization: Bearer <API key>'", headers=_UNAUTHORIZED)
+    scheme, _, token = (authorization or "").strip().partition(" ")
+    if not authorization:
         if svc.settings.loopback_only:
             local = await svc.cached("anonymous", lambda: None if any_active_keys(svc.db) else svc.local_tenant_id())
             if local is not None:
                 return Principal(local, LOCAL_TENANT, None)
         raise ApiError(401, "authorization: an API key is required ('Authorization: Bearer <key>')", headers=_UNAUTHORIZED)
-    token = credentials.credentials
+    token = token.strip()
+    if scheme.lower() != "bearer" or not token or len(token) > 200:
+        raise ApiError(401, "authorization: use 'Authorization: Bearer <API key>'", headers=_UNAUTHORIZED)
     found = await svc.cached(("key", hashlib.sha256(token.encode()).digest()), lambda: authenticate(svc.db, token))
     if found is None:
         raise ApiError(401, "authorization: unknown or revoked API key", headers=_UNAUTHORIZED)
     return found
+
+
+async def principal(
+    request: Request,
+    credentials: Optional[HTTPAuthorizationCredentials] = Depends(_bearer),
+    svc: Services = Depends(services),
+) -> Principal:
+    """The tenant of the request (:func:`resolve_principal`), as the guard found it."""
+    found = getattr(request.state, "principal", None)
+    if found is not None:
+        return found
+    return await resolve_principal(svc, request.headers.get("authorization"))

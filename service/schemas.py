@@ -27,6 +27,10 @@ __all__ = [
 #: estimator parameters that are top-level fields of a job request (flags of `qshape decompose`)
 TOP_LEVEL_PARAMS = ("mass", "center")
 
+#: public ids: a prefix and 24 hex digits (service.db.new_id); checked at the boundary, so that no
+#: malformed id (a NUL byte, a megabyte of text) reaches a database
+ID_PATTERN = {"job": r"^job_[0-9a-f]{24}$", "ds": r"^ds_[0-9a-f]{24}$"}
+
 
 class Strict(BaseModel):
     """A request model: unknown fields and values of the wrong JSON type (``true`` for a number,
@@ -123,7 +127,7 @@ MassSample = Annotated[
 
 
 class JobCreateBase(Strict):
-    dataset_id: str = Field(..., max_length=40, description="id of an uploaded dataset")
+    dataset_id: str = Field(..., pattern=ID_PATTERN["ds"], description="id of an uploaded dataset")
     n_components: Optional[int] = Field(None, ge=1, le=1_000_000,
                                         description="number of components K (or give energy, target_error or max_bytes)")
     energy: Optional[Finite] = Field(None, gt=0, le=1, description="keep the fewest components explaining this variance fraction (4.6)")

@@ -71,6 +71,8 @@ class Settings(BaseModel):
     max_upload_bytes: int = Field(1024 * MiB, ge=1, description="largest upload body (413 beyond, counted while streaming)")
     read_limits: dict = Field(default_factory=dict, description="overrides of qcore.io.ReadLimits fields")
     upload_concurrency: int = Field(2, ge=1, description="uploads read and validated at once (each holds its arrays in memory)")
+    max_json_bytes: int = Field(256 * 1024, ge=1024, description="largest request body other than a multipart upload (413 beyond)")
+    allowed_hosts: tuple[str, ...] = Field((), description="Host names a loopback-bound server answers besides loopback ones")
 
     # delivery and leases
     lease_seconds: float = Field(30.0, gt=0, description="a running job whose heartbeat is older is taken over")
@@ -139,6 +141,14 @@ class Settings(BaseModel):
                 messages.append(f"{names.get(field, field)}: {err['msg']}")
             raise SettingsError("invalid configuration: " + "; ".join(messages)) from None
 
+    @field_validator("allowed_hosts", mode="before")
+    @classmethod
+    def _host_list(cls, value):
+        """``QSHAPE_ALLOWED_HOSTS=a.example,b.example``: names, compared without case or port."""
+        if isinstance(value, str):
+            value = value.split(",")
+        return tuple(str(v).strip().lower() for v in value if str(v).strip())
+
     @field_validator("read_limits")
     @classmethod
     def _known_read_limits(cls, value: dict) -> dict:
@@ -161,6 +171,8 @@ ENV_VARS: dict[str, str] = {
     "QSHAPE_AUTH_CACHE_SECONDS": "auth_cache_seconds",
     "QSHAPE_MAX_UPLOAD_BYTES": "max_upload_bytes",
     "QSHAPE_UPLOAD_CONCURRENCY": "upload_concurrency",
+    "QSHAPE_MAX_JSON_BYTES": "max_json_bytes",
+    "QSHAPE_ALLOWED_HOSTS": "allowed_hosts",
     "QSHAPE_LEASE_SECONDS": "lease_seconds",
     "QSHAPE_VISIBILITY_TIMEOUT": "visibility_timeout",
     "QSHAPE_MAX_ATTEMPTS": "max_attempts",

@@ -44,7 +44,7 @@ def _settings(tmp, **kw) -> Settings:
 @pytest.fixture(scope="module")
 def app_and_client(tmp_path_factory):
     app = create_app(_settings(tmp_path_factory.mktemp("api")))
-    with TestClient(app) as client:
+    with TestClient(app, base_url="http://127.0.0.1") as client:
         yield app, client
 
 
@@ -108,7 +108,7 @@ def test_health_readiness_and_metrics(client, dataset):
 
 def test_readiness_reports_a_broken_store(tmp_path):
     app = create_app(_settings(tmp_path))
-    with TestClient(app) as c:
+    with TestClient(app, base_url="http://127.0.0.1") as c:
         store = app.state.services.store
         (store.root / "tmp").rename(store.root / "moved")
         (store.root / "tmp").write_text("not a folder")  # the store can no longer write
@@ -391,7 +391,9 @@ BAD_JOBS = [
     ({"method": "qsplocs", "n_components": None, "max_bytes": 10**6}, "max_bytes", "nested components"),
     ({"method": "qpca", "params": {"subtract_mean": "maybe"}}, "params.subtract_mean", "boolean"),
     ({"method": "qpca", "colour": "red"}, "colour", "unknown field"),
-    ({"method": "qpca", "dataset_id": "ds_missing"}, "dataset_id", "no dataset ds_missing"),
+    ({"method": "qpca", "dataset_id": "ds_" + "0" * 24}, "dataset_id", "no dataset ds_000"),
+    ({"method": "qpca", "dataset_id": "ds_missing"}, "dataset_id", "should match pattern"),
+    ({"method": "qpca", "dataset_id": "ds_a\u0000b"}, "dataset_id", "should match pattern"),
     ({"method": "qpca", "dataset_id": None}, "dataset_id", ""),
     # values of the wrong JSON type are errors, not converted
     ({"method": "qpca", "n_components": 3.0}, "n_components", "valid integer"),
@@ -472,16 +474,24 @@ def test_failing_job_records_its_error(client, seq):
 
 
 def test_unknown_ids_and_artifact_names(client, dataset):
-    for method, url in [("get", "/v1/jobs/job_0"), ("post", "/v1/jobs/job_0/cancel"), ("get", "/v1/jobs/job_0/artifacts"),
-                        ("get", "/v1/jobs/job_0/artifacts/result.json"), ("delete", "/v1/jobs/job_0"),
-                        ("get", "/v1/datasets/ds_0"), ("delete", "/v1/datasets/ds_0")]:
-        r = getattr(client, method)(url)
+    """A well-formed id that names nothing is a 404; a malformed one (wrong prefix or length, a NUL
+    byte, a megabyte) a 422 naming the path field, before any database sees it."""
+    job, ds = "job_" + "0" * 24, "ds_" + "0" * 24
+    routes = [("get", "/v1/jobs/{job}"), ("post", "/v1/jobs/{job}/cancel"), ("get", "/v1/jobs/{job}/artifacts"),
+              ("get", "/v1/jobs/{job}/artifacts/result.json"), ("delete", "/v1/jobs/{job}"),
+              ("get", "/v1/datasets/{ds}"), ("delete", "/v1/datasets/{ds}")]
+    for method, url in routes:
+        r = getattr(client, method)(url.format(job=job, ds=ds))
         assert r.status_code == 404 and "not found" in r.json()["detail"], (url, r.text)
+        for bad in ("0", "x%00y", "0" * 25, "a" * 5000):
+            r = getattr(client, method)(url.format(job="job_" + bad, ds="ds_" + bad))
+            assert r.status_code == 422 and error_fields(r)[0] in ("job_id", "dataset_id"), (url, bad, r.text)
     r = client.post("/v1/jobs", json={"dataset_id": dataset["id"], "method": "pca", "n_components": 2})
     job = wait_for_job(client.get, r.json()["id"])
-    for name in ("model.pkl", ".hidden", "%2e%2e%2f%2e%2e%2fqshape.db", "..%5cqshape.db"):  # (plain ../ is resolved by the client)
+    for name, status in (("model.pkl", 404), (".hidden", 404), ("%2e%2e%2f%2e%2e%2fqshape.db", 404),
+                         ("..%5cqshape.db", 422), ("a%00b", 422)):  # (plain ../ is resolved by the client)
         r = client.get(f"/v1/jobs/{job['id']}/artifacts/{name}")
-        assert r.status_code == 404, name
+        assert r.status_code == status, (name, r.text)
     assert "result.json" in client.get(f"/v1/jobs/{job['id']}/artifacts/model.pkl").json()["detail"]
     assert client.get("/v1/nothing").status_code == 404
 
@@ -680,7 +690,7 @@ def test_decode_request_shape_errors(client, coded):
     assert r.status_code == 422 and error_fields(r) == ["format"]
     r = client.post(f"/v1/jobs/{job_id}/decode", params={"fps": 0}, files=files)
     assert r.status_code == 422 and error_fields(r) == ["fps"]
-    assert client.post("/v1/jobs/job_0/decode", files=files).status_code == 404
+    assert client.post("/v1/jobs/job_" + "0" * 24 + "/decode", files=files).status_code == 404
     big = b"\x93NUMPY" + b"\0" * (5 * MiB)
     r = client.post(f"/v1/jobs/{job_id}/decode", files={"weights": ("w.npy", big)})
     assert r.status_code == 413 and "larger than the limit" in r.json()["detail"]
@@ -745,7 +755,7 @@ def test_lru_cache_loads_once_under_concurrency_and_evicts():
 @pytest.fixture(scope="module")
 def keyed(tmp_path_factory):
     app = create_app(_settings(tmp_path_factory.mktemp("keys")))
-    with TestClient(app) as client:
+    with TestClient(app, base_url="http://127.0.0.1") as client:
         db = app.state.services.db
         keys = {name: create_key(db, name)[1] for name in ("alice", "bob")}
         yield app, client, keys
@@ -796,7 +806,7 @@ def test_tenants_see_only_their_own(keyed, seq):
 
 def test_no_anonymous_access_beyond_loopback(tmp_path):
     app = create_app(_settings(tmp_path, host="0.0.0.0"))
-    with TestClient(app) as client:
+    with TestClient(app, base_url="http://127.0.0.1") as client:
         r = client.get("/v1/datasets")
         assert r.status_code == 401 and "API key is required" in r.json()["detail"]
 

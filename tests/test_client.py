@@ -205,10 +205,13 @@ def test_4xx_errors_are_readable_and_exit_2(server, job, files):
     assert r.returncode == 2 and r.stderr.startswith("qshape: error: authorization: unknown or revoked API key"), r.stderr
     r = qshape(server, "status", job["id"], "--api-key", "qsk_not_a_key")
     assert r.returncode == 2 and "unknown or revoked API key" in r.stderr
+    unknown = "job_" + "0" * 24
+    r = qshape(server, "status", unknown)
+    assert r.returncode == 2 and r.stderr.strip() == f"qshape: error: job {unknown} not found"
+    r = qshape(server, "download", unknown)
+    assert r.returncode == 2 and f"job {unknown} not found" in r.stderr
     r = qshape(server, "status", "job_0")
-    assert r.returncode == 2 and r.stderr.strip() == "qshape: error: job job_0 not found"
-    r = qshape(server, "download", "job_0")
-    assert r.returncode == 2 and "job job_0 not found" in r.stderr
+    assert r.returncode == 2 and "job_id: String should match pattern" in r.stderr, r.stderr
     r = qshape(server, "encode", job["id"], files["other"])
     assert r.returncode == 2 and "vertex count mismatch: the frames have 31 vertices; the job's mesh has 30" in r.stderr
     np.save(files["dir"] / "wrong.npy", np.zeros((3, 5)))
@@ -217,8 +220,8 @@ def test_4xx_errors_are_readable_and_exit_2(server, job, files):
     assert not (files["dir"] / "never.npz").exists()
     r = qshape(server, "submit", job["dataset"], "--method", "pca", "-k", "2", "--sparsity", "1")
     assert r.returncode == 2 and "--sparsity: parameters of the sparse methods, not of pca" in r.stderr
-    r = qshape(server, "submit", "ds_0", "--method", "pca", "-k", "2")
-    assert r.returncode == 2 and "dataset_id: no dataset ds_0" in r.stderr
+    r = qshape(server, "submit", "ds_" + "0" * 24, "--method", "pca", "-k", "2")
+    assert r.returncode == 2 and f"dataset_id: no dataset ds_{'0' * 24}" in r.stderr
 
 
 def test_an_unreachable_server_is_retried_with_backoff_then_exit_1(tmp_path):

@@ -90,7 +90,7 @@ class Stack:
 
     def client(self, **overrides) -> TestClient:
         settings = self.settings.model_copy(update=overrides) if overrides else self.settings
-        return TestClient(create_app(settings))
+        return TestClient(create_app(settings), base_url="http://127.0.0.1")
 
 
 @pytest.fixture(scope="module", params=["sqlite", "postgresql"])

@@ -49,7 +49,7 @@ def test_readiness_waits_for_the_kernels(tmp_path, monkeypatch):
     from service.settings import Settings
 
     app = create_app(Settings(data_dir=tmp_path))
-    with TestClient(app) as client:
+    with TestClient(app, base_url="http://127.0.0.1") as client:
         assert client.get("/readyz").json()["checks"]["worker"] == "ok"
         monkeypatch.setattr(warmup._done, "is_set", lambda: False)
         r = client.get("/readyz")

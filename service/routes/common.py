@@ -3,10 +3,21 @@
 from __future__ import annotations
 
 from datetime import datetime, timezone
+from typing import Annotated
 
-from ..schemas import ErrorResponse
+from fastapi import Path, Query
 
-__all__ = ["ERRORS", "aware", "page"]
+from ..schemas import ID_PATTERN, ErrorResponse
+
+__all__ = ["ERRORS", "aware", "page", "JobId", "DatasetId", "Limit", "Offset", "MAX_OFFSET"]
+
+#: the largest page offset a list accepts (databases take 64-bit offsets; no tenant has this many rows)
+MAX_OFFSET = 10**9
+
+JobId = Annotated[str, Path(pattern=ID_PATTERN["job"], description="a job id, job_ and 24 hex digits")]
+DatasetId = Annotated[str, Path(pattern=ID_PATTERN["ds"], description="a dataset id, ds_ and 24 hex digits")]
+Limit = Annotated[int, Query(ge=1, le=1000, description="items per page")]
+Offset = Annotated[int, Query(ge=0, le=MAX_OFFSET, description="items to skip")]
 
 
 def _doc(description: str) -> dict:

@@ -8,6 +8,7 @@ from fastapi import APIRouter, Depends, Query, Request, Response
 from sqlalchemy import select
 from starlette.concurrency import run_in_threadpool
 
+from qcore.io import input_format
 from worker.pipeline import sequence_digest
 
 from ..auth import Principal
@@ -17,7 +18,7 @@ from ..errors import ApiError
 from ..logs import log_event
 from ..schemas import DatasetList, DatasetOut
 from ..uploads import UPLOAD_OPENAPI, read_sequence, receive_upload
-from .common import aware, errors, page
+from .common import DatasetId, Limit, Offset, aware, errors, page
 
 router = APIRouter(prefix="/v1/datasets", tags=["datasets"], responses=errors(401, 422))
 
@@ -60,7 +61,7 @@ async def create_dataset(request: Request, response: Response, who: Principal = 
             log.error("the store could not write dataset %s", dataset_id, exc_info=True)
             raise ApiError(507, f"the store could not write the dataset ({exc.strerror or exc})") from None
         row = Dataset(
-            id=dataset_id, tenant_id=who.tenant_id, filename=upload.filename, format=upload.suffix.lstrip("."),
+            id=dataset_id, tenant_id=who.tenant_id, filename=upload.filename, format=await svc.heavy(input_format, upload.path),
             size_bytes=upload.size, sha256=upload.sha256, sequence_sha256=digest, n_frames=int(sequence.n_frames),
             n_vertices=int(sequence.n_vertices), n_faces=int(sequence.n_faces), path=path,
         )
@@ -86,7 +87,7 @@ async def create_dataset(request: Request, response: Response, who: Principal = 
 
 
 @router.get("", response_model=DatasetList, responses=errors(401, 422), summary="List datasets")
-def list_datasets(limit: int = Query(100, ge=1, le=1000), offset: int = Query(0, ge=0),
+def list_datasets(limit: Limit = 100, offset: Offset = 0,
                   who: Principal = Depends(principal), svc: Services = Depends(services)):
     with svc.db.session() as s:
         rows = s.execute(
@@ -98,7 +99,7 @@ def list_datasets(limit: int = Query(100, ge=1, le=1000), offset: int = Query(0,
 
 
 @router.get("/{dataset_id}", response_model=DatasetOut, responses=errors(401, 404), summary="Get a dataset")
-def read_dataset(dataset_id: str, who: Principal = Depends(principal), svc: Services = Depends(services)):
+def read_dataset(dataset_id: DatasetId, who: Principal = Depends(principal), svc: Services = Depends(services)):
     d = get_dataset(svc, who, dataset_id)
     if d is None:
         raise _not_found(dataset_id)
@@ -106,7 +107,7 @@ def read_dataset(dataset_id: str, who: Principal = Depends(principal), svc: Serv
 
 
 @router.delete("/{dataset_id}", status_code=204, responses=errors(401, 404, 409), summary="Delete a dataset")
-def delete_dataset(dataset_id: str, who: Principal = Depends(principal), svc: Services = Depends(services)):
+def delete_dataset(dataset_id: DatasetId, who: Principal = Depends(principal), svc: Services = Depends(services)):
     """Refused (409) while a job on it is queued or running; finished jobs keep their artifacts."""
     with svc.db.session() as s:
         d = s.execute(select(Dataset).where(Dataset.id == dataset_id, Dataset.tenant_id == who.tenant_id)).scalar_one_or_none()

@@ -6,6 +6,7 @@ import logging
 from typing import Annotated, Literal, Optional
 
 from fastapi import APIRouter, Body, Depends, Query, Request, Response
+from fastapi import Path as FastAPIPath
 from fastapi.responses import FileResponse
 from sqlalchemy import select
 from starlette.concurrency import run_in_threadpool
@@ -21,13 +22,13 @@ from ..deps import Services, principal, services
 from ..errors import ApiError, field
 from ..logs import bind, log_event
 from ..schemas import (
-    MAX_TOTAL_ITERATIONS, TOP_LEVEL_PARAMS, ArtifactList, ArtifactOut, EncodeOut, JobCreate, JobCreateBase, JobList, JobOut,
+    ID_PATTERN, MAX_TOTAL_ITERATIONS, TOP_LEVEL_PARAMS, ArtifactList, ArtifactOut, EncodeOut, JobCreate, JobCreateBase, JobList, JobOut,
     Progress, Timings,
 )
 from ..codec import CodecError
 from ..store import MEDIA_TYPES
 from ..uploads import UPLOAD_OPENAPI, multipart_openapi, read_sequence, receive_parts, receive_upload
-from .common import aware, errors, page
+from .common import JobId, Limit, Offset, aware, errors, page
 from .datasets import get_dataset
 
 router = APIRouter(prefix="/v1/jobs", tags=["jobs"], responses=errors(401, 422))
@@ -149,8 +150,9 @@ def create_job(response: Response, body: Annotated[JobCreate, Body()], who: Prin
 
 @router.get("", response_model=JobList, responses=errors(401, 422), summary="List jobs")
 def list_jobs(state: Optional[list[State]] = Query(None, description="only these states (repeatable)"),
-              dataset_id: Optional[str] = Query(None), method: Optional[str] = Query(None),
-              limit: int = Query(100, ge=1, le=1000), offset: int = Query(0, ge=0),
+              dataset_id: Optional[str] = Query(None, pattern=ID_PATTERN["ds"]),
+              method: Optional[str] = Query(None, pattern=r"^[a-z_]{1,40}$"),
+              limit: Limit = 100, offset: Offset = 0,
               who: Principal = Depends(principal), svc: Services = Depends(services)):
     q = select(Job).where(Job.tenant_id == who.tenant_id)
     if state:
@@ -166,12 +168,12 @@ def list_jobs(state: Optional[list[State]] = Query(None, description="only these
 
 
 @router.get("/{job_id}", response_model=JobOut, responses=errors(401, 404), summary="Get a job")
-def read_job(job_id: str, who: Principal = Depends(principal), svc: Services = Depends(services)):
+def read_job(job_id: JobId, who: Principal = Depends(principal), svc: Services = Depends(services)):
     return job_out(_get_job(svc, who, job_id), svc)
 
 
 @router.post("/{job_id}/cancel", response_model=JobOut, responses=errors(401, 404, 409), summary="Cancel a job")
-def cancel_job(job_id: str, who: Principal = Depends(principal), svc: Services = Depends(services)):
+def cancel_job(job_id: JobId, who: Principal = Depends(principal), svc: Services = Depends(services)):
     """A queued job never starts; a running one stops at its next progress report and keeps no artifacts."""
     done, state = lifecycle.cancel(svc.db, job_id, who.tenant_id)
     if state is None:
@@ -184,7 +186,7 @@ def cancel_job(job_id: str, who: Principal = Depends(principal), svc: Services =
 
 
 @router.delete("/{job_id}", status_code=204, responses=errors(401, 404, 409), summary="Delete a finished job")
-def delete_job(job_id: str, who: Principal = Depends(principal), svc: Services = Depends(services)):
+def delete_job(job_id: JobId, who: Principal = Depends(principal), svc: Services = Depends(services)):
     job = _get_job(svc, who, job_id)
     if job.state in ACTIVE_STATES:
         raise ApiError(409, f"job {job_id} is {job.state}; cancel it first")
@@ -205,7 +207,7 @@ def _succeeded(svc: Services, who: Principal, job_id: str) -> Job:
 
 
 @router.get("/{job_id}/artifacts", response_model=ArtifactList, responses=errors(401, 404, 409), summary="List a job's artifacts")
-def list_artifacts(job_id: str, who: Principal = Depends(principal), svc: Services = Depends(services)):
+def list_artifacts(job_id: JobId, who: Principal = Depends(principal), svc: Services = Depends(services)):
     job = _succeeded(svc, who, job_id)
     items = []
     for name in svc.store.artifact_names(job.artifacts_path):
@@ -222,7 +224,7 @@ def _media_type(name: str) -> str:
 @router.get("/{job_id}/artifacts/{name}", responses={**errors(401, 404, 409), 200: {"content": {
     "application/json": {}, "application/octet-stream": {}, "model/gltf-binary": {}}, "description": "the artifact"}},
     response_class=FileResponse, summary="Download an artifact")
-def download_artifact(job_id: str, name: str, who: Principal = Depends(principal), svc: Services = Depends(services)):
+def download_artifact(job_id: JobId, name: Annotated[str, FastAPIPath(pattern=r"^[A-Za-z0-9._-]{1,100}$")], who: Principal = Depends(principal), svc: Services = Depends(services)):
     """``result.json``, ``weights.npy``, ``basis.glb`` (when written): the files ``qshape decompose`` writes."""
     job = _succeeded(svc, who, job_id)
     path = svc.store.artifact_file(job.artifacts_path, name)
@@ -261,7 +263,7 @@ def _codec_error(exc: CodecError) -> ApiError:
 
 @router.post("/{job_id}/encode", response_model=EncodeOut, responses=errors(401, 404, 409, 413, 415, 422),
              openapi_extra=UPLOAD_OPENAPI, summary="Weights and E_RMS of new frames of the same mesh")
-async def encode(job_id: str, request: Request, who: Principal = Depends(principal), svc: Services = Depends(services)):
+async def encode(job_id: JobId, request: Request, who: Principal = Depends(principal), svc: Services = Depends(services)):
     """Multipart field ``file`` with frames of the job's mesh (same vertices and faces), in any dataset format.
 
     The frames are projected onto the job's stored shape space (its ``model.npz``; nothing is
@@ -309,7 +311,7 @@ _DECODE_HEADERS = {
              responses={**errors(401, 404, 409, 413, 415, 422), 200: {
                  "description": "the decoded frames: an .npz (format=npz) or a .glb (format=glb)",
                  "content": {"application/octet-stream": {}, "model/gltf-binary": {}}, "headers": _DECODE_HEADERS}})
-async def decode(job_id: str, request: Request,
+async def decode(job_id: JobId, request: Request,
                  fmt: Literal["npz", "glb"] = Query("npz", alias="format", description=(
                      "npz: a mesh sequence, 'vertices' float32 (frames, n, 3) and 'faces' (m, 3), readable by every qshape "
                      "input; glb: glTF 2.0, the job's shape space as morph targets with an animation of these weights "

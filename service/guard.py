@@ -1,0 +1,121 @@
+"""What every request passes before a route sees it (pure ASGI middleware, :class:`RequestGuard`).
+
+In this order, each answering with the one error shape of :mod:`service.errors`:
+
+1. **Host** (a server bound to loopback only): the ``Host`` header must name a loopback address
+   or one of ``allowed_hosts``, else 400.  A web page the user visits cannot then reach the
+   keyless local server through DNS rebinding (its requests carry the attacker's host name).
+2. **Origin**: an unsafe request (POST, PUT, PATCH, DELETE) whose ``Origin`` is not the server's
+   own is refused with 403, so a page on another site cannot submit forms to it.
+3. **Authentication** of every ``/v1/`` request, before its body is read
+   (:func:`service.deps.resolve_principal`, the one rule; the route's dependency reuses its
+   answer): an unauthenticated client cannot make the server read or parse anything.
+4. **Body size**: a request body other than a multipart upload (whose route streams and bounds
+   it by ``max_upload_bytes``) is read here up to ``max_json_bytes``, 413 beyond, whether the
+   ``Content-Length`` says so up front or the stream shows it, and handed to the route from
+   memory.  JSON bodies are therefore small, and parsing them takes no noticeable time on the
+   event loop.
+"""
+
+from __future__ import annotations
+
+import json
+from urllib.parse import urlsplit
+
+from .errors import ApiError, field
+from .settings import is_loopback
+
+__all__ = ["RequestGuard", "UNSAFE_METHODS"]
+
+UNSAFE_METHODS = frozenset({"POST", "PUT", "PATCH", "DELETE"})
+
+
+async def _answer(send, status: int, detail: str, errors=None, headers=None) -> None:
+    body = json.dumps({"detail": detail, "errors": errors or []}).encode()
+    raw = [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode())]
+    raw += [(k.lower().encode("latin-1"), v.encode("latin-1")) for k, v in (headers or {}).items()]
+    await send({"type": "http.response.start", "status": status, "headers": raw})
+    await send({"type": "http.response.body", "body": body})
+
+
+def _host_name(host: str) -> str:
+    """The name in a ``Host`` value: without the port, IPv6 brackets kept off."""
+    host = host.strip().lower()
+    if host.startswith("["):
+        return host[1:host.find("]")] if "]" in host else host
+    return host.rsplit(":", 1)[0] if host.count(":") == 1 else host
+
+
+class RequestGuard:
+    def __init__(self, app, services):
+        self.app, self.svc = app, services
+
+    async def __call__(self, scope, receive, send):
+        if scope["type"] != "http":
+            return await self.app(scope, receive, send)
+        settings = self.svc.settings
+        headers = {}
+        for key, value in scope.get("headers") or []:
+            headers.setdefault(key.decode("latin-1").lower(), value.decode("latin-1"))
+        host = headers.get("host", "")
+        if settings.loopback_only and not (is_loopback(_host_name(host)) or _host_name(host) in settings.allowed_hosts):
+            return await _answer(send, 400, f"host: {host[:100]!r} is not this server's loopback address; a server "
+                                            "bound to loopback answers only requests for 127.0.0.1, localhost or "
+                                            "QSHAPE_ALLOWED_HOSTS", [field("host", "not a loopback host")])
+        origin = headers.get("origin")
+        if scope.get("method") in UNSAFE_METHODS and origin is not None and origin != "null" and \
+                urlsplit(origin).netloc.lower() != host.strip().lower():
+            return await _answer(send, 403, f"origin: cross-origin {scope['method']} from {origin[:100]!r} is refused",
+                                 [field("origin", "cross-origin request")])
+        if origin == "null" and scope.get("method") in UNSAFE_METHODS:
+            return await _answer(send, 403, "origin: requests from an opaque origin are refused",
+                                 [field("origin", "opaque origin")])
+        if scope.get("path", "").startswith("/v1/"):
+            from .deps import resolve_principal
+
+            try:
+                principal = await resolve_principal(self.svc, headers.get("authorization"))
+            except ApiError as exc:
+                return await _answer(send, exc.status, exc.detail, exc.errors, exc.headers)
+            scope.setdefault("state", {})["principal"] = principal
+        if scope.get("method") in UNSAFE_METHODS and \
+                not headers.get("content-type", "").lower().startswith("multipart/form-data"):
+            receive = await self._bounded_body(headers, receive, send)
+            if receive is None:
+                return
+        return await self.app(scope, receive, send)
+
+    async def _bounded_body(self, headers, receive, send):
+        """The body read whole (at most ``max_json_bytes``) and a ``receive`` that replays it; None
+        when it was too large (413 sent) or the client went away."""
+        cap = self.svc.settings.max_json_bytes
+        too_large = (f"body: larger than {cap} bytes (QSHAPE_MAX_JSON_BYTES); uploads go in a multipart form "
+                     "to POST /v1/datasets")
+        declared = headers.get("content-length")
+        if declared is not None and (not declared.strip().isdigit() or int(declared) > cap):
+            await _answer(send, 413 if declared.strip().isdigit() else 400,
+                          too_large if declared.strip().isdigit() else "content-length: not a number of bytes",
+                          [field("body", "too large" if declared.strip().isdigit() else "bad content-length")])
+            return None
+        chunks, size, more = [], 0, True
+        while more:
+            message = await receive()
+            if message["type"] == "http.disconnect":
+                return None
+            chunk = message.get("body", b"")
+            size += len(chunk)
+            if size > cap:
+                await _answer(send, 413, too_large, [field("body", "too large")])
+                return None
+            chunks.append(chunk)
+            more = message.get("more_body", False)
+        body, sent = b"".join(chunks), False
+
+        async def replay():
+            nonlocal sent
+            if not sent:
+                sent = True
+                return {"type": "http.request", "body": body, "more_body": False}
+            return await receive()  # after the body: the disconnect, when it comes
+
+        return replay
