@@ -84,15 +84,13 @@ def cross_validation():
 
 
 def embedded_job():
-    from fastapi.testclient import TestClient
-
     from service.app import create_app
     from service.settings import Settings
-    from service_helpers import wait_for_job
+    from service_helpers import local_client, wait_for_job
 
     print("\n== 2. a qpca job (K = 20, 5 folds) on horse-gallop POSTed to an embedded server")
     data = (DATASETS / "horse-gallop.npz").read_bytes()
-    with tempfile.TemporaryDirectory() as tmp, TestClient(create_app(Settings(data_dir=tmp)), base_url="http://127.0.0.1") as client:
+    with tempfile.TemporaryDirectory() as tmp, local_client(create_app(Settings(data_dir=tmp))) as client:
         ds = client.post("/v1/datasets", files={"file": ("horse-gallop.npz", io.BytesIO(data))}).json()
         for attempt in range(2):  # the second run is the steady one (imports, first plots warmed)
             t0 = time.perf_counter()

@@ -58,6 +58,11 @@ def read_gltf(path: Path, limits: ReadLimits) -> tuple[np.ndarray, np.ndarray, l
     base_index = _get(_get(prim, "attributes"), "POSITION")
     n = reader.count(base_index)
     _check_counts(reader, prim, len(targets), n, limits, source)
+    # accessors without a bufferView decode to zeros, and sparse ones to mostly zeros: bound what a
+    # file of this size may become, as for archives (a 4 kB GLB must not become 600 MB of frames)
+    decoded = (1 + len(targets)) * n * 3 * 4
+    limits.check("max_archive_ratio", decoded / max(len(data), 1), source,
+                 f"decoded size over file size ({decoded} bytes of frames from {len(data)})")
     faces = _faces(reader, prim, n, source)
     return _frames(reader, base_index, targets, n, source), faces, _names(mesh, len(targets))
 

@@ -16,8 +16,14 @@ CENTERS = ("centroid", "mass", "none")
 MASS_SAMPLES = ("first", "median")
 
 
+#: the largest coordinate magnitude a fit accepts: beyond it the weights and files, stored in
+#: single precision (largest 3.4e38), could overflow to infinity
+MAX_COORDINATE = 1e30
+
+
 def check_vertices(vertices, *, last_axis=(3,), name="vertices") -> np.ndarray:
-    """Validate a (frames, n, 3) array of finite vertex positions (``last_axis`` may allow 4)."""
+    """Validate a (frames, n, 3) array of finite vertex positions (``last_axis`` may allow 4) of
+    magnitude at most :data:`MAX_COORDINATE`."""
     v = np.asarray(vertices)
     if v.ndim != 3 or v.shape[-1] not in last_axis:
         want = " or ".join(f"(frames, n, {d})" for d in last_axis)
@@ -29,6 +35,10 @@ def check_vertices(vertices, *, last_axis=(3,), name="vertices") -> np.ndarray:
     if not np.isfinite(v).all():
         frame = int(np.flatnonzero(~np.isfinite(v).reshape(v.shape[0], -1).all(axis=1))[0])
         raise ValueError(f"{name} contain non-finite coordinates (first in frame {frame})")
+    largest = float(np.abs(v).max())
+    if largest > MAX_COORDINATE:
+        raise ValueError(f"{name} contain a coordinate of magnitude {largest:.3g}, beyond {MAX_COORDINATE:.0e}: "
+                         "the weights and files (single precision) would overflow; scale the input")
     return v
 
 

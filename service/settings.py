@@ -73,6 +73,8 @@ class Settings(BaseModel):
     upload_concurrency: int = Field(2, ge=1, description="uploads read and validated at once (each holds its arrays in memory)")
     max_json_bytes: int = Field(256 * 1024, ge=1024, description="largest request body other than a multipart upload (413 beyond)")
     allowed_hosts: tuple[str, ...] = Field((), description="Host names a loopback-bound server answers besides loopback ones")
+    metrics_token: Optional[str] = Field(None, min_length=16, max_length=200, repr=False,
+                                         description="bearer token that opens /metrics to other than loopback clients")
 
     # delivery and leases
     lease_seconds: float = Field(30.0, gt=0, description="a running job whose heartbeat is older is taken over")
@@ -173,6 +175,7 @@ ENV_VARS: dict[str, str] = {
     "QSHAPE_UPLOAD_CONCURRENCY": "upload_concurrency",
     "QSHAPE_MAX_JSON_BYTES": "max_json_bytes",
     "QSHAPE_ALLOWED_HOSTS": "allowed_hosts",
+    "QSHAPE_METRICS_TOKEN": "metrics_token",
     "QSHAPE_LEASE_SECONDS": "lease_seconds",
     "QSHAPE_VISIBILITY_TIMEOUT": "visibility_timeout",
     "QSHAPE_MAX_ATTEMPTS": "max_attempts",

@@ -14,7 +14,9 @@ a job writes all its artifacts into a folder under ``tmp/`` that is renamed to
 from __future__ import annotations
 
 import os
+import re
 import secrets
+import socket
 import shutil
 import time
 from pathlib import Path
@@ -44,6 +46,32 @@ def _fsync_dir(path: Path) -> None:
         os.close(fd)
 
 
+
+def _owner() -> str:
+    """``host.pid`` of this process, as temporary names carry it."""
+    host = re.sub(r"[^A-Za-z0-9-]", "-", socket.gethostname())[:64] or "host"
+    return f"{host}.{os.getpid()}"
+
+
+def _abandoned(name: str) -> bool:
+    """A temporary entry of this host whose process is gone, or that carries this process's id
+    before this process wrote anything (called at start-up only)."""
+    parts = name.split("~")
+    if len(parts) < 3:
+        return False
+    host, _, pid = parts[1].rpartition(".")
+    if host != _owner().rpartition(".")[0] or not pid.isdigit():
+        return False
+    if int(pid) == os.getpid():
+        return True
+    try:
+        os.kill(int(pid), 0)
+    except ProcessLookupError:
+        return True
+    except PermissionError:  # alive, another user's
+        return False
+    return False
+
 class Store:
     def __init__(self, root):
         self.root = Path(root).absolute()
@@ -68,17 +96,21 @@ class Store:
 
     # ------------------------------------------------------------------ temporary files
     def temp_path(self, prefix: str, suffix: str = "") -> Path:
+        """A fresh name in ``tmp/`` that says which process owns it (:func:`_owner`)."""
         self.tmp.mkdir(parents=True, exist_ok=True)
-        return self.tmp / f"{prefix}-{secrets.token_hex(8)}{suffix}"
+        return self.tmp / f"{prefix}~{_owner()}~{secrets.token_hex(8)}{suffix}"
 
     def clean_tmp(self, older_than: float = 24 * 3600) -> int:
-        """Remove leftovers of processes that died while writing (older than ``older_than`` seconds)."""
+        """Remove leftovers of processes that died while writing, at start-up: everything a process of
+        this host owned that no longer runs (or that had this process's id: an earlier life of a
+        restarted container), and anything older than ``older_than`` seconds (other hosts sharing
+        the store, whose processes cannot be asked)."""
         if not self.tmp.exists():
             return 0
         count, limit = 0, time.time() - older_than
         for entry in self.tmp.iterdir():
             try:
-                if entry.lstat().st_mtime < limit:
+                if _abandoned(entry.name) or entry.lstat().st_mtime < limit:
                     _remove(entry)
                     count += 1
             except FileNotFoundError:

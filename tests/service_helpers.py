@@ -180,3 +180,11 @@ class Server:
 
     def text(self) -> str:
         return self.log.read_text(errors="replace")
+
+
+def local_client(app):
+    """A TestClient that talks to ``app`` as a program on the same machine does: to 127.0.0.1,
+    from 127.0.0.1 (the request guard and /metrics look at both)."""
+    from fastapi.testclient import TestClient
+
+    return TestClient(app, base_url="http://127.0.0.1", client=("127.0.0.1", 50000))

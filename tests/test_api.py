@@ -15,7 +15,6 @@ import zipfile
 
 import numpy as np
 import pytest
-from fastapi.testclient import TestClient
 from sqlalchemy import func, select
 
 from qcore.io import encode_frame
@@ -26,7 +25,7 @@ from service.db import Dataset, Job
 from service.schemas import METHOD_PARAMS, TOP_LEVEL_PARAMS
 from service.settings import Settings
 from service_helpers import (
-    glb_bytes, heavy_sequence, npz_bytes, obj_text, small_sequence, wait_for_job, without_timings, zip_bytes, decompose_locally,
+    glb_bytes, heavy_sequence, local_client, npz_bytes, obj_text, small_sequence, wait_for_job, without_timings, zip_bytes, decompose_locally,
 )
 from worker.pipeline import MeshSequence, sequence_digest
 
@@ -44,7 +43,7 @@ def _settings(tmp, **kw) -> Settings:
 @pytest.fixture(scope="module")
 def app_and_client(tmp_path_factory):
     app = create_app(_settings(tmp_path_factory.mktemp("api")))
-    with TestClient(app, base_url="http://127.0.0.1") as client:
+    with local_client(app) as client:
         yield app, client
 
 
@@ -108,7 +107,7 @@ def test_health_readiness_and_metrics(client, dataset):
 
 def test_readiness_reports_a_broken_store(tmp_path):
     app = create_app(_settings(tmp_path))
-    with TestClient(app, base_url="http://127.0.0.1") as c:
+    with local_client(app) as c:
         store = app.state.services.store
         (store.root / "tmp").rename(store.root / "moved")
         (store.root / "tmp").write_text("not a folder")  # the store can no longer write
@@ -755,7 +754,7 @@ def test_lru_cache_loads_once_under_concurrency_and_evicts():
 @pytest.fixture(scope="module")
 def keyed(tmp_path_factory):
     app = create_app(_settings(tmp_path_factory.mktemp("keys")))
-    with TestClient(app, base_url="http://127.0.0.1") as client:
+    with local_client(app) as client:
         db = app.state.services.db
         keys = {name: create_key(db, name)[1] for name in ("alice", "bob")}
         yield app, client, keys
@@ -806,7 +805,7 @@ def test_tenants_see_only_their_own(keyed, seq):
 
 def test_no_anonymous_access_beyond_loopback(tmp_path):
     app = create_app(_settings(tmp_path, host="0.0.0.0"))
-    with TestClient(app, base_url="http://127.0.0.1") as client:
+    with local_client(app) as client:
         r = client.get("/v1/datasets")
         assert r.status_code == 401 and "API key is required" in r.json()["detail"]
 

@@ -11,14 +11,13 @@ import json
 import time
 
 import pytest
-from fastapi.testclient import TestClient
 from sqlalchemy import func, select
 
 from service.app import create_app
 from service.auth import create_key
 from service.db import Dataset, Job
 from service.settings import Settings
-from service_helpers import npz_bytes, small_sequence
+from service_helpers import local_client, npz_bytes, small_sequence
 
 BASE = "http://127.0.0.1"
 
@@ -26,14 +25,14 @@ BASE = "http://127.0.0.1"
 @pytest.fixture(scope="module")
 def keyless(tmp_path_factory):
     app = create_app(Settings(data_dir=tmp_path_factory.mktemp("keyless"), max_json_bytes=64 * 1024))
-    with TestClient(app, base_url=BASE) as client:
+    with local_client(app) as client:
         yield app, client
 
 
 @pytest.fixture(scope="module")
 def keyed(tmp_path_factory):
     app = create_app(Settings(data_dir=tmp_path_factory.mktemp("keyed"), auth_cache_seconds=0.0))
-    with TestClient(app, base_url=BASE) as client:  # the lifespan creates the tables
+    with local_client(app) as client:  # the lifespan creates the tables
         _, key = create_key(app.state.services.db, "acme")
         yield app, client, {"Authorization": f"Bearer {key}"}
 
@@ -106,7 +105,7 @@ def test_a_loopback_server_answers_only_loopback_hosts(keyless, host, ok):
 
 def test_allowed_hosts_extend_the_loopback_names(tmp_path):
     app = create_app(Settings(data_dir=tmp_path, allowed_hosts="qshape.internal, Other.Example"))
-    with TestClient(app, base_url=BASE) as client:
+    with local_client(app) as client:
         assert client.get("/v1/datasets", headers={"host": "qshape.internal:8000"}).status_code == 200
         assert client.get("/v1/datasets", headers={"host": "other.example"}).status_code == 200
         assert client.get("/v1/datasets", headers={"host": "third.example"}).status_code == 400
@@ -157,3 +156,77 @@ def test_the_format_comes_from_the_content(keyless, filename):
     assert r.status_code == 201, r.text
     assert r.json()["format"] == "npz"
     assert client.delete(f"/v1/datasets/{r.json()['id']}").status_code == 204
+
+
+def test_metrics_are_for_the_operator(tmp_path):
+    """Every tenant's job counts: loopback clients, or the metrics token; anyone else 403."""
+    from fastapi.testclient import TestClient
+
+    token = "m" * 32
+    app = create_app(Settings(data_dir=tmp_path, host="0.0.0.0", metrics_token=token))
+    with TestClient(app, base_url="http://qshape.example", client=("203.0.113.9", 4000)) as remote:
+        r = remote.get("/metrics")
+        assert r.status_code == 403 and "QSHAPE_METRICS_TOKEN" in r.json()["detail"]
+        assert remote.get("/metrics", headers={"Authorization": "Bearer " + "x" * 32}).status_code == 403
+        assert remote.get("/metrics", headers={"Authorization": f"Bearer {token}"}).status_code == 200
+        assert remote.get("/healthz").status_code == 200
+    with local_client(app) as local:
+        assert local.get("/metrics").status_code == 200
+
+
+def test_a_glb_cannot_decode_to_much_more_than_its_size(tmp_path):
+    """50 accessors of 999999 VEC3 without a bufferView: zeros of 600 MB from a 4 kB file."""
+    import struct
+
+    from qcore.io import LimitExceeded, ReadLimits, load_sequence
+
+    n = 999_999
+    gltf = {"asset": {"version": "2.0"}, "buffers": [], "bufferViews": [],
+            "accessors": [{"componentType": 5126, "type": "VEC3", "count": n}] * 51,
+            "meshes": [{"primitives": [{"attributes": {"POSITION": 0}, "targets": [{"POSITION": i} for i in range(1, 51)]}]}]}
+    text = json.dumps(gltf).encode()
+    text += b" " * (-len(text) % 4)
+    path = tmp_path / "bomb.glb"
+    path.write_bytes(b"glTF" + struct.pack("<II", 2, 12 + 8 + len(text)) + struct.pack("<I", len(text)) + b"JSON" + text)
+    with pytest.raises(LimitExceeded, match="decoded size over file size"):
+        load_sequence(path, ReadLimits(max_total_vertices=10**9, max_vertices=10**7))
+
+
+def test_leftovers_of_dead_processes_are_removed_at_start(tmp_path):
+    """A killed API leaves partial uploads and staging folders in tmp/: its next start removes what
+    processes of this host that no longer run left, and leaves a live process's work alone."""
+    import os
+    import subprocess
+    import sys
+
+    from service.store import Store, _owner
+
+    store = Store(tmp_path / "store")
+    store.ensure()
+    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
+    host = _owner().rpartition(".")[0]
+    gone = store.tmp / f"upload~{host}.{int(dead.stdout)}~abcd"
+    gone.mkdir()
+    (gone / "part.npz").write_bytes(b"x" * 1000)
+    mine = store.tmp / f"upload~{host}.{os.getpid()}~ef01"  # this id at start-up: an earlier life
+    mine.mkdir()
+    live = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(30)"])
+    try:
+        running = store.tmp / f"job-x~{host}.{live.pid}~2345"
+        running.mkdir()
+        other_host = store.tmp / "upload~elsewhere.1~6789"
+        other_host.mkdir()
+        assert store.clean_tmp() == 2
+        assert not gone.exists() and not mine.exists() and running.exists() and other_host.exists()
+    finally:
+        live.kill()
+        live.wait()
+    assert store.temp_path("upload").name.startswith(f"upload~{_owner()}~")
+
+
+def test_coordinates_that_would_overflow_the_files_fail_the_fit():
+    from qcore.pca import PCA
+
+    v, f = small_sequence(0)
+    with pytest.raises(ValueError, match="scale the input"):
+        PCA(n_components=2).fit(v * 1e35, f)

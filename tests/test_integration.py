@@ -28,7 +28,7 @@ from fastapi.testclient import TestClient
 from service.app import create_app
 from service.settings import Settings
 from service_helpers import (
-    REPO, clean_env, decompose_locally, heavy_sequence, npz_bytes, small_sequence, wait_for_job, without_timings,
+    REPO, clean_env, decompose_locally, heavy_sequence, local_client, npz_bytes, small_sequence, wait_for_job, without_timings,
 )
 
 LEASE = 2.0
@@ -90,7 +90,7 @@ class Stack:
 
     def client(self, **overrides) -> TestClient:
         settings = self.settings.model_copy(update=overrides) if overrides else self.settings
-        return TestClient(create_app(settings), base_url="http://127.0.0.1")
+        return local_client(create_app(settings))
 
 
 @pytest.fixture(scope="module", params=["sqlite", "postgresql"])

@@ -43,13 +43,12 @@ def test_a_sparse_fit_after_the_warmup_compiles_nothing():
 
 
 def test_readiness_waits_for_the_kernels(tmp_path, monkeypatch):
-    from fastapi.testclient import TestClient
-
     from service.app import create_app
     from service.settings import Settings
+    from service_helpers import local_client
 
     app = create_app(Settings(data_dir=tmp_path))
-    with TestClient(app, base_url="http://127.0.0.1") as client:
+    with local_client(app) as client:
         assert client.get("/readyz").json()["checks"]["worker"] == "ok"
         monkeypatch.setattr(warmup._done, "is_set", lambda: False)
         r = client.get("/readyz")

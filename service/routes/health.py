@@ -3,8 +3,9 @@
 from __future__ import annotations
 
 import asyncio
+import hmac
 
-from fastapi import APIRouter, Depends
+from fastapi import APIRouter, Depends, Request
 from fastapi.responses import JSONResponse, Response
 from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
 from starlette.concurrency import run_in_threadpool
@@ -12,7 +13,9 @@ from starlette.concurrency import run_in_threadpool
 import qcore
 
 from ..deps import Services, services
-from ..schemas import Health, Readiness
+from ..errors import ApiError
+from ..schemas import ErrorResponse, Health, Readiness
+from ..settings import is_loopback
 
 router = APIRouter(tags=["health"])
 
@@ -67,7 +70,15 @@ async def readyz(svc: Services = Depends(services)):
     return JSONResponse(body.model_dump(), status_code=200 if ready else 503)
 
 
-@router.get("/metrics", response_class=Response, summary="Prometheus metrics",
-            responses={200: {"content": {CONTENT_TYPE_LATEST: {}}, "description": "text exposition format"}})
-def metrics(svc: Services = Depends(services)):
+@router.get("/metrics", response_class=Response, summary="Prometheus metrics (loopback clients, or the metrics token)",
+            responses={200: {"content": {CONTENT_TYPE_LATEST: {}}, "description": "text exposition format"},
+                       403: {"model": ErrorResponse, "description": "neither a loopback client nor the metrics token"}})
+def metrics(request: Request, svc: Services = Depends(services)):
+    """Every tenant's job counts: for the operator only, a client on this machine or one holding
+    ``QSHAPE_METRICS_TOKEN`` (``Authorization: Bearer <token>``)."""
+    token = svc.settings.metrics_token
+    given = request.headers.get("authorization", "").partition(" ")[2].strip()
+    client = request.client.host if request.client else ""
+    if not (is_loopback(client) or (token and hmac.compare_digest(given.encode(), token.encode()))):
+        raise ApiError(403, "metrics: only loopback clients, or 'Authorization: Bearer <QSHAPE_METRICS_TOKEN>'")
     return Response(generate_latest(svc.metrics.registry), media_type=CONTENT_TYPE_LATEST)
