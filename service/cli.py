@@ -257,12 +257,11 @@ def _settings(args, **extra):
 
 
 def _serve(args) -> int:
-    import uvicorn
-
     from service import logs
     from service.app import create_app
     from service.auth import any_active_keys
     from service.db import Database
+    from service.server import serve
 
     settings = _settings(args, host=args.host, port=args.port)
     logs.configure(settings.log_level, settings.log_format)
@@ -280,8 +279,7 @@ def _serve(args) -> int:
     if not has_keys:
         print("qshape: no API keys configured: serving without authentication, on loopback only. "
               "Create keys with `qshape keys create --tenant NAME`.", file=sys.stderr)
-    uvicorn.run(create_app(settings), host=settings.host, port=settings.port, log_config=None, access_log=False,
-                timeout_graceful_shutdown=20)
+    serve(create_app(settings), settings)
     return 0
 
 

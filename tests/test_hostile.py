@@ -230,3 +230,73 @@ def test_coordinates_that_would_overflow_the_files_fail_the_fit():
     v, f = small_sequence(0)
     with pytest.raises(ValueError, match="scale the input"):
         PCA(n_components=2).fit(v * 1e35, f)
+
+
+# ------------------------------------------------------------------ protocol level, against `qshape serve`
+
+
+@pytest.fixture(scope="module")
+def served(tmp_path_factory):
+    from service_helpers import Server, clean_env
+
+    server = Server(tmp_path_factory.mktemp("served") / "data",
+                    env=clean_env(QSHAPE_HEADER_TIMEOUT="1.5", QSHAPE_MAX_HEADER_BYTES="65536")).wait()
+    yield server
+    server.stop()
+
+
+def _raw(port: int, data: bytes, timeout: float = 10.0) -> bytes:
+    """Send ``data`` on a new connection and read until the server closes it (or ``timeout``)."""
+    import socket
+
+    with socket.create_connection(("127.0.0.1", port), timeout=timeout) as sock:
+        sock.sendall(data)
+        chunks = []
+        while True:
+            try:
+                chunk = sock.recv(65536)
+            except (TimeoutError, ConnectionResetError):
+                break
+            if not chunk:
+                break
+            chunks.append(chunk)
+        return b"".join(chunks)
+
+
+def test_oversized_headers_are_refused_and_the_server_stays_responsive(served):
+    t0 = time.perf_counter()
+    answer = _raw(served.port, b"GET /healthz HTTP/1.1\r\nHost: 127.0.0.1\r\nX-Big: " + b"a" * (1 << 20) + b"\r\n\r\n")
+    assert answer.startswith(b"HTTP/1.1 400") or answer == b"", answer[:200]
+    assert time.perf_counter() - t0 < 5
+    many = b"".join(b"X-%d: 1\r\n" % i for i in range(20000))
+    answer = _raw(served.port, b"GET /healthz HTTP/1.1\r\nHost: 127.0.0.1\r\n" + many + b"\r\n")
+    assert not answer.startswith(b"HTTP/1.1 200"), answer[:200]
+    assert served.get("/healthz").status_code == 200
+
+
+def test_slow_headers_are_cut_off(served):
+    """One byte at a time never completes the request: the connection closes at the deadline,
+    and meanwhile the server answers others."""
+    import socket
+
+    with socket.create_connection(("127.0.0.1", served.port), timeout=10) as sock:
+        sock.sendall(b"GET /healthz HTTP/1.1\r\n")
+        t0 = time.perf_counter()
+        closed = False
+        while time.perf_counter() - t0 < 8:
+            try:
+                sock.sendall(b"X")
+                sock.settimeout(0.3)
+                if sock.recv(1024) == b"":
+                    closed = True
+                    break
+            except (TimeoutError, socket.timeout):
+                continue
+            except (BrokenPipeError, ConnectionResetError):
+                closed = True
+                break
+        assert closed and 1.0 < time.perf_counter() - t0 < 4.0
+    t0 = time.perf_counter()
+    assert served.get("/healthz").status_code == 200 and time.perf_counter() - t0 < 1.0
+    # a whole request on the same kind of connection is answered as usual
+    assert _raw(served.port, b"GET /healthz HTTP/1.1\r\nHost: 127.0.0.1\r\nConnection: close\r\n\r\n").startswith(b"HTTP/1.1 200")
