@@ -139,8 +139,15 @@ def load_npy(data: bytes, field: str) -> np.ndarray:
         raise CodecError(field, f"not a readable .npy file ({exc})", type_="invalid_npy") from None
 
 
-def check_decode_size(space: ShapeSpace, n_frames: int, limits) -> None:
-    """413 when decoding ``n_frames`` frames would pass the read limits (frames, frames x vertices)."""
+def check_decode_size(space: ShapeSpace, n_frames: int, limits, max_bytes: int | None = None) -> None:
+    """413 when decoding ``n_frames`` frames would pass the read limits (frames, frames x vertices)
+    or make more than ``max_bytes`` of float32 frames in one answer (the decode holds them, and
+    their double-precision form, in memory)."""
+    if max_bytes is not None and n_frames * space.n_vertices * 12 > max_bytes:
+        most = max(1, max_bytes // (space.n_vertices * 12))
+        raise CodecError("weights", f"{n_frames} frames of {space.n_vertices} vertices would be "
+                                    f"{n_frames * space.n_vertices * 12} bytes; decode at most {most} frames per request "
+                                    f"(QSHAPE_MAX_DECODE_BYTES={max_bytes})", 413, "limit_exceeded")
     if n_frames > limits.max_frames:
         raise CodecError("weights", f"{n_frames} frames exceed the limit max_frames={limits.max_frames}", 413, "limit_exceeded")
     total = n_frames * space.n_vertices

@@ -9,7 +9,9 @@ In this order, each answering with the one error shape of :mod:`service.errors`:
    own is refused with 403, so a page on another site cannot submit forms to it.
 3. **Authentication** of every ``/v1/`` request, before its body is read
    (:func:`service.deps.resolve_principal`, the one rule; the route's dependency reuses its
-   answer): an unauthenticated client cannot make the server read or parse anything.
+   answer): an unauthenticated client cannot make the server read or parse anything.  A client
+   address with more than ``auth_failures_per_minute`` failed authentications in the last
+   minute gets 429 with ``Retry-After`` instead, without its key being looked up.
 4. **Body size**: a request body other than a multipart upload (whose route streams and bounds
    it by ``max_upload_bytes``) is read here up to ``max_json_bytes``, 413 beyond, whether the
    ``Content-Length`` says so up front or the stream shows it, and handed to the route from
@@ -19,7 +21,9 @@ In this order, each answering with the one error shape of :mod:`service.errors`:
 
 from __future__ import annotations
 
+import collections
 import json
+import time
 from urllib.parse import urlsplit
 
 from .errors import ApiError, field
@@ -46,9 +50,40 @@ def _host_name(host: str) -> str:
     return host.rsplit(":", 1)[0] if host.count(":") == 1 else host
 
 
+class _FailureWindow:
+    """Failed authentications per client address over the last minute (a bounded table)."""
+
+    WINDOW = 60.0
+    MAX_CLIENTS = 10_000
+
+    def __init__(self):
+        self._times: dict[str, collections.deque] = {}
+
+    def _recent(self, client: str, now: float) -> collections.deque:
+        times = self._times.get(client)
+        if times is None:
+            if len(self._times) >= self.MAX_CLIENTS:
+                self._times.clear()  # under a flood of addresses, forget rather than grow
+            times = self._times[client] = collections.deque()
+        while times and times[0] <= now - self.WINDOW:
+            times.popleft()
+        return times
+
+    def retry_after(self, client: str, limit: int) -> int:
+        """Seconds until ``client`` may try again, 0 if it is under ``limit``."""
+        now = time.monotonic()
+        times = self._recent(client, now)
+        return 0 if len(times) < limit else max(1, int(times[0] + self.WINDOW - now) + 1)
+
+    def add(self, client: str) -> None:
+        now = time.monotonic()
+        self._recent(client, now).append(now)
+
+
 class RequestGuard:
     def __init__(self, app, services):
         self.app, self.svc = app, services
+        self.failures = _FailureWindow()
 
     async def __call__(self, scope, receive, send):
         if scope["type"] != "http":
@@ -73,9 +108,17 @@ class RequestGuard:
         if scope.get("path", "").startswith("/v1/"):
             from .deps import resolve_principal
 
+            client = (scope.get("client") or ("", 0))[0]
+            wait = self.failures.retry_after(client, settings.auth_failures_per_minute)
+            if wait:
+                return await _answer(send, 429, f"authorization: too many failed authentications from this address; "
+                                                f"retry in {wait} s", [field("authorization", "rate limited")],
+                                     {"Retry-After": str(wait)})
             try:
                 principal = await resolve_principal(self.svc, headers.get("authorization"))
             except ApiError as exc:
+                if exc.status == 401:
+                    self.failures.add(client)
                 return await _answer(send, exc.status, exc.detail, exc.errors, exc.headers)
             scope.setdefault("state", {})["principal"] = principal
         if scope.get("method") in UNSAFE_METHODS and \

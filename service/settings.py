@@ -73,6 +73,8 @@ class Settings(BaseModel):
     upload_concurrency: int = Field(2, ge=1, description="uploads read and validated at once (each holds its arrays in memory)")
     max_json_bytes: int = Field(256 * 1024, ge=1024, description="largest request body other than a multipart upload (413 beyond)")
     allowed_hosts: tuple[str, ...] = Field((), description="Host names a loopback-bound server answers besides loopback ones")
+    auth_failures_per_minute: int = Field(30, ge=1, description="failed authentications per client address and minute (429 beyond)")
+    max_decode_bytes: int = Field(256 * MiB, ge=1, description="float32 frames one decode request may produce (413 beyond)")
     max_header_bytes: int = Field(64 * 1024, ge=4096, description="request line and headers of one request (400 beyond)")
     header_timeout: float = Field(10.0, gt=0, description="seconds a connection has to send a request's line and headers")
     max_connections: int = Field(200, ge=1, description="connections served at once (503 beyond)")
@@ -180,6 +182,8 @@ ENV_VARS: dict[str, str] = {
     "QSHAPE_ALLOWED_HOSTS": "allowed_hosts",
     "QSHAPE_METRICS_TOKEN": "metrics_token",
     "QSHAPE_MAX_HEADER_BYTES": "max_header_bytes",
+    "QSHAPE_MAX_DECODE_BYTES": "max_decode_bytes",
+    "QSHAPE_AUTH_FAILURES_PER_MINUTE": "auth_failures_per_minute",
     "QSHAPE_HEADER_TIMEOUT": "header_timeout",
     "QSHAPE_MAX_CONNECTIONS": "max_connections",
     "QSHAPE_LEASE_SECONDS": "lease_seconds",

@@ -24,7 +24,8 @@ BASE = "http://127.0.0.1"
 
 @pytest.fixture(scope="module")
 def keyless(tmp_path_factory):
-    app = create_app(Settings(data_dir=tmp_path_factory.mktemp("keyless"), max_json_bytes=64 * 1024))
+    app = create_app(Settings(data_dir=tmp_path_factory.mktemp("keyless"), max_json_bytes=64 * 1024,
+                              max_decode_bytes=100 * 30 * 12))  # 100 frames of the 30-vertex test mesh
     with local_client(app) as client:
         yield app, client
 
@@ -156,6 +157,32 @@ def test_the_format_comes_from_the_content(keyless, filename):
     assert r.status_code == 201, r.text
     assert r.json()["format"] == "npz"
     assert client.delete(f"/v1/datasets/{r.json()['id']}").status_code == 204
+
+
+def test_a_decode_answer_is_bounded(keyless):
+    """Small weights, huge answer: (10000, K, 4) weights would decode to 10000 frames; at most
+    max_decode_bytes of frames per request."""
+    import io
+
+    import numpy as np
+
+    from service_helpers import wait_for_job
+
+    _, client = keyless
+    ds = client.post("/v1/datasets", files={"file": ("s.npz", npz_bytes(*small_sequence(0)))}).json()
+    job = wait_for_job(client.get, client.post("/v1/jobs", json={"dataset_id": ds["id"], "method": "qpca",
+                                                                 "n_components": 4}).json()["id"])
+    assert job["state"] == "succeeded", job
+
+    def decode(frames):
+        buf = io.BytesIO()
+        np.save(buf, np.zeros((frames, 4, 4), np.float32))
+        return client.post(f"/v1/jobs/{job['id']}/decode", files={"weights": ("w.npy", buf.getvalue())})
+
+    assert decode(100).status_code == 200
+    r = decode(10000)
+    assert r.status_code == 413 and "decode at most 100 frames" in r.json()["detail"], r.text
+    _healthy(client)
 
 
 def test_metrics_are_for_the_operator(tmp_path):
@@ -300,3 +327,47 @@ def test_slow_headers_are_cut_off(served):
     assert served.get("/healthz").status_code == 200 and time.perf_counter() - t0 < 1.0
     # a whole request on the same kind of connection is answered as usual
     assert _raw(served.port, b"GET /healthz HTTP/1.1\r\nHost: 127.0.0.1\r\nConnection: close\r\n\r\n").startswith(b"HTTP/1.1 200")
+
+
+def test_failed_authentications_are_rate_limited(tmp_path):
+    """500 bad keys in a burst: after auth_failures_per_minute of them, 429 with Retry-After;
+    another address and a good key are not affected."""
+    from fastapi.testclient import TestClient
+
+    app = create_app(Settings(data_dir=tmp_path, auth_cache_seconds=0.0, auth_failures_per_minute=10))
+    with local_client(app) as client:
+        _, key = create_key(app.state.services.db, "acme")
+        codes = [client.get("/v1/jobs", headers={"Authorization": f"Bearer qsk_wrong{i}"}).status_code for i in range(40)]
+        assert codes[:10] == [401] * 10 and set(codes[10:]) == {429}
+        r = client.get("/v1/jobs", headers={"Authorization": "Bearer qsk_wrong"})
+        assert r.status_code == 429 and 1 <= int(r.headers["retry-after"]) <= 61
+        with TestClient(app, base_url=BASE, client=("127.0.0.2", 5000)) as other:
+            assert other.get("/v1/jobs", headers={"Authorization": f"Bearer {key}"}).status_code == 200
+            assert other.get("/v1/jobs", headers={"Authorization": "Bearer qsk_wrong"}).status_code == 401
+
+
+def test_a_job_whose_claim_meets_a_database_outage_is_retried(tmp_path, monkeypatch):
+    """The database refuses the claim twice (an outage): the message is not dropped, the job
+    starts as soon as the database answers (backoff 1 s, 2 s), and runs once."""
+    from sqlalchemy.exc import OperationalError
+
+    from service import lifecycle
+    from service_helpers import wait_for_job
+
+    real, calls = lifecycle.claim, {"n": 0}
+
+    def flaky(*args, **kwargs):
+        calls["n"] += 1
+        if calls["n"] <= 2:
+            raise OperationalError("SELECT", {}, Exception("connection refused"))
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(lifecycle, "claim", flaky)
+    app = create_app(Settings(data_dir=tmp_path, progress_interval=0.0))
+    with local_client(app) as client:
+        ds = client.post("/v1/datasets", files={"file": ("s.npz", npz_bytes(*small_sequence(0)))}).json()
+        t0 = time.perf_counter()
+        job = client.post("/v1/jobs", json={"dataset_id": ds["id"], "method": "pca", "n_components": 2}).json()
+        done = wait_for_job(client.get, job["id"], timeout=30)
+        assert done["state"] == "succeeded" and done["attempts"] == 1, done
+        assert calls["n"] == 3 and 2.5 < time.perf_counter() - t0 < 20

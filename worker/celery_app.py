@@ -15,15 +15,23 @@ from __future__ import annotations
 
 import os
 import socket
+import time
 
 from celery import Celery, bootsteps
+from celery.exceptions import Reject
 from celery.signals import setup_logging
+from sqlalchemy.exc import InterfaceError, OperationalError
 
 from service.settings import Settings
 
 from .tasks import TASK_NAME, Runtime
 
-__all__ = ["make_celery", "worker_name"]
+__all__ = ["make_celery", "worker_name", "RETRY_MAX_SECONDS"]
+
+#: the longest wait between two tries of a job whose database was unreachable
+RETRY_MAX_SECONDS = 30
+
+_outage = {"failures": 0}  # consecutive database failures of this worker process
 
 
 @setup_logging.connect(weak=False)
@@ -93,7 +101,18 @@ def make_celery(settings: Settings) -> Celery:
 
     @app.task(name=TASK_NAME, bind=True, acks_late=True, reject_on_worker_lost=True, shared=False)
     def run_job(self, job_id: str) -> str:
-        return runtime.execute(job_id, worker=worker_name(self.request.hostname))
+        try:
+            result = runtime.execute(job_id, worker=worker_name(self.request.hostname))
+        except (OperationalError, InterfaceError) as exc:
+            # the database is unreachable (an outage, a restart): the job must not be lost with this
+            # message.  Wait (1, 2, 4 ... 30 s over consecutive failures; nothing else could run
+            # meanwhile) and put the message back in the queue, to be claimed again; the claim's
+            # compare-and-set keeps a redelivery harmless
+            _outage["failures"] += 1
+            time.sleep(min(RETRY_MAX_SECONDS, 2 ** (_outage["failures"] - 1)))
+            raise Reject(exc, requeue=True) from None
+        _outage["failures"] = 0
+        return result
 
     app.steps["worker"].add(Reaper)
     return app

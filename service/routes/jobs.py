@@ -339,7 +339,7 @@ async def decode(job_id: JobId, request: Request,
         weights = codec.load_npy(parts["weights"], "weights")
         centroids = codec.load_npy(parts["centroids"], "centroids") if "centroids" in parts else None
         if weights.ndim >= 1:
-            codec.check_decode_size(space, int(weights.shape[0]), limits)
+            codec.check_decode_size(space, int(weights.shape[0]), limits, svc.settings.max_decode_bytes)
         return codec.frames_file_bytes(space, weights, centroids, fmt, fps=fps, scratch=svc.store.tmp)
 
     try:
