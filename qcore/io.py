@@ -298,6 +298,8 @@ def parse_frame(data: bytes, fmt: str, where: str) -> tuple[np.ndarray, np.ndarr
     vertices = np.asarray(mesh.vertices)
     if n_obj is not None and len(vertices) != n_obj:
         raise MeshSequenceError(f"{where}: malformed vertex lines (parsed {len(vertices)} vertices from {n_obj} 'v' lines)")
+    if fmt == "ply":
+        _check_ply_counts(mesh, where)
     if fmt == "ply" and _ply_is_float32(mesh):
         vertices = vertices.astype(np.float32)  # exact: the values were float32 in the file
     return vertices, np.asarray(mesh.faces, dtype=np.int64)
@@ -328,6 +330,16 @@ def _single_mesh(loaded, fmt: str, where: str):
     if not isinstance(loaded, trimesh.Trimesh):
         raise MeshSequenceError(f"{where}: holds a {type(loaded).__name__}, not a triangle mesh")
     return loaded
+
+
+def _check_ply_counts(mesh, where: str) -> None:
+    """Every element holds as many entries as its header declares (a header that promises 10^9
+    faces and a body with one is a broken file, not a small mesh)."""
+    for name, element in (mesh.metadata.get("_ply_raw") or {}).items():
+        declared, data = element.get("length"), element.get("data")
+        found = len(data) if hasattr(data, "__len__") else None
+        if declared is not None and found is not None and int(declared) != found:
+            raise MeshSequenceError(f"{where}: the header declares {declared} {name} entries, the file holds {found}")
 
 
 def _ply_is_float32(mesh) -> bool:

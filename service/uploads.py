@@ -82,6 +82,17 @@ class _PartHeaders:
         self.headers: dict[bytes, bytes] = {}
         self._hname, self._hvalue = b"", b""
         self.part = None
+        self.ended = False
+
+    def on_end(self):
+        """The closing boundary was read: the body is whole."""
+        self.ended = True
+
+    def check_ended(self) -> None:
+        """400 for a body cut before its closing boundary (a truncated upload is not stored)."""
+        if not self.ended:
+            raise ApiError(400, "body: the multipart body ends before its closing boundary (truncated?)",
+                           [field("body", "no closing boundary", "truncated")])
 
     def on_part_begin(self):
         self.headers, self.part = {}, None
@@ -186,9 +197,10 @@ def _multipart_errors():
     except _Stop as stop:
         raise stop.error from None
     except FormParserError as exc:
-        raise ApiError(400, f"body: malformed multipart data ({exc})") from None
+        raise ApiError(400, f"body: malformed multipart data ({exc})", [field("body", str(exc), "malformed")]) from None
     except ClientDisconnect:
-        raise ApiError(400, "body: the client disconnected during the upload") from None
+        raise ApiError(400, "body: the client disconnected during the upload",
+                       [field("body", "client disconnected", "disconnected")]) from None
 
 
 async def receive_upload(request: Request, store: Store, limit: int) -> Upload:
@@ -204,7 +216,7 @@ async def receive_upload(request: Request, store: Store, limit: int) -> Upload:
 
     rx = _Receiver(store, limit)
     callbacks = {name: getattr(rx, name) for name in (
-        "on_part_begin", "on_header_field", "on_header_value", "on_header_end", "on_headers_finished", "on_part_data", "on_part_end")}
+        "on_part_begin", "on_header_field", "on_header_value", "on_header_end", "on_headers_finished", "on_part_data", "on_part_end", "on_end")}
     parser = MultipartParser(params[b"boundary"], callbacks)
     try:
         try:
@@ -214,6 +226,7 @@ async def receive_upload(request: Request, store: Store, limit: int) -> Upload:
                     if rx.pending_bytes >= _FLUSH_BYTES:
                         await run_in_threadpool(rx.flush)
                 parser.finalize()
+                rx.check_ended()
                 await run_in_threadpool(rx.flush)
         except OSError as exc:
             log.error("upload: the store could not write", exc_info=True)
@@ -233,12 +246,14 @@ def _describe(exc: BaseException) -> str:
 
 async def read_sequence(upload: Upload, limits, run=None):
     """Read and validate an upload in a thread (``run(fn)``, default the threadpool): 413 for a
-    limit, 422 for anything unreadable."""
-    def read():
-        return load_sequence(upload.path, limits)
+    limit, 422 for anything unreadable (:func:`load_upload`)."""
+    return await (run or run_in_threadpool)(load_upload, upload, limits)
 
+
+def load_upload(upload: Upload, limits):
+    """Read and validate an upload (blocking): 413 for a limit, 422 for anything unreadable."""
     try:
-        return await (run or run_in_threadpool)(read)
+        return load_sequence(upload.path, limits)
     except LimitExceeded as exc:
         raise ApiError(413, f"file: {_describe(exc)}", [field("file", _describe(exc), "limit_exceeded")]) from None
     except MeshSequenceError as exc:
@@ -298,12 +313,13 @@ async def receive_parts(request: Request, allowed: tuple, required: tuple, limit
         raise _too_large(limit, "body")
     rx = _PartsReceiver(allowed, limit)
     callbacks = {name: getattr(rx, name) for name in (
-        "on_part_begin", "on_header_field", "on_header_value", "on_header_end", "on_headers_finished", "on_part_data", "on_part_end")}
+        "on_part_begin", "on_header_field", "on_header_value", "on_header_end", "on_headers_finished", "on_part_data", "on_part_end", "on_end")}
     parser = MultipartParser(params[b"boundary"], callbacks)
     with _multipart_errors():
         async for chunk in request.stream():
             parser.write(chunk)
         parser.finalize()
+    rx.check_ended()
     missing = [name for name in required if name not in rx.parts]
     if missing:
         raise ApiError.fields([field(name, "field required (a multipart part of that name)", "missing") for name in missing])

@@ -371,3 +371,33 @@ def test_a_job_whose_claim_meets_a_database_outage_is_retried(tmp_path, monkeypa
         done = wait_for_job(client.get, job["id"], timeout=30)
         assert done["state"] == "succeeded" and done["attempts"] == 1, done
         assert calls["n"] == 3 and 2.5 < time.perf_counter() - t0 < 20
+
+
+def test_a_ply_must_hold_what_its_header_declares(tmp_path):
+    from qcore.io import MeshSequenceError, load_sequence
+
+    head = (b"ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nproperty float y\nproperty float z\n"
+            b"element face %d\nproperty list uchar int vertex_indices\nend_header\n0 0 0\n1 0 0\n0 1 0\n3 0 1 2\n")
+    (tmp_path / "ok.ply").write_bytes(head % 1)
+    assert load_sequence(tmp_path / "ok.ply").n_faces == 1
+    (tmp_path / "liar.ply").write_bytes(head % 10**9)
+    with pytest.raises(MeshSequenceError, match="declares 1000000000 face entries, the file holds 1"):
+        load_sequence(tmp_path / "liar.ply")
+
+
+@pytest.mark.parametrize("cut", ["no closing boundary", "half a boundary", "no boundary at all"])
+def test_a_truncated_multipart_body_is_not_stored(keyless, cut):
+    app, client = keyless
+    before = _counts(app)
+    data = npz_bytes(*small_sequence(0))
+    body = (b"--XyZ\r\nContent-Disposition: form-data; name=\"file\"; filename=\"s.npz\"\r\n"
+            b"Content-Type: application/octet-stream\r\n\r\n" + data + b"\r\n--XyZ--\r\n")
+    body = {"no closing boundary": body[:-len(b"\r\n--XyZ--\r\n")], "half a boundary": body[:-6],
+            "no boundary at all": data}[cut]
+    r = client.post("/v1/datasets", content=body, headers={"content-type": "multipart/form-data; boundary=XyZ"})
+    assert r.status_code in (400, 422) and r.json()["errors"][0]["field"] in ("body", "file"), r.text
+    assert _counts(app) == before
+    good = (b"--XyZ\r\nContent-Disposition: form-data; name=\"file\"; filename=\"s.npz\"\r\n\r\n" + data + b"\r\n--XyZ--\r\n")
+    r = client.post("/v1/datasets", content=good, headers={"content-type": "multipart/form-data; boundary=XyZ"})
+    assert r.status_code == 201, r.text
+    client.delete(f"/v1/datasets/{r.json()['id']}")

@@ -17,7 +17,7 @@ from ..deps import Services, principal, services
 from ..errors import ApiError
 from ..logs import log_event
 from ..schemas import DatasetList, DatasetOut
-from ..uploads import UPLOAD_OPENAPI, read_sequence, receive_upload
+from ..uploads import UPLOAD_OPENAPI, load_upload, receive_upload
 from .common import DatasetId, Limit, Offset, aware, errors, page
 
 router = APIRouter(prefix="/v1/datasets", tags=["datasets"], responses=errors(401, 422))
@@ -51,21 +51,26 @@ async def create_dataset(request: Request, response: Response, who: Principal = 
     nothing is kept in either case.
     """
     upload = await receive_upload(request, svc.store, svc.settings.max_upload_bytes)
-    try:
-        sequence = await read_sequence(upload, svc.settings.limits(), run=svc.heavy)
-        dataset_id = new_id("ds")
-        digest = await svc.heavy(sequence_digest, sequence)
+    dataset_id = new_id("ds")
+
+    def ingest() -> Dataset:
+        """Read, hash and store the sequence under one admission ticket (``svc.heavy``): its arrays
+        exist only in here, so at most ``upload_concurrency`` uploads hold arrays at once."""
+        sequence = load_upload(upload, svc.settings.limits())
+        digest = sequence_digest(sequence)
         try:
-            path = await svc.heavy(svc.store.put_dataset, dataset_id, sequence)
+            path = svc.store.put_dataset(dataset_id, sequence)
         except OSError as exc:
             log.error("the store could not write dataset %s", dataset_id, exc_info=True)
             raise ApiError(507, f"the store could not write the dataset ({exc.strerror or exc})") from None
-        row = Dataset(
-            id=dataset_id, tenant_id=who.tenant_id, filename=upload.filename, format=await svc.heavy(input_format, upload.path),
+        return Dataset(
+            id=dataset_id, tenant_id=who.tenant_id, filename=upload.filename, format=input_format(upload.path),
             size_bytes=upload.size, sha256=upload.sha256, sequence_sha256=digest, n_frames=int(sequence.n_frames),
             n_vertices=int(sequence.n_vertices), n_faces=int(sequence.n_faces), path=path,
         )
-        del sequence
+
+    try:
+        row = await svc.heavy(ingest)
 
         def insert():
             with svc.db.session() as s:
