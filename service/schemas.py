@@ -129,13 +129,16 @@ MassSample = Annotated[
 class JobCreateBase(Strict):
     dataset_id: str = Field(..., pattern=ID_PATTERN["ds"], description="id of an uploaded dataset")
     n_components: Optional[int] = Field(None, ge=1, le=1_000_000,
-                                        description="number of components K (or give energy, target_error or max_bytes)")
-    energy: Optional[Finite] = Field(None, gt=0, le=1, description="keep the fewest components explaining this variance fraction (4.6)")
+                                        description="number of components K; n_components, energy, target_error and "
+                                                    "max_bytes exclude each other (give at most one; none: the method's default)")
+    energy: Optional[Finite] = Field(None, gt=0, le=1, description="keep the fewest components explaining this variance "
+                                                                     "fraction (4.6); excludes n_components, target_error, max_bytes")
     target_error: Optional[Finite] = Field(
         None, gt=0, description="pca/qpca: choose the smallest K whose held-out E_RMS (training E_RMS without folds) is at most "
                                 "this, in the dataset's units; give one of n_components, energy, target_error and max_bytes")
     max_bytes: Optional[int] = Field(None, ge=1, le=10**12,
-                                     description="pca/qpca: choose the largest K whose basis.compact.glb fits in this many bytes")
+                                     description="pca/qpca: choose the largest K whose basis.compact.glb fits in this many bytes; "
+                                                 "excludes n_components, energy, target_error")
     folds: Optional[int] = Field(None, ge=2, le=1_000_000, description="k-fold cross-validation for the test error curve (2..frames)")
     seed: int = Field(0, ge=0, le=2**63 - 1, description="seed of the fold shuffling and of random initializations")
     mass: MassSample = Field(

@@ -73,6 +73,7 @@ class Settings(BaseModel):
     upload_concurrency: int = Field(2, ge=1, description="uploads read and validated at once (each holds its arrays in memory)")
     max_json_bytes: int = Field(256 * 1024, ge=1024, description="largest request body other than a multipart upload (413 beyond)")
     allowed_hosts: tuple[str, ...] = Field((), description="Host names a loopback-bound server answers besides loopback ones")
+    max_active_jobs: int = Field(50, ge=1, description="jobs one tenant may have queued or running at once (429 beyond)")
     auth_failures_per_minute: int = Field(30, ge=1, description="failed authentications per client address and minute (429 beyond)")
     max_decode_bytes: int = Field(256 * MiB, ge=1, description="float32 frames one decode request may produce (413 beyond)")
     max_header_bytes: int = Field(64 * 1024, ge=4096, description="request line and headers of one request (400 beyond)")
@@ -184,6 +185,7 @@ ENV_VARS: dict[str, str] = {
     "QSHAPE_MAX_HEADER_BYTES": "max_header_bytes",
     "QSHAPE_MAX_DECODE_BYTES": "max_decode_bytes",
     "QSHAPE_AUTH_FAILURES_PER_MINUTE": "auth_failures_per_minute",
+    "QSHAPE_MAX_ACTIVE_JOBS": "max_active_jobs",
     "QSHAPE_HEADER_TIMEOUT": "header_timeout",
     "QSHAPE_MAX_CONNECTIONS": "max_connections",
     "QSHAPE_LEASE_SECONDS": "lease_seconds",

@@ -401,3 +401,28 @@ def test_a_truncated_multipart_body_is_not_stored(keyless, cut):
     r = client.post("/v1/datasets", content=good, headers={"content-type": "multipart/form-data; boundary=XyZ"})
     assert r.status_code == 201, r.text
     client.delete(f"/v1/datasets/{r.json()['id']}")
+
+
+def test_one_tenant_cannot_queue_without_bound(tmp_path):
+    """A burst of one tenant's jobs stops at max_active_jobs (429, Retry-After); another tenant's
+    job is still accepted, and the first tenant may submit again once its jobs end."""
+    from service_helpers import wait_for_job
+
+    app = create_app(Settings(data_dir=tmp_path, max_active_jobs=3, auth_cache_seconds=0.0))
+    with local_client(app) as client:
+        keys = {name: {"Authorization": f"Bearer {create_key(app.state.services.db, name)[1]}"} for name in ("a", "b")}
+        ids = {}
+        for name, headers in keys.items():
+            ids[name] = client.post("/v1/datasets", files={"file": ("s.npz", npz_bytes(*small_sequence(0)))},
+                                    headers=headers).json()["id"]
+        body = {"dataset_id": ids["a"], "method": "qpca", "n_components": 3, "folds": 4}
+        codes = [client.post("/v1/jobs", json=body, headers=keys["a"]) for _ in range(6)]
+        accepted = [r.json()["id"] for r in codes if r.status_code == 202]
+        refused = [r for r in codes if r.status_code == 429]
+        assert len(accepted) >= 3 and refused and all(r.headers["retry-after"] for r in refused)
+        assert "QSHAPE_MAX_ACTIVE_JOBS" in refused[0].json()["detail"]
+        other = client.post("/v1/jobs", json={**body, "dataset_id": ids["b"]}, headers=keys["b"])
+        assert other.status_code == 202
+        for job_id in accepted:
+            wait_for_job(lambda url: client.get(url, headers=keys["a"]), job_id, timeout=120)
+        assert client.post("/v1/jobs", json=body, headers=keys["a"]).status_code == 202

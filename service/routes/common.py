@@ -25,12 +25,15 @@ def _doc(description: str) -> dict:
 
 
 ERRORS = {
+    400: _doc("a malformed request: multipart or JSON body, a Host this server does not answer"),
     401: _doc("missing, unknown or revoked API key"),
+    403: _doc("a cross-origin request that would change something"),
     404: _doc("no such resource for this tenant"),
     409: _doc("the resource is in a state that does not allow this"),
     413: _doc("the input is larger than a limit"),
     415: _doc("the body is not multipart/form-data"),
     422: _doc("a field is invalid; `errors` names it"),
+    429: _doc("too many requests: see `Retry-After`"),
     507: _doc("the artifact store could not write"),
 }
 

@@ -8,7 +8,7 @@ from typing import Annotated, Literal, Optional
 from fastapi import APIRouter, Body, Depends, Query, Request, Response
 from fastapi import Path as FastAPIPath
 from fastapi.responses import FileResponse
-from sqlalchemy import select
+from sqlalchemy import func, select
 from starlette.concurrency import run_in_threadpool
 
 from qcore.methods import SPARSE_METHODS, method_parameters
@@ -31,7 +31,7 @@ from ..uploads import UPLOAD_OPENAPI, multipart_openapi, read_sequence, receive_
 from .common import JobId, Limit, Offset, aware, errors, page
 from .datasets import get_dataset
 
-router = APIRouter(prefix="/v1/jobs", tags=["jobs"], responses=errors(401, 422))
+router = APIRouter(prefix="/v1/jobs", tags=["jobs"], responses=errors(400, 401, 403, 413, 422, 429))
 
 log = logging.getLogger("qshape.api")
 
@@ -117,6 +117,19 @@ def _iteration_problems(params: dict, folds) -> list:
                                         f"a job runs at most {MAX_TOTAL_ITERATIONS} ADMM iterations")]
 
 
+def _check_active_jobs(svc: Services, who: Principal) -> None:
+    """429 when the tenant already has ``max_active_jobs`` jobs queued or running: one tenant's
+    burst cannot fill the queue ahead of everyone else's jobs without bound."""
+    cap = svc.settings.max_active_jobs
+    with svc.db.session() as s:
+        active = s.execute(select(func.count()).select_from(Job).where(
+            Job.tenant_id == who.tenant_id, Job.state.in_(ACTIVE_STATES))).scalar_one()
+    if active >= cap:
+        raise ApiError(429, f"jobs: this tenant has {active} jobs queued or running, the most it may have "
+                            f"(QSHAPE_MAX_ACTIVE_JOBS={cap}); retry when one has ended",
+                       [field("jobs", "too many active jobs", "rate_limited")], headers={"Retry-After": "10"})
+
+
 def _field_of(message: str, body: JobCreateBase) -> str:
     """The request field a qcore parameter error is about (its messages start with or name it)."""
     for name in ("energy", "n_components", "target_error", "max_bytes", *TOP_LEVEL_PARAMS):
@@ -128,14 +141,16 @@ def _field_of(message: str, body: JobCreateBase) -> str:
     return "params"
 
 
-@router.post("", status_code=202, response_model=JobOut, responses=errors(401, 422), summary="Start a decomposition")
+@router.post("", status_code=202, response_model=JobOut, responses=errors(401, 422, 429), summary="Start a decomposition")
 def create_job(response: Response, body: Annotated[JobCreate, Body()], who: Principal = Depends(principal),
                svc: Services = Depends(services)):
-    """Answers 202 with the job and its ``Location``; poll it until ``succeeded``, ``failed`` or ``cancelled``."""
+    """Answers 202 with the job and its ``Location``; poll it until ``succeeded``, ``failed`` or ``cancelled``.
+    A tenant with ``QSHAPE_MAX_ACTIVE_JOBS`` jobs queued or running gets 429 until one ends."""
     dataset = get_dataset(svc, who, body.dataset_id)
     if dataset is None:
         raise ApiError.fields([field("dataset_id", f"no dataset {body.dataset_id}")])
     spec = job_spec(body, dataset, svc)
+    _check_active_jobs(svc, who)
     job = Job(id=new_id("job"), tenant_id=who.tenant_id, dataset_id=dataset.id, method=body.method, spec=spec, state="queued",
               progress_fraction=0.0, progress_stage="queued", attempt=0)
     with svc.db.session() as s:
