@@ -426,3 +426,26 @@ def test_one_tenant_cannot_queue_without_bound(tmp_path):
         for job_id in accepted:
             wait_for_job(lambda url: client.get(url, headers=keys["a"]), job_id, timeout=120)
         assert client.post("/v1/jobs", json=body, headers=keys["a"]).status_code == 202
+
+
+def test_queued_jobs_whose_messages_are_lost_run_within_seconds(tmp_path):
+    """A broker restarted without persistence loses queued messages: with the queue empty, the
+    reaper publishes such jobs again after one lease, not after redispatch_seconds."""
+    from datetime import timedelta
+
+    from service.db import new_id, utcnow
+    from service_helpers import wait_for_job
+
+    app = create_app(Settings(data_dir=tmp_path, lease_seconds=1.0, redispatch_seconds=600.0))
+    with local_client(app) as client:
+        ds = client.post("/v1/datasets", files={"file": ("s.npz", npz_bytes(*small_sequence(0)))}).json()
+        spec = client.post("/v1/jobs", json={"dataset_id": ds["id"], "method": "pca", "n_components": 2}).json()["spec"]
+        lost = Job(id=new_id("job"), tenant_id=app.state.services.local_tenant_id(), dataset_id=ds["id"], method="pca",
+                   spec=spec, state="queued", progress_fraction=0.0, progress_stage="queued", attempt=0,
+                   dispatched_at=utcnow() - timedelta(seconds=30))  # published once; the message is gone
+        with app.state.services.db.session() as s:
+            s.add(lost)
+            s.commit()
+        t0 = time.perf_counter()
+        done = wait_for_job(client.get, lost.id, timeout=30)
+        assert done["state"] == "succeeded" and time.perf_counter() - t0 < 15, done

@@ -228,3 +228,26 @@ def test_tenant_isolation(stack):
         assert c.post(f"/v1/jobs/{job['id']}/cancel", headers=b).status_code == 404
         assert c.get("/v1/jobs", headers=b).json()["items"] == [] and c.get("/v1/datasets", headers=b).json()["items"] == []
         assert [j["id"] for j in c.get("/v1/jobs", headers=a).json()["items"]] == [job["id"]]
+
+
+def test_queued_jobs_survive_a_broker_that_lost_its_messages(stack, redis_url):
+    """Redis restarted without persistence: every broker key of this stack is gone, and with them
+    the queued jobs' messages. The next worker's reaper sees the queue empty and publishes them
+    again within seconds (one lease), not after redispatch_seconds (600 s)."""
+    import redis
+
+    stack.stop_all()  # no worker takes the message before it is lost
+    seq = small_sequence(5)
+    with stack.client() as c:
+        d = c.post("/v1/datasets", files={"file": ("seq.npz", npz_bytes(*seq))}).json()
+        job = c.post("/v1/jobs", json={"dataset_id": d["id"], "method": "pca", "n_components": 3}).json()
+        r = redis.Redis.from_url(redis_url)
+        lost = [key for key in r.scan_iter(match=f"{stack.settings.broker_key_prefix}*")]
+        assert lost  # the message (and the queue's binding) were there
+        for key in lost:
+            r.delete(key)
+        t0 = time.monotonic()
+        stack.start_worker()
+        done = wait_for_job(c.get, job["id"], timeout=60, interval=0.2)
+    assert done["state"] == "succeeded" and time.monotonic() - t0 < 30, done
+    assert len(stack.events("job_redispatched", job["id"])) >= 1

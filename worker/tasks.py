@@ -151,10 +151,30 @@ class Runtime:
         lifecycle.mark_dispatched(self.db, job_id)
         return True
 
+    def queue_is_empty(self) -> bool:
+        """Whether the broker holds no message at all in the job queue: none counted, or no such
+        queue (a Redis restarted without persistence forgets the declaration too); False when it
+        cannot say (unreachable)."""
+        from amqp.exceptions import ChannelError
+
+        try:
+            with self.celery.connection_for_read() as conn:
+                _, count, _ = conn.default_channel.queue_declare(queue=self.settings.queue, passive=True)
+                return int(count) == 0
+        except ChannelError as exc:
+            return str(getattr(exc, "reply_code", "")) == "404"  # NOT_FOUND: no such queue
+        except Exception:
+            return False
+
     def reap_once(self) -> None:
+        """One pass of the reaper (:func:`service.lifecycle.reap`).  A queued job is published again
+        after ``redispatch_seconds``, or after one lease when the broker's queue holds no message
+        at all: then queued jobs have none (a broker restarted without persistence, a purge), and
+        waiting ten minutes would only idle them.  A duplicate message is harmless (the claim)."""
         s = self.settings
         try:
-            for job_id in lifecycle.reap(self.db, s.lease_seconds, s.max_attempts, s.redispatch_seconds):
+            window = s.lease_seconds if self.queue_is_empty() else s.redispatch_seconds
+            for job_id in lifecycle.reap(self.db, s.lease_seconds, s.max_attempts, window):
                 log_event(log, "job_redispatched", job_id=job_id)
                 self.dispatch(job_id)
         except Exception:
