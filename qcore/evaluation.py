@@ -61,13 +61,16 @@ def error_curve(model, vertices, masses="model") -> np.ndarray:
     Uses the model's own projection: orthogonal (4.17/4.19) for PCA and QPCA, least squares
     (5.24-5.28) for the sparse methods.  ``masses``: "model" uses the model's vertex masses when
     it is mass-weighted (else plain E_RMS), None forces plain E_RMS, an (n,) array weights the
-    error explicitly.
+    error explicitly.  For general quaternion frames (frames, n, 4), which QPCA accepts, the error
+    is that of their vector part (x, y, z): a reconstruction returns positions, its real parts
+    dropped (section 4.3).
     """
     v = np.asarray(vertices, dtype=float)
     m = getattr(model, "masses_", None) if isinstance(masses, str) and masses == "model" else masses
     if m is None and hasattr(model, "squared_errors_by_rank"):  # the sparse methods: from K x K matrices
         return np.sqrt(model.squared_errors_by_rank(v) / (v.shape[0] * v.shape[1]))
-    return np.array([e_rms(v, rec, m) for rec in model.reconstructions_by_rank(v)])
+    positions = v[..., -3:]
+    return np.array([e_rms(positions, rec, m) for rec in model.reconstructions_by_rank(v)])
 
 
 def _pad(curve: np.ndarray, length: int) -> np.ndarray:
@@ -94,6 +97,19 @@ def _fixed_masses(estimator, vertices, faces):
     return type(estimator)(**params)
 
 
+def memory_floats(model) -> list[int]:
+    """Numbers stored by the first 1, 2, ..., K components of a fitted ``model``: k n d for a dense
+    basis (pca/qpca, d = 3 or 4 floats per vertex); for a sparse one (the SPLOCS family) only its
+    vertex rows that are not zero, each d values and one vertex index, as its sparse storage
+    (``basis.glb``'s sparse accessors) holds them."""
+    d = model.floats_per_vertex
+    components = getattr(model, "components_", None)
+    if not hasattr(model, "squared_errors_by_rank") or components is None:  # dense
+        return [int(k * model.n_vertices_ * d) for k in range(1, model.n_components_ + 1)]
+    rows = np.any(np.asarray(components) != 0, axis=-1).sum(axis=1)  # nonzero vertex rows per component
+    return np.cumsum(rows * (d + 1)).astype(int).tolist()
+
+
 def _result(train, test, folds, n_frames, seed, floats_per_vertex, n_vertices) -> dict:
     ks = np.arange(1, len(train) + 1)
     return {
@@ -113,7 +129,8 @@ def refit_error_curves(estimator, vertices, faces=None, folds=None, seed=0, mass
     Returns the ``error_curves`` object of ``result.json``: ``components`` [1..K],
     ``train_erms``, ``test_erms`` (None without folds), ``folds``, ``fold_of_frame`` (the fold
     holding each frame out, None without folds), ``memory_floats`` (floats of K dense
-    components).  ``progress(stage, fraction, fold)`` is called before each fit.
+    components; a job replaces it by :func:`memory_floats` of its fitted model, which counts a
+    sparse basis's storage).  ``progress(stage, fraction, fold)`` is called before each fit.
     Every fold of a sparse method subtracts the rest shape of the whole sequence
     (``with_rest_shape_of``): the first frame, or the frame of the given index, even where
     that frame is one of the fold's held-out frames (a model keeps its rest shape, the glTF
@@ -133,7 +150,11 @@ def refit_error_curves(estimator, vertices, faces=None, folds=None, seed=0, mass
         estimator = _fixed_masses(estimator, v, faces)
         for i, (tr, te) in enumerate(splits):
             report("evaluation", i / folds, i)
-            model = clone(estimator).fit(v[tr], faces)
+            try:
+                model = clone(estimator).fit(v[tr], faces)
+            except ValueError as exc:  # say which fold: e.g. one whose only training frame is the rest shape
+                raise ValueError(f"fold {i + 1} of {folds} trains on frames {_frames_text(tr)}: {exc}; "
+                                 f"use fewer folds or more frames") from None
             models.append(model)
             trains.append(error_curve(model, v[tr], masses))
             tests.append(error_curve(model, v[te], masses))
@@ -141,6 +162,12 @@ def refit_error_curves(estimator, vertices, faces=None, folds=None, seed=0, mass
         train = np.mean([_pad(c, k) for c in trains], axis=0)
         test = np.mean([_pad(c, k) for c in tests], axis=0)
     return _result(train, test, folds, v.shape[0], seed, estimator.floats_per_vertex, v.shape[1])
+
+
+def _frames_text(indices) -> str:
+    """Frame indices for a message: all of a few, the first ones of many."""
+    indices = [int(i) for i in indices]
+    return ", ".join(map(str, indices)) if len(indices) <= 6 else ", ".join(map(str, indices[:5])) + ", ..."
 
 
 def supports_gram_curves(estimator, vertices) -> bool:

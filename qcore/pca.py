@@ -203,7 +203,10 @@ class _ShapePCA:
             lam, V = self._eig(Gamma, max_rank if mode == "energy" else value)
 
         lam, k, rank = self._kept(lam, total, mode, value, f)
-        offsets = n * float(np.sum(c**2)) + (f * float(np.sum(mean**2)) if mean is not None else 0.0)
+        # the squared size of what centring removed, in the units of ``total`` (mass-weighted when it is:
+        # Σ_t Σ_v m_v |c_t|² and f Σ_v m_v |mean_v|²), so that the test below does not depend on the scale
+        m = np.ones(n) if masses is None else np.asarray(masses, dtype=float)
+        offsets = float(m.sum()) * float(np.sum(c**2)) + (f * float(m @ np.sum(mean**2, axis=-1)) if mean is not None else 0.0)
         if rank == 0 or total <= 100 * np.finfo(float).eps * (total + offsets):
             raise ValueError("the centred frames do not vary (zero up to rounding): there is nothing to decompose")
         if rank < k:

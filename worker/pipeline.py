@@ -21,7 +21,7 @@ from typing import Callable, Optional
 import numpy as np
 
 import qcore
-from qcore.evaluation import error_curve, error_curves, kfold_splits, supports_gram_curves
+from qcore.evaluation import error_curve, error_curves, kfold_splits, memory_floats, supports_gram_curves
 from qcore.atomic import write_bytes_atomic
 from qcore.io import MeshSequence
 from qcore.methods import QUATERNION_METHODS, SPARSE_METHODS, make_estimator
@@ -243,7 +243,7 @@ def _decompose(sequence: MeshSequence, spec: DecompositionSpec, out_dir, progres
             "test_erms": None,
             "folds": None,
             "fold_of_frame": None,
-            "memory_floats": (ks * model.floats_per_vertex * v.shape[1]).tolist(),
+            "memory_floats": None,
         }
     else:
         with warnings.catch_warnings():
@@ -251,6 +251,8 @@ def _decompose(sequence: MeshSequence, spec: DecompositionSpec, out_dir, progres
                 warnings.filterwarnings("ignore", message="the data have numerical rank", category=RuntimeWarning)
             curves = error_curves(cv_estimator, v, faces, folds=spec.folds, seed=spec.seed, model=model,
                                   progress=lambda stage, fraction, fold=None: report(stage, 0.5 + 0.35 * fraction, fold))
+    # what the shipped model's first 1..K components store (a sparse basis: its nonzero rows)
+    curves["memory_floats"] = _pad_to(memory_floats(model), len(curves["components"]))[:len(curves["components"])]
     timings["evaluation_seconds"] = time.perf_counter() - t0
 
     report("rate_distortion", 0.85, None)
