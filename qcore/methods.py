@@ -29,7 +29,7 @@ SPARSE_METHODS = frozenset(m for m in METHODS if "splocs" in m)
 
 _PCA_PARAMS = ("solver", "mass", "center", "subtract_mean")
 _SPARSE_PARAMS = ("sparsity", "d_min", "d_max", "rho", "n_iter", "n_admm_iter", "rest_shape", "init",
-                  "random_state", "scale_to_box", "normalize")
+                  "random_state", "scale_to_box", "normalize", "nonnegative_weights")
 
 
 def method_parameters(method: str) -> tuple:

@@ -126,6 +126,7 @@ class _SparseComponents:
         random_state=None,
         scale_to_box=True,
         normalize=True,
+        nonnegative_weights=False,
     ):
         self.n_components = n_components
         self.sparsity = sparsity
@@ -141,9 +142,10 @@ class _SparseComponents:
         self.random_state = random_state
         self.scale_to_box = scale_to_box
         self.normalize = normalize
+        self.nonnegative_weights = nonnegative_weights
 
     _PARAMS = ("n_components", "sparsity", "laplacian", "support_maps", "d_min", "d_max", "rho", "n_iter",
-               "n_admm_iter", "rest_shape", "init", "random_state", "scale_to_box", "normalize")
+               "n_admm_iter", "rest_shape", "init", "random_state", "scale_to_box", "normalize", "nonnegative_weights")
 
     def get_params(self) -> dict:
         return {k: getattr(self, k) for k in self._PARAMS}
@@ -182,9 +184,12 @@ class _SparseComponents:
                                  f"arithmetic stays finite), got {lap!r}")
         if self.init not in INITS:
             raise ValueError(f"init must be one of {INITS}, got {self.init!r}")
-        for name in ("support_maps", "scale_to_box", "normalize"):
+        for name in ("support_maps", "scale_to_box", "normalize", "nonnegative_weights"):
             if not isinstance(getattr(self, name), (bool, np.bool_)):
                 raise ValueError(f"{name} must be true or false, got {getattr(self, name)!r}")
+        if self.nonnegative_weights and self.floats_per_vertex == 4:
+            raise ValueError("nonnegative_weights applies to real weights (splocs and its variants); a quaternion "
+                             "weight has no sign")
         rs = self.random_state
         if not (rs is None or isinstance(rs, np.random.Generator) or (isinstance(rs, numbers.Integral) and not isinstance(rs, bool) and rs >= 0)):
             raise ValueError(f"random_state must be None, a non-negative integer or a numpy Generator, got {rs!r}")
@@ -352,15 +357,21 @@ class _SparseComponents:
                 W[k : k + 1] = W[k : k + 1] * 0.0
                 continue
             w = (P[k : k + 1] - G[k : k + 1] @ W + W[k : k + 1] * gkk) / gkk
+            if self.nonnegative_weights:  # the projection onto w >= 0 of the row's least-squares step
+                w = np.maximum(w, 0.0)
             peak = float(A.modulus(w).max())
             W[k : k + 1] = w / peak if peak > 0 else w
         return W, (G, P)
 
     def _final_weights(self, Y, U):
         """Least-squares weights (5.26) for the final components, each row scaled to max|w_k| = 1
-        (5.2) with the scale moved into its component, so U W is the best fit U allows."""
+        (5.2) with the scale moved into its component, so U W is the best fit U allows (with
+        ``nonnegative_weights``, the best with W >= 0: non-negative least squares per frame)."""
         A = self._algebra
-        W = A.pinvh(A.gram(U)) @ A.gram(U, Y)
+        if self.nonnegative_weights:
+            W = _nonnegative_least_squares(A.gram(U), A.gram(U, Y))
+        else:
+            W = A.pinvh(A.gram(U)) @ A.gram(U, Y)
         peak = A.modulus(W).max(axis=1)
         peak[peak <= 0] = 1.0
         return A.scale_columns(U, peak), W * (1.0 / peak)[:, None]
@@ -677,6 +688,11 @@ class SPLOCS(_SparseComponents):
         Algorithm 3, or entries uniform in [-1, 1] (seeded by ``random_state``).
     scale_to_box, normalize : bool
         The preprocessing of section 5.6 (box scaling; division by the standard deviation).
+    nonnegative_weights : bool
+        Keep every weight >= 0 (the reference implementation's convention, and what animators
+        expect of blend shapes): each weight update projects onto w >= 0 and the final weights
+        are non-negative least squares.  The thesis's (5.2) allows signed weights (the default).
+        Real methods only.
 
     Attributes
     ----------
@@ -695,6 +711,21 @@ class SPLOCS(_SparseComponents):
         The final sparsity strengths: Λ of (5.5) with support maps, else λ everywhere.
     scale_, offset_, std_ : the preprocessing (box scale, box centre, standard deviation).
     """
+
+
+def _nonnegative_least_squares(G: np.ndarray, P: np.ndarray) -> np.ndarray:
+    """``argmin_{W >= 0} ||Y - Uᵀ W||²`` column by column from ``G = U Uᵀ`` (K x K) and ``P = U Y``
+    (K x f), without the data: with ``G + εI = L Lᵀ``, each column solves ``min ||Lᵀ w - L⁻¹ p||``
+    (scipy's NNLS); ε = 1e-12 tr(G)/K keeps a collinear pair of components from stalling it."""
+    import scipy.linalg
+    import scipy.optimize
+
+    K = G.shape[0]
+    eps = 1e-12 * max(float(np.trace(G)) / max(K, 1), np.finfo(float).tiny)
+    L = scipy.linalg.cholesky(G + eps * np.eye(K), lower=True)
+    B = scipy.linalg.solve_triangular(L, P, lower=True)
+    return np.column_stack([scipy.optimize.nnls(L.T, B[:, t])[0] for t in range(P.shape[1])]) if P.shape[1] else \
+        np.zeros((K, 0))
 
 
 class QSPLOCS(_SparseComponents):

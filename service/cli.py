@@ -71,7 +71,7 @@ _rest_shape_value = _word_or(int, ("first", "mean"), "--rest-shape takes 'first'
 
 
 _SPARSE_FLAGS = ("sparsity", "laplacian", "d_min", "d_max", "rho", "n_iter", "n_admm_iter", "rest_shape", "init", "scale_to_box",
-                 "normalize")
+                 "normalize", "nonnegative_weights")
 _FLAG_NAMES = {"n_iter": "--iterations", "n_admm_iter": "--admm-iterations", "scale_to_box": "--no-scale-to-box",
                "normalize": "--no-normalize"}
 
@@ -105,6 +105,8 @@ def _method_options(p) -> None:
     sp.add_argument("--rest-shape", type=_rest_shape_value, dest="rest_shape", help="'first', 'mean' or a frame index")
     sp.add_argument("--init", choices=["greedy", "random"], help="initialization (5.3.1)")
     sp.add_argument("--no-scale-to-box", action="store_false", dest="scale_to_box", default=None, help="do not scale into the unit box")
+    sp.add_argument("--nonnegative-weights", action="store_true", dest="nonnegative_weights", default=None,
+                    help="keep every weight >= 0 (the SPLOCS reference's convention; real methods)")
     sp.add_argument("--no-normalize", action="store_false", dest="normalize", default=None, help="do not normalize the displacements")
 
 

@@ -85,6 +85,9 @@ class SparseParams(Strict):
     random_state: Optional[StrictInt] = Field(None, description="seed of random choices (default: the request's seed)")
     scale_to_box: bool = Field(_default(SPLOCS, "scale_to_box"), description="scale the frames into the unit box first (7.1)")
     normalize: bool = Field(_default(SPLOCS, "normalize"), description="divide the displacements by their standard deviation")
+    nonnegative_weights: bool = Field(_default(SPLOCS, "nonnegative_weights"),
+                                      description="keep every weight >= 0 (the SPLOCS reference's convention; the "
+                                                  "thesis's (5.2) allows signed weights); real methods only")
 
 
 class SparseLaplacianParams(SparseParams):

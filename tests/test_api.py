@@ -392,6 +392,8 @@ BAD_JOBS = [
     ({"method": "qpca", "colour": "red"}, "colour", "unknown field"),
     ({"method": "qpca", "dataset_id": "ds_" + "0" * 24}, "dataset_id", "no dataset ds_000"),
     ({"method": "qpca", "dataset_id": "ds_missing"}, "dataset_id", "should match pattern"),
+    ({"method": "splocs", "params": {"nonnegative_weights": "yes"}}, "params.nonnegative_weights", "boolean"),
+    ({"method": "qsplocs", "params": {"nonnegative_weights": True}}, "params.nonnegative_weights", "no sign"),
     ({"method": "qpca", "dataset_id": "ds_a\u0000b"}, "dataset_id", "should match pattern"),
     ({"method": "qpca", "dataset_id": None}, "dataset_id", ""),
     # values of the wrong JSON type are errors, not converted

@@ -56,3 +56,48 @@ def test_memory_of_a_sparse_basis_counts_what_its_storage_holds(method):
     assert memory_floats(model)[-1] < 4 * 400 * d  # sparse: less than the dense basis
     dense = PCA(n_components=4).fit(V)
     assert memory_floats(dense) == [k * 400 * 3 for k in range(1, 5)]
+
+
+@pytest.mark.parametrize("method", ["splocs", "splocs_combined"])
+def test_nonnegative_weights_reproduce_the_reference_convention(method):
+    """With nonnegative_weights every weight is >= 0 (each update projected, the final step NNLS),
+    each component's peak weight is 1, and the fit stays close to the signed one."""
+    V, F = articulated_tube_with_n_vertices(400, 12, seed=2)
+    signed = make_estimator(method, 4, {"n_iter": 4}).fit(V, F)
+    model = make_estimator(method, 4, {"n_iter": 4, "nonnegative_weights": True}).fit(V, F)
+    assert model.weights_.min() >= 0 and (signed.weights_ < 0).any()
+    np.testing.assert_allclose(np.abs(model.weights_).max(axis=0)[np.abs(model.weights_).max(axis=0) > 0], 1.0)
+    errors = [error_curve(m, V)[-1] for m in (signed, model)]
+    assert errors[1] <= 3 * errors[0] + 1e-9
+
+
+def test_nonnegative_least_squares_is_optimal():
+    """The final step against scipy's NNLS on the data itself."""
+    import scipy.optimize
+
+    from qcore.splocs import _nonnegative_least_squares
+
+    rng = np.random.default_rng(3)
+    U = rng.standard_normal((5, 60))
+    Y = rng.standard_normal((60, 7))
+    W = _nonnegative_least_squares(U @ U.T, U @ Y)
+    for t in range(7):
+        np.testing.assert_allclose(W[:, t], scipy.optimize.nnls(U.T, Y[:, t])[0], atol=1e-8)
+
+
+def test_nonnegative_weights_are_for_real_methods_and_booleans():
+    V, F = articulated_tube_with_n_vertices(200, 6, seed=0)
+    with pytest.raises(ValueError, match="quaternion weight has no sign"):
+        make_estimator("qsplocs", 2, {"nonnegative_weights": True}).fit(V, F)
+    with pytest.raises(ValueError, match="nonnegative_weights must be true or false"):
+        make_estimator("splocs", 2, {"nonnegative_weights": "yes"}).fit(V, F)
+
+
+def test_cli_nonnegative_weights(tmp_path):
+    from service.cli import main as cli
+
+    V, F = articulated_tube_with_n_vertices(200, 8, seed=4)
+    np.savez(tmp_path / "s.npz", vertices=V, faces=F)
+    assert cli(["decompose", str(tmp_path / "s.npz"), "--method", "splocs", "-k", "3", "--iterations", "2",
+                "--nonnegative-weights", "--out", str(tmp_path / "o")]) == 0
+    assert np.load(tmp_path / "o" / "weights.npy").min() >= 0
