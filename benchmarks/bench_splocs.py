@@ -1,8 +1,10 @@
 """SPLOCS and its relatives on horse-gallop with K = 50 (thesis Tables 7.1-7.3).
 
-The configuration of the public reference implementation of SPLOCS: λ = 2, d_min = 0.1,
-d_max = 0.7, ρ = 10, 10 outer and 10 ADMM iterations, rest shape the first frame, frames scaled
-into the [-0.5, 0.5] box and normalized by their standard deviation.  All six methods run
+The configuration of the public reference implementation of SPLOCS: its λ = 2 and ρ = 10, which
+are λ = 4 and ρ = 20 in qshape's convention (the reference halves the data term, see
+``SPLOCS``'s ``sparsity``), d_min = 0.1, d_max = 0.7, 10 outer and 10 ADMM iterations, rest shape
+the first frame, frames scaled into the [-0.5, 0.5] box and normalized by their standard
+deviation.  All six methods run
 interleaved, best of ``--repeats``, so machine noise hits them alike, after one short untimed
 fit of each (:func:`warm_up`, so no timing includes numba's compilation).  Prints each wall
 time and final objective, QSPLOCS / SPLOCS (target <= 2) and every Laplacian or combined
@@ -44,7 +46,8 @@ from qcore.methods import make_estimator  # noqa: E402
 from qcore.metrics import e_rms  # noqa: E402
 
 DATASETS = Path(os.environ.get("QSHAPE_DATASETS", Path(__file__).resolve().parents[2] / "shared" / "datasets"))
-CONFIG = dict(sparsity=2.0, d_min=0.1, d_max=0.7, rho=10.0, n_iter=10, n_admm_iter=10, rest_shape="first")
+# the reference's λ = 2, ρ = 10 in qshape's convention (no ½ on the data term): λ = 4, ρ = 20
+CONFIG = dict(sparsity=4.0, d_min=0.1, d_max=0.7, rho=20.0, n_iter=10, n_admm_iter=10, rest_shape="first")
 NAMES = ["splocs", "qsplocs", "splocs_lap", "qsplocs_lap", "splocs_combined", "qsplocs_combined"]
 
 

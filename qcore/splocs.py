@@ -670,7 +670,11 @@ class SPLOCS(_SparseComponents):
     n_components : int
         Number K of components.
     sparsity : float
-        λ of (5.4) (plain and combined) or λ2 of (5.12) (with ``support_maps=False``).
+        λ of (5.4) (plain and combined) or λ2 of (5.12) (with ``support_maps=False``), for the
+        objective ``||X - W C||² + λ Σ_k Σ_i Λ_ik ||c_k,i||`` as the thesis writes it (no ½ on the
+        data term; the U-step solves with ``2 W Wᵀ + ρ I``).  The public SPLOCS reference
+        minimizes ``½ ||X - W C||² + λ Σ Λ ||c||`` (it solves with ``Wᵀ W + ρ I``), so its λ = 2,
+        ρ = 10 are λ = 4, ρ = 20 here; both shrink by λΛ/ρ.
     laplacian : None, "auto" or float
         λ1 of the cotangent Laplacian term (5.12); "auto" is n / 250 (section 7.1).
     support_maps : bool

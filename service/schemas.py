@@ -71,7 +71,8 @@ class SparseParams(Strict):
     """Parameters of ``splocs`` and ``qsplocs`` (qcore.SPLOCS / qcore.QSPLOCS, thesis chapter 5)."""
 
     sparsity: Finite = Field(_default(SPLOCS, "sparsity"), ge=0, le=MAX_STRENGTH,
-                             description="λ of (5.4)/(5.7); λ2 of (5.12)/(5.20) with a Laplacian")
+                             description="λ of (5.4)/(5.7); λ2 of (5.12)/(5.20) with a Laplacian; for ||X - W C||² "
+                                         "without ½, so twice the SPLOCS reference's λ (which halves the data term)")
     d_min: Finite = Field(_default(SPLOCS, "d_min"), ge=0, description="support maps (5.5): geodesic distance below which a vertex is free")
     d_max: Finite = Field(_default(SPLOCS, "d_max"), gt=0, description="support maps (5.5): distance beyond which the full penalty applies")
     rho: Finite = Field(_default(SPLOCS, "rho"), ge=RHO_RANGE[0], le=RHO_RANGE[1], description="ADMM penalty parameter")
