@@ -21,6 +21,7 @@ In this order, each answering with the one error shape of :mod:`service.errors`:
 
 from __future__ import annotations
 
+import asyncio
 import collections
 import json
 import time
@@ -142,7 +143,12 @@ class RequestGuard:
             return None
         chunks, size, more = [], 0, True
         while more:
-            message = await receive()
+            try:
+                message = await asyncio.wait_for(receive(), self.svc.settings.body_timeout)
+            except asyncio.TimeoutError:
+                await _answer(send, 408, f"body: nothing received for {self.svc.settings.body_timeout:g} s "
+                                         "(QSHAPE_BODY_TIMEOUT)", [field("body", "timed out")])
+                return None
             if message["type"] == "http.disconnect":
                 return None
             chunk = message.get("body", b"")

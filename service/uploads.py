@@ -10,8 +10,8 @@ temporary file is removed: nothing is kept.
 
 from __future__ import annotations
 
+import asyncio
 import contextlib
-
 import hashlib
 import logging
 import re
@@ -69,6 +69,22 @@ def _safe_filename(raw: str) -> str:
     name = raw.replace("\\", "/").rsplit("/", 1)[-1].strip()
     name = re.sub(r"[^A-Za-z0-9._ -]", "_", name)[:200]
     return "" if name.strip(". ") == "" else name
+
+
+async def body_chunks(request: Request):
+    """The body's chunks, each within ``body_timeout`` seconds of the previous one (408 when a client
+    stops sending: a stalled upload must not hold its connection and its temporary file)."""
+    timeout = request.app.state.services.settings.body_timeout
+    stream = request.stream().__aiter__()
+    while True:
+        try:
+            chunk = await asyncio.wait_for(stream.__anext__(), timeout)
+        except StopAsyncIteration:
+            return
+        except asyncio.TimeoutError:
+            raise ApiError(408, f"body: nothing received for {timeout:g} s (QSHAPE_BODY_TIMEOUT)",
+                           [field("body", "timed out", "timeout")]) from None
+        yield chunk
 
 
 def _too_large(limit: int, name: str = "file") -> ApiError:
@@ -221,7 +237,7 @@ async def receive_upload(request: Request, store: Store, limit: int) -> Upload:
     try:
         try:
             with _multipart_errors():
-                async for chunk in request.stream():
+                async for chunk in body_chunks(request):
                     parser.write(chunk)
                     if rx.pending_bytes >= _FLUSH_BYTES:
                         await run_in_threadpool(rx.flush)
@@ -316,7 +332,7 @@ async def receive_parts(request: Request, allowed: tuple, required: tuple, limit
         "on_part_begin", "on_header_field", "on_header_value", "on_header_end", "on_headers_finished", "on_part_data", "on_part_end", "on_end")}
     parser = MultipartParser(params[b"boundary"], callbacks)
     with _multipart_errors():
-        async for chunk in request.stream():
+        async for chunk in body_chunks(request):
             parser.write(chunk)
         parser.finalize()
     rx.check_ended()

@@ -267,7 +267,8 @@ def served(tmp_path_factory):
     from service_helpers import Server, clean_env
 
     server = Server(tmp_path_factory.mktemp("served") / "data",
-                    env=clean_env(QSHAPE_HEADER_TIMEOUT="1.5", QSHAPE_MAX_HEADER_BYTES="65536")).wait()
+                    env=clean_env(QSHAPE_HEADER_TIMEOUT="1.5", QSHAPE_MAX_HEADER_BYTES="65536",
+                                  QSHAPE_BODY_TIMEOUT="1.5")).wait()
     yield server
     server.stop()
 
@@ -299,6 +300,27 @@ def test_oversized_headers_are_refused_and_the_server_stays_responsive(served):
     answer = _raw(served.port, b"GET /healthz HTTP/1.1\r\nHost: 127.0.0.1\r\n" + many + b"\r\n")
     assert not answer.startswith(b"HTTP/1.1 200"), answer[:200]
     assert served.get("/healthz").status_code == 200
+
+
+@pytest.mark.parametrize("kind", ["json", "multipart"])
+def test_a_stalled_body_is_answered_408(served, kind):
+    """Headers complete, then the body stops: 408 after QSHAPE_BODY_TIMEOUT, nothing kept."""
+    import socket
+
+    if kind == "json":
+        head = b"POST /v1/jobs HTTP/1.1\r\nHost: 127.0.0.1\r\nContent-Type: application/json\r\nContent-Length: 1000\r\n\r\n"
+        start = b'{"dataset_id": '
+    else:
+        head = (b"POST /v1/datasets HTTP/1.1\r\nHost: 127.0.0.1\r\nContent-Type: multipart/form-data; boundary=XyZ\r\n"
+                b"Content-Length: 100000\r\n\r\n")
+        start = b'--XyZ\r\nContent-Disposition: form-data; name="file"; filename="s.npz"\r\n\r\nPK'
+    with socket.create_connection(("127.0.0.1", served.port), timeout=10) as sock:
+        t0 = time.perf_counter()
+        sock.sendall(head + start)
+        answer = sock.recv(65536)
+        assert answer.startswith(b"HTTP/1.1 408"), answer[:300]
+        assert 1.0 < time.perf_counter() - t0 < 5.0
+    assert served.get("/v1/datasets").json()["items"] == []
 
 
 def test_slow_headers_are_cut_off(served):

@@ -29,6 +29,7 @@ ERRORS = {
     401: _doc("missing, unknown or revoked API key"),
     403: _doc("a cross-origin request that would change something"),
     404: _doc("no such resource for this tenant"),
+    408: _doc("the body paused longer than QSHAPE_BODY_TIMEOUT"),
     409: _doc("the resource is in a state that does not allow this"),
     413: _doc("the input is larger than a limit"),
     415: _doc("the body is not multipart/form-data"),

@@ -20,7 +20,7 @@ from ..schemas import DatasetList, DatasetOut
 from ..uploads import UPLOAD_OPENAPI, load_upload, receive_upload
 from .common import DatasetId, Limit, Offset, aware, errors, page
 
-router = APIRouter(prefix="/v1/datasets", tags=["datasets"], responses=errors(400, 401, 403, 422, 429))
+router = APIRouter(prefix="/v1/datasets", tags=["datasets"], responses=errors(400, 401, 403, 408, 422, 429))
 
 log = logging.getLogger("qshape.api")
 

@@ -31,7 +31,7 @@ from ..uploads import UPLOAD_OPENAPI, multipart_openapi, read_sequence, receive_
 from .common import JobId, Limit, Offset, aware, errors, page
 from .datasets import get_dataset
 
-router = APIRouter(prefix="/v1/jobs", tags=["jobs"], responses=errors(400, 401, 403, 413, 422, 429))
+router = APIRouter(prefix="/v1/jobs", tags=["jobs"], responses=errors(400, 401, 403, 408, 413, 422, 429))
 
 log = logging.getLogger("qshape.api")
 
