@@ -156,6 +156,16 @@ async def resolve_principal(svc: Services, authorization: Optional[str]) -> Prin
     return found
 
 
+def known_principal(svc: Services, authorization: Optional[str]) -> Optional[Principal]:
+    """The principal of a bearer key this process has recently found valid (its cache only, no
+    database): what the failed-authentication limit lets through."""
+    scheme, _, token = (authorization or "").strip().partition(" ")
+    if scheme.lower() != "bearer" or not token.strip():
+        return None
+    hit = svc._auth_cache.get(("key", hashlib.sha256(token.strip().encode()).digest()))
+    return hit[1] if hit is not None and hit[0] > time.monotonic() else None
+
+
 async def principal(
     request: Request,
     credentials: Optional[HTTPAuthorizationCredentials] = Depends(_bearer),

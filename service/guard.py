@@ -11,11 +11,16 @@ In this order, each answering with the one error shape of :mod:`service.errors`:
    (:func:`service.deps.resolve_principal`, the one rule; the route's dependency reuses its
    answer): an unauthenticated client cannot make the server read or parse anything.  A client
    address with more than ``auth_failures_per_minute`` failed authentications in the last
-   minute gets 429 with ``Retry-After`` instead, without its key being looked up.
-4. **Body size**: a request body other than a multipart upload (whose route streams and bounds
-   it by ``max_upload_bytes``) is read here up to ``max_json_bytes``, 413 beyond, whether the
-   ``Content-Length`` says so up front or the stream shows it, and handed to the route from
-   memory.  JSON bodies are therefore small, and parsing them takes no noticeable time on the
+   minute gets 429 with ``Retry-After`` instead, without its key being looked up (a key this
+   process already knows to be valid passes: one noisy client behind a shared address does not
+   lock out the others).
+
+Every early answer closes the connection, so a client refused mid-body cannot keep it open by
+trickling the rest.
+4. **Body size**: a request body, except on the routes that stream their own uploads (by path:
+   ``POST /v1/datasets``, a job's ``encode`` and ``decode``), is read here up to
+   ``max_json_bytes``, 413 beyond, whether the ``Content-Length`` says so up front or the stream
+   shows it, and handed to the route from memory; a pause longer than ``body_timeout`` is 408.  JSON bodies are therefore small, and parsing them takes no noticeable time on the
    event loop.
 """
 
@@ -24,11 +29,12 @@ from __future__ import annotations
 import asyncio
 import collections
 import json
+import re
 import time
 from urllib.parse import urlsplit
 
 from .errors import ApiError, field
-from .settings import is_loopback
+from .settings import host_name, is_loopback
 
 __all__ = ["RequestGuard", "UNSAFE_METHODS"]
 
@@ -37,18 +43,26 @@ UNSAFE_METHODS = frozenset({"POST", "PUT", "PATCH", "DELETE"})
 
 async def _answer(send, status: int, detail: str, errors=None, headers=None) -> None:
     body = json.dumps({"detail": detail, "errors": errors or []}).encode()
-    raw = [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode())]
+    # the client may still be sending the body it was refused: close the connection after the answer
+    # rather than drain that body (a trickle would otherwise hold the connection with no timer)
+    raw = [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode()),
+           (b"connection", b"close")]
     raw += [(k.lower().encode("latin-1"), v.encode("latin-1")) for k, v in (headers or {}).items()]
     await send({"type": "http.response.start", "status": status, "headers": raw})
     await send({"type": "http.response.body", "body": body})
 
 
-def _host_name(host: str) -> str:
-    """The name in a ``Host`` value: without the port, IPv6 brackets kept off."""
-    host = host.strip().lower()
-    if host.startswith("["):
-        return host[1:host.find("]")] if "]" in host else host
-    return host.rsplit(":", 1)[0] if host.count(":") == 1 else host
+#: the routes that stream their own (multipart) bodies within their own limits; every other body
+#: is read here within max_json_bytes, whatever its Content-Type says
+_STREAMING = re.compile(r"^/v1/datasets$|^/v1/jobs/job_[0-9a-f]{24}/(encode|decode)$")
+
+
+def _netloc(origin: str) -> str | None:
+    """The host and port of an ``Origin`` value, lower case; None when it is not a URL."""
+    try:
+        return urlsplit(origin).netloc.lower()
+    except ValueError:
+        return None
 
 
 class _FailureWindow:
@@ -94,24 +108,28 @@ class RequestGuard:
         for key, value in scope.get("headers") or []:
             headers.setdefault(key.decode("latin-1").lower(), value.decode("latin-1"))
         host = headers.get("host", "")
-        if settings.loopback_only and not (is_loopback(_host_name(host)) or _host_name(host) in settings.allowed_hosts):
+        path = scope.get("path", "")
+        root = scope.get("root_path", "")
+        if root and path.startswith(root):
+            path = path[len(root):]
+        if settings.loopback_only and not (is_loopback(host_name(host)) or host_name(host) in settings.allowed_hosts):
             return await _answer(send, 400, f"host: {host[:100]!r} is not this server's loopback address; a server "
                                             "bound to loopback answers only requests for 127.0.0.1, localhost or "
                                             "QSHAPE_ALLOWED_HOSTS", [field("host", "not a loopback host")])
         origin = headers.get("origin")
         if scope.get("method") in UNSAFE_METHODS and origin is not None and origin != "null" and \
-                urlsplit(origin).netloc.lower() != host.strip().lower():
+                _netloc(origin) != host.strip().lower():
             return await _answer(send, 403, f"origin: cross-origin {scope['method']} from {origin[:100]!r} is refused",
                                  [field("origin", "cross-origin request")])
         if origin == "null" and scope.get("method") in UNSAFE_METHODS:
             return await _answer(send, 403, "origin: requests from an opaque origin are refused",
                                  [field("origin", "opaque origin")])
-        if scope.get("path", "").startswith("/v1/"):
-            from .deps import resolve_principal
+        if path.startswith("/v1/"):
+            from .deps import known_principal, resolve_principal
 
             client = (scope.get("client") or ("", 0))[0]
             wait = self.failures.retry_after(client, settings.auth_failures_per_minute)
-            if wait:
+            if wait and known_principal(self.svc, headers.get("authorization")) is None:  # a known key passes
                 return await _answer(send, 429, f"authorization: too many failed authentications from this address; "
                                                 f"retry in {wait} s", [field("authorization", "rate limited")],
                                      {"Retry-After": str(wait)})
@@ -122,8 +140,7 @@ class RequestGuard:
                     self.failures.add(client)
                 return await _answer(send, exc.status, exc.detail, exc.errors, exc.headers)
             scope.setdefault("state", {})["principal"] = principal
-        if scope.get("method") in UNSAFE_METHODS and \
-                not headers.get("content-type", "").lower().startswith("multipart/form-data"):
+        if scope.get("method") in UNSAFE_METHODS and not _STREAMING.match(path):
             receive = await self._bounded_body(headers, receive, send)
             if receive is None:
                 return

@@ -47,6 +47,14 @@ def is_loopback(host: str) -> bool:
         return False
 
 
+def host_name(host: str) -> str:
+    """The name in a ``Host`` value, lower case, without its port or IPv6 brackets."""
+    host = host.strip().lower()
+    if host.startswith("["):
+        return host[1:host.find("]")] if "]" in host else host
+    return host.rsplit(":", 1)[0] if host.count(":") == 1 else host
+
+
 class SettingsError(ValueError):
     """A configuration value is invalid; the message names the variable."""
 
@@ -156,7 +164,7 @@ class Settings(BaseModel):
         """``QSHAPE_ALLOWED_HOSTS=a.example,b.example``: names, compared without case or port."""
         if isinstance(value, str):
             value = value.split(",")
-        return tuple(str(v).strip().lower() for v in value if str(v).strip())
+        return tuple(host_name(str(v)) for v in value if str(v).strip())
 
     @field_validator("read_limits")
     @classmethod

@@ -47,20 +47,29 @@ def _fsync_dir(path: Path) -> None:
 
 
 
+def _pid_namespace() -> int:
+    """The inode of this process's pid namespace (0 where the system has none): two containers may
+    share a host name, but a pid means the same process only within one namespace."""
+    try:
+        return os.stat("/proc/self/ns/pid").st_ino
+    except OSError:
+        return 0
+
+
 def _owner() -> str:
-    """``host.pid`` of this process, as temporary names carry it."""
+    """``host.namespace.pid`` of this process, as temporary names carry it."""
     host = re.sub(r"[^A-Za-z0-9-]", "-", socket.gethostname())[:64] or "host"
-    return f"{host}.{os.getpid()}"
+    return f"{host}.{_pid_namespace()}.{os.getpid()}"
 
 
 def _abandoned(name: str) -> bool:
-    """A temporary entry of this host whose process is gone, or that carries this process's id
-    before this process wrote anything (called at start-up only)."""
+    """A temporary entry of a process of this host and pid namespace that is gone, or that
+    carries this process's id before this process wrote anything (called at start-up only)."""
     parts = name.split("~")
     if len(parts) < 3:
         return False
-    host, _, pid = parts[1].rpartition(".")
-    if host != _owner().rpartition(".")[0] or not pid.isdigit():
+    where, _, pid = parts[1].rpartition(".")
+    if where != _owner().rpartition(".")[0] or not pid.isdigit():
         return False
     if int(pid) == os.getpid():
         return True
@@ -100,17 +109,18 @@ class Store:
         self.tmp.mkdir(parents=True, exist_ok=True)
         return self.tmp / f"{prefix}~{_owner()}~{secrets.token_hex(8)}{suffix}"
 
-    def clean_tmp(self, older_than: float = 24 * 3600) -> int:
+    def clean_tmp(self, older_than: float = 24 * 3600, everything: bool = False) -> int:
         """Remove leftovers of processes that died while writing, at start-up: everything a process of
-        this host owned that no longer runs (or that had this process's id: an earlier life of a
-        restarted container), and anything older than ``older_than`` seconds (other hosts sharing
-        the store, whose processes cannot be asked)."""
+        this host and pid namespace owned that no longer runs (or that had this process's id),
+        anything older than ``older_than`` seconds (other hosts and containers sharing the store,
+        whose processes cannot be asked), and with ``everything`` (a process that owns the store
+        alone: the embedded server) all of it."""
         if not self.tmp.exists():
             return 0
         count, limit = 0, time.time() - older_than
         for entry in self.tmp.iterdir():
             try:
-                if _abandoned(entry.name) or entry.lstat().st_mtime < limit:
+                if everything or _abandoned(entry.name) or entry.lstat().st_mtime < limit:
                     _remove(entry)
                     count += 1
             except FileNotFoundError:

@@ -83,7 +83,7 @@ async def body_chunks(request: Request):
             return
         except asyncio.TimeoutError:
             raise ApiError(408, f"body: nothing received for {timeout:g} s (QSHAPE_BODY_TIMEOUT)",
-                           [field("body", "timed out", "timeout")]) from None
+                           [field("body", "timed out", "timeout")], headers={"Connection": "close"}) from None
         yield chunk
 
 

@@ -220,8 +220,9 @@ def test_a_glb_cannot_decode_to_much_more_than_its_size(tmp_path):
 
 
 def test_leftovers_of_dead_processes_are_removed_at_start(tmp_path):
-    """A killed API leaves partial uploads and staging folders in tmp/: its next start removes what
-    processes of this host that no longer run left, and leaves a live process's work alone."""
+    """A killed API or worker leaves partial uploads and staging folders in tmp/: the next start
+    removes what dead processes of its host and pid namespace left, and leaves alone a live
+    process's work and what other hosts or containers (another pid namespace) left."""
     import os
     import subprocess
     import sys
@@ -231,20 +232,24 @@ def test_leftovers_of_dead_processes_are_removed_at_start(tmp_path):
     store = Store(tmp_path / "store")
     store.ensure()
     dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
-    host = _owner().rpartition(".")[0]
-    gone = store.tmp / f"upload~{host}.{int(dead.stdout)}~abcd"
+    where = _owner().rpartition(".")[0]  # host.namespace
+    gone = store.tmp / f"upload~{where}.{int(dead.stdout)}~abcd"
     gone.mkdir()
     (gone / "part.npz").write_bytes(b"x" * 1000)
-    mine = store.tmp / f"upload~{host}.{os.getpid()}~ef01"  # this id at start-up: an earlier life
+    mine = store.tmp / f"upload~{where}.{os.getpid()}~ef01"  # this id at start-up: an earlier life
     mine.mkdir()
     live = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(30)"])
     try:
-        running = store.tmp / f"job-x~{host}.{live.pid}~2345"
+        running = store.tmp / f"job-x~{where}.{live.pid}~2345"
         running.mkdir()
-        other_host = store.tmp / "upload~elsewhere.1~6789"
+        other_host = store.tmp / "upload~elsewhere.1.1~6789"
+        other_container = store.tmp / f"upload~{where.rpartition('.')[0]}.999.1~6789"  # same host, other namespace
         other_host.mkdir()
+        other_container.mkdir()
         assert store.clean_tmp() == 2
-        assert not gone.exists() and not mine.exists() and running.exists() and other_host.exists()
+        assert not gone.exists() and not mine.exists()
+        assert running.exists() and other_host.exists() and other_container.exists()
+        assert store.clean_tmp(everything=True) == 3  # the embedded server owns the store alone
     finally:
         live.kill()
         live.wait()
@@ -471,3 +476,56 @@ def test_queued_jobs_whose_messages_are_lost_run_within_seconds(tmp_path):
         t0 = time.perf_counter()
         done = wait_for_job(client.get, lost.id, timeout=30)
         assert done["state"] == "succeeded" and time.perf_counter() - t0 < 15, done
+
+
+def test_the_body_cap_goes_by_route_not_by_content_type(keyless):
+    """Calling a JSON route's body multipart does not lift the cap; early answers close the connection."""
+    _, client = keyless
+    r = client.post("/v1/jobs", content=b"x" * (1 << 20), headers={"content-type": "multipart/form-data; boundary=x"})
+    assert r.status_code == 413 and r.headers["connection"] == "close"
+
+
+@pytest.mark.parametrize("origin", ["http://[x", "http://%zz", "::::", "http://127.0.0.1:99999999999"])
+def test_malformed_origins_are_refused_not_errors(keyless, origin):
+    _, client = keyless
+    r = client.post("/v1/jobs", json={}, headers={"origin": origin})
+    assert r.status_code == 403, r.text
+
+
+def test_a_known_key_passes_the_failed_authentication_limit(tmp_path):
+    """Behind one address (a proxy, a NAT), a client guessing keys does not lock out a tenant whose
+    key this process already knows to be valid."""
+    app = create_app(Settings(data_dir=tmp_path, auth_cache_seconds=60.0, auth_failures_per_minute=5))
+    with local_client(app) as client:
+        _, key = create_key(app.state.services.db, "acme")
+        good = {"Authorization": f"Bearer {key}"}
+        assert client.get("/v1/jobs", headers=good).status_code == 200
+        assert {client.get("/v1/jobs", headers={"Authorization": f"Bearer qsk_x{i}"}).status_code
+                for i in range(20)} == {401, 429}
+        assert client.get("/v1/jobs", headers=good).status_code == 200
+        assert client.get("/v1/jobs", headers={"Authorization": "Bearer qsk_other"}).status_code == 429
+
+
+def test_a_database_error_mid_job_does_not_fail_the_job(tmp_path, monkeypatch):
+    """The database goes away after the claim (loading the dataset): the job is not marked failed;
+    it runs again once the lease has expired, and succeeds."""
+    from sqlalchemy.exc import OperationalError
+
+    from service_helpers import wait_for_job
+    from worker.tasks import Runtime
+
+    real, calls = Runtime._load, {"n": 0}
+
+    def flaky(self, claim):
+        calls["n"] += 1
+        if calls["n"] == 1:
+            raise OperationalError("SELECT", {}, Exception("server closed the connection unexpectedly"))
+        return real(self, claim)
+
+    monkeypatch.setattr(Runtime, "_load", flaky)
+    app = create_app(Settings(data_dir=tmp_path, lease_seconds=1.0, progress_interval=0.0))
+    with local_client(app) as client:
+        ds = client.post("/v1/datasets", files={"file": ("s.npz", npz_bytes(*small_sequence(0)))}).json()
+        job = client.post("/v1/jobs", json={"dataset_id": ds["id"], "method": "pca", "n_components": 2}).json()
+        done = wait_for_job(client.get, job["id"], timeout=40)
+        assert done["state"] == "succeeded" and done["error"] is None and calls["n"] >= 2, done

@@ -238,9 +238,12 @@ def test_queued_jobs_survive_a_broker_that_lost_its_messages(stack, redis_url):
 
     stack.stop_all()  # no worker takes the message before it is lost
     seq = small_sequence(5)
+    key = subprocess.run([sys.executable, "-m", "service.cli", "keys", "create", "--tenant", "carol"], env=stack.env,
+                         capture_output=True, text=True, check=True, cwd=REPO).stdout.strip()
+    auth = {"Authorization": f"Bearer {key}"}  # keys may exist already (tenant isolation): use one
     with stack.client() as c:
-        d = c.post("/v1/datasets", files={"file": ("seq.npz", npz_bytes(*seq))}).json()
-        job = c.post("/v1/jobs", json={"dataset_id": d["id"], "method": "pca", "n_components": 3}).json()
+        d = c.post("/v1/datasets", files={"file": ("seq.npz", npz_bytes(*seq))}, headers=auth).json()
+        job = c.post("/v1/jobs", json={"dataset_id": d["id"], "method": "pca", "n_components": 3}, headers=auth).json()
         r = redis.Redis.from_url(redis_url)
         lost = [key for key in r.scan_iter(match=f"{stack.settings.broker_key_prefix}*")]
         assert lost  # the message (and the queue's binding) were there
@@ -248,6 +251,6 @@ def test_queued_jobs_survive_a_broker_that_lost_its_messages(stack, redis_url):
             r.delete(key)
         t0 = time.monotonic()
         stack.start_worker()
-        done = wait_for_job(c.get, job["id"], timeout=60, interval=0.2)
+        done = wait_for_job(lambda url: c.get(url, headers=auth), job["id"], timeout=60, interval=0.2)
     assert done["state"] == "succeeded" and time.monotonic() - t0 < 30, done
     assert len(stack.events("job_redispatched", job["id"])) >= 1

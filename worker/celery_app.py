@@ -30,6 +30,8 @@ __all__ = ["make_celery", "worker_name", "RETRY_MAX_SECONDS"]
 
 #: the longest wait between two tries of a job whose database was unreachable
 RETRY_MAX_SECONDS = 30
+#: consecutive database failures after which a worker stops putting messages back (about 10 minutes)
+MAX_REQUEUES = 25
 
 _outage = {"failures": 0}  # consecutive database failures of this worker process
 
@@ -109,6 +111,8 @@ def make_celery(settings: Settings) -> Celery:
             # meanwhile) and put the message back in the queue, to be claimed again; the claim's
             # compare-and-set keeps a redelivery harmless
             _outage["failures"] += 1
+            if _outage["failures"] > MAX_REQUEUES:  # not an outage any more (a broken database?): let it fail;
+                raise                              # the job's record is untouched, the reaper publishes it again
             time.sleep(min(RETRY_MAX_SECONDS, 2 ** (_outage["failures"] - 1)))
             raise Reject(exc, requeue=True) from None
         _outage["failures"] = 0

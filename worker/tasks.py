@@ -18,6 +18,8 @@ import time
 from contextlib import contextmanager
 from typing import Optional
 
+from sqlalchemy.exc import InterfaceError, OperationalError
+
 from qcore.io import load_sequence
 from service import lifecycle
 from service.db import Database, Dataset
@@ -210,6 +212,12 @@ class Runtime:
                     return "requeued"
                 log_event(log, "job_stopped", reason=str(stop))
                 return "stopped"
+            except (OperationalError, InterfaceError):
+                # the database went away mid-job: not the job's fault.  The task puts its message back
+                # (worker.celery_app); the next delivery finds this attempt's lease and skips, and the
+                # reaper publishes the job again once the lease has expired
+                self.store.discard(staging)
+                raise
             except Exception as exc:
                 self.store.discard(staging)
                 message = describe_error(exc)
