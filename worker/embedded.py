@@ -20,6 +20,7 @@ from __future__ import annotations
 import logging
 import socket
 import threading
+import time
 
 from celery.worker import WorkController
 from kombu.transport import TRANSPORT_ALIASES
@@ -86,10 +87,24 @@ class EmbeddedWorker:
     def alive(self) -> bool:
         return self._thread is not None and self._thread.is_alive()
 
+    def _wait_until_consuming(self, timeout: float) -> None:
+        """Until the controller's consumer runs (or the thread ended): Celery's WorkController
+        ignores a stop that arrives while it is still starting its parts, and then consumes forever."""
+        from celery import bootsteps
+
+        deadline = time.monotonic() + timeout
+        while self._thread is not None and self._thread.is_alive() and time.monotonic() < deadline:
+            consumer = getattr(self._controller, "consumer", None)
+            blueprint = getattr(consumer, "blueprint", None)
+            if blueprint is not None and blueprint.state == bootsteps.RUN and getattr(consumer, "task_consumer", None):
+                return
+            time.sleep(0.02)
+
     def stop(self, timeout: float = 15.0) -> None:
         if self._controller is None:
             return
         self.app.qshape_runtime.shutdown.set()
+        self._wait_until_consuming(min(timeout, 5.0))  # a stop before then is lost on Celery's start
         self._controller.stop(in_sighandler=False)
         if self._thread is not None:
             self._thread.join(timeout)
