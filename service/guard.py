@@ -15,6 +15,8 @@ In this order, each answering with the one error shape of :mod:`service.errors`:
    process already knows to be valid passes: one noisy client behind a shared address does not
    lock out the others).
 
+``OPTIONS`` is answered here too: 204 with the methods of every route of the path.
+
 Every early answer closes the connection, so a client refused mid-body cannot keep it open by
 trickling the rest.
 4. **Body size**: a request body, except on the routes that stream their own uploads (by path:
@@ -124,6 +126,8 @@ class RequestGuard:
         if origin == "null" and scope.get("method") in UNSAFE_METHODS:
             return await _answer(send, 403, "origin: requests from an opaque origin are refused",
                                  [field("origin", "opaque origin")])
+        if scope.get("method") == "OPTIONS":
+            return await self._options(scope, send)
         if path.startswith("/v1/"):
             from .deps import known_principal, resolve_principal
 
@@ -145,6 +149,21 @@ class RequestGuard:
             if receive is None:
                 return
         return await self.app(scope, receive, send)
+
+    async def _options(self, scope, send) -> None:
+        """``OPTIONS``: 204 with every method the path's routes take (Starlette would answer 405 with
+        the methods of the first matching route only), 404 for a path no route takes."""
+        from starlette.routing import Match
+
+        routes = getattr(scope.get("app"), "routes", ())
+        methods = {method for method in ("GET", "HEAD", "POST", "PUT", "PATCH", "DELETE")
+                   if any(route.matches({**scope, "method": method})[0] == Match.FULL for route in routes)}
+        if not methods:
+            return await _answer(send, 404, "not found", [field("path", "no such route")])
+        allow = ", ".join(sorted(methods | {"OPTIONS"}))
+        await send({"type": "http.response.start", "status": 204,
+                    "headers": [(b"allow", allow.encode()), (b"content-length", b"0")]})
+        await send({"type": "http.response.body", "body": b""})
 
     async def _bounded_body(self, headers, receive, send):
         """The body read whole (at most ``max_json_bytes``) and a ``receive`` that replays it; None

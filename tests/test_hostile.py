@@ -529,3 +529,15 @@ def test_a_database_error_mid_job_does_not_fail_the_job(tmp_path, monkeypatch):
         job = client.post("/v1/jobs", json={"dataset_id": ds["id"], "method": "pca", "n_components": 2}).json()
         done = wait_for_job(client.get, job["id"], timeout=40)
         assert done["state"] == "succeeded" and done["error"] is None and calls["n"] >= 2, done
+
+
+@pytest.mark.parametrize("path, methods", [("/v1/jobs", {"GET", "POST"}), ("/v1/datasets", {"GET", "POST"}),
+                                           ("/v1/jobs/job_" + "0" * 24, {"GET", "DELETE"}),
+                                           ("/v1/jobs/job_" + "0" * 24 + "/cancel", {"POST"}), ("/healthz", {"GET"})])
+def test_options_lists_every_method_of_the_path(keyless, path, methods):
+    _, client = keyless
+    r = client.options(path)
+    assert r.status_code == 204 and set(r.headers["allow"].split(", ")) == methods | {"OPTIONS"}, r.headers
+    for method in {"GET", "POST", "DELETE", "PUT"} - methods:  # what Allow leaves out is refused
+        assert client.request(method, path).status_code == 405
+    assert client.options("/v1/nothing").status_code == 404
