@@ -132,6 +132,13 @@ _bearer = HTTPBearer(auto_error=False, description="an API key from `qshape keys
 _UNAUTHORIZED = {"WWW-Authenticate": "Bearer"}
 
 
+def bearer_token(authorization: Optional[str]) -> Optional[str]:
+    """The token of an ``Authorization: Bearer <token>`` value (at most 200 characters), else None."""
+    scheme, _, token = (authorization or "").strip().partition(" ")
+    token = token.strip()
+    return token if scheme.lower() == "bearer" and token and len(token) <= 200 else None
+
+
 async def resolve_principal(svc: Services, authorization: Optional[str]) -> Principal:
     """The tenant of a request from its ``Authorization`` header: its bearer key, or ``local`` on
     a keyless loopback server; :class:`ApiError` 401 otherwise.  The one rule, applied by
@@ -140,15 +147,14 @@ async def resolve_principal(svc: Services, authorization: Optional[str]) -> Prin
     Answers are remembered for ``QSHAPE_AUTH_CACHE_SECONDS`` (a revoked key stops working, and a
     first key starts being required, within that time).
     """
-    scheme, _, token = (authorization or "").strip().partition(" ")
     if not authorization:
         if svc.settings.loopback_only:
             local = await svc.cached("anonymous", lambda: None if any_active_keys(svc.db) else svc.local_tenant_id())
             if local is not None:
                 return Principal(local, LOCAL_TENANT, None)
         raise ApiError(401, "authorization: an API key is required ('Authorization: Bearer <key>')", headers=_UNAUTHORIZED)
-    token = token.strip()
-    if scheme.lower() != "bearer" or not token or len(token) > 200:
+    token = bearer_token(authorization)
+    if token is None:
         raise ApiError(401, "authorization: use 'Authorization: Bearer <API key>'", headers=_UNAUTHORIZED)
     found = await svc.cached(("key", hashlib.sha256(token.encode()).digest()), lambda: authenticate(svc.db, token))
     if found is None:
@@ -159,10 +165,10 @@ async def resolve_principal(svc: Services, authorization: Optional[str]) -> Prin
 def known_principal(svc: Services, authorization: Optional[str]) -> Optional[Principal]:
     """The principal of a bearer key this process has recently found valid (its cache only, no
     database): what the failed-authentication limit lets through."""
-    scheme, _, token = (authorization or "").strip().partition(" ")
-    if scheme.lower() != "bearer" or not token.strip():
+    token = bearer_token(authorization)
+    if token is None:
         return None
-    hit = svc._auth_cache.get(("key", hashlib.sha256(token.strip().encode()).digest()))
+    hit = svc._auth_cache.get(("key", hashlib.sha256(token.encode()).digest()))
     return hit[1] if hit is not None and hit[0] > time.monotonic() else None
 
 

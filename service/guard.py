@@ -14,16 +14,17 @@ In this order, each answering with the one error shape of :mod:`service.errors`:
    minute gets 429 with ``Retry-After`` instead, without its key being looked up (a key this
    process already knows to be valid passes: one noisy client behind a shared address does not
    lock out the others).
-
-``OPTIONS`` is answered here too: 204 with the methods of every route of the path.
-
-Every early answer closes the connection, so a client refused mid-body cannot keep it open by
-trickling the rest.
 4. **Body size**: a request body, except on the routes that stream their own uploads (by path:
    ``POST /v1/datasets``, a job's ``encode`` and ``decode``), is read here up to
    ``max_json_bytes``, 413 beyond, whether the ``Content-Length`` says so up front or the stream
-   shows it, and handed to the route from memory; a pause longer than ``body_timeout`` is 408.  JSON bodies are therefore small, and parsing them takes no noticeable time on the
-   event loop.
+   shows it, and handed to the route from memory; a pause longer than ``body_timeout`` is 408.
+   JSON bodies are therefore small, and parsing them takes no noticeable time on the event loop.
+
+``OPTIONS`` is answered here too (before authentication: it reveals only what the OpenAPI
+document says): 204 with the methods of every route of the path.
+
+Every early answer closes the connection, so a client refused mid-body cannot keep it open by
+trickling the rest.
 """
 
 from __future__ import annotations
@@ -171,11 +172,12 @@ class RequestGuard:
         cap = self.svc.settings.max_json_bytes
         too_large = (f"body: larger than {cap} bytes (QSHAPE_MAX_JSON_BYTES); uploads go in a multipart form "
                      "to POST /v1/datasets")
-        declared = headers.get("content-length")
-        if declared is not None and (not declared.strip().isdigit() or int(declared) > cap):
-            await _answer(send, 413 if declared.strip().isdigit() else 400,
-                          too_large if declared.strip().isdigit() else "content-length: not a number of bytes",
-                          [field("body", "too large" if declared.strip().isdigit() else "bad content-length")])
+        declared = headers.get("content-length", "0").strip()
+        if not declared.isdigit():
+            await _answer(send, 400, "content-length: not a number of bytes", [field("body", "bad content-length")])
+            return None
+        if int(declared) > cap:
+            await _answer(send, 413, too_large, [field("body", "too large")])
             return None
         chunks, size, more = [], 0, True
         while more:

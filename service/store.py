@@ -46,7 +46,6 @@ def _fsync_dir(path: Path) -> None:
         os.close(fd)
 
 
-
 def _pid_namespace() -> int:
     """The inode of this process's pid namespace (0 where the system has none): two containers may
     share a host name, but a pid means the same process only within one namespace."""
@@ -80,6 +79,7 @@ def _abandoned(name: str) -> bool:
     except PermissionError:  # alive, another user's
         return False
     return False
+
 
 class Store:
     def __init__(self, root):

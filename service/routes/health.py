@@ -12,7 +12,7 @@ from starlette.concurrency import run_in_threadpool
 
 import qcore
 
-from ..deps import Services, services
+from ..deps import Services, bearer_token, services
 from ..errors import ApiError
 from ..schemas import ErrorResponse, Health, Readiness
 from ..settings import is_loopback
@@ -77,7 +77,7 @@ def metrics(request: Request, svc: Services = Depends(services)):
     """Every tenant's job counts: for the operator only, a client on this machine or one holding
     ``QSHAPE_METRICS_TOKEN`` (``Authorization: Bearer <token>``)."""
     token = svc.settings.metrics_token
-    given = request.headers.get("authorization", "").partition(" ")[2].strip()
+    given = bearer_token(request.headers.get("authorization")) or ""
     client = request.client.host if request.client else ""
     if not (is_loopback(client) or (token and hmac.compare_digest(given.encode(), token.encode()))):
         raise ApiError(403, "metrics: only loopback clients, or 'Authorization: Bearer <QSHAPE_METRICS_TOKEN>'")
