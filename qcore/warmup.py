@@ -8,7 +8,7 @@ either, the service warms them before it reports ready (the embedded worker befo
 answers ready, ``qshape worker`` before it takes a task), and the container image runs
 ``qshape warmup`` at build time so that the cache ships inside it.
 
-:func:`warm_kernels` does two things, inside :func:`~qcore.threads.fit_threads` so that the
+:func:`warm_kernels` does three things, inside :func:`~qcore.threads.fit_threads` so that the
 kernels are those of the process's thread setting:
 
 1. a small fit of every sparse method, which compiles each kernel in the types a fit passes it;
