@@ -7,6 +7,13 @@ Exactly-once under redelivery (Celery acknowledges late, so a message can arrive
 * :func:`claim` starts an attempt only if the job is ``queued``, or ``running`` with a heartbeat
   older than the lease (its worker died).  It is a compare-and-set on ``(state, attempt)``, so of
   two deliveries racing for a job exactly one wins; the loser drops its message.
+
+Fair scheduling between tenants: a message is a ticket for one run, not a pointer to one job.  A
+delivery restarts the job it names if that job's worker died; otherwise it runs the queued job
+that is due (:func:`next_queued`): of the tenant with the fewest running jobs, then the one served
+least recently, its oldest.  Tenant A's forty queued jobs then delay tenant B's one by at most one
+job per worker, not by forty.  Every job still gets a run: each job put in the queue publishes a
+message, and each delivery takes at most one queued job.
 * The running attempt renews its lease (:func:`heartbeat`, :func:`report_progress`); both are
   conditional on ``attempt`` and ``state = running``, so an attempt learns at once that it was
   cancelled or taken over and stops.
@@ -22,11 +29,12 @@ from dataclasses import dataclass
 from datetime import datetime, timedelta
 from typing import Optional
 
-from sqlalchemy import and_, or_, select, update
+from sqlalchemy import and_, func, or_, select, update
+from sqlalchemy.orm import aliased
 
-from .db import ACTIVE_STATES, TERMINAL_STATES, Database, Job, utcnow
+from .db import ACTIVE_STATES, Database, Job, utcnow
 
-__all__ = ["Claim", "claim", "heartbeat", "report_progress", "finish", "release", "cancel", "mark_dispatched", "reap", "state_of"]
+__all__ = ["Claim", "claim", "next_queued", "heartbeat", "report_progress", "finish", "release", "cancel", "mark_dispatched", "reap", "state_of"]
 
 
 @dataclass(frozen=True)
@@ -52,23 +60,55 @@ def state_of(db: Database, job_id: str) -> Optional[str]:
 
 
 def claim(db: Database, job_id: str, worker: str, lease_seconds: float, max_attempts: int) -> tuple[Optional[Claim], str]:
-    """Start a new attempt of ``job_id`` for ``worker``: (Claim, "claimed") or (None, why not)."""
+    """Start an attempt for a delivery of ``job_id``'s message: (Claim, "claimed") or (None, why not).
+
+    ``job_id`` itself when its worker died (running, lease expired); otherwise the queued job that
+    is due by fairness (:func:`next_queued`), which may be ``job_id``.  Two deliveries racing for
+    one job: the compare-and-set lets one win, the other takes the next due job."""
     with db.session() as s:
         job = s.get(Job, job_id)
-        if job is None:
-            return None, "no such job"
-        state, attempt, heartbeat_at = job.state, job.attempt, job.heartbeat_at
+        named = None if job is None else (job.state, job.attempt, job.heartbeat_at)
+    now = utcnow()
+    if named is not None and named[0] == "running" and (named[2] is None or named[2] <= now - timedelta(seconds=lease_seconds)):
+        if named[1] >= max_attempts:
+            _fail_lost(db, job_id, named[1], now)
+        else:
+            taken = _start(db, job_id, "running", named[1], worker)
+            if taken is not None:
+                return taken, "claimed"
+    for _ in range(8):  # each round loses only to a delivery that started a job
+        due = next_queued(db)
+        if due is None:
+            return None, "no job is queued"
+        taken = _start(db, due[0], "queued", due[1], worker)
+        if taken is not None:
+            return taken, "claimed"
+    return None, "claimed by other deliveries"
+
+
+def next_queued(db: Database) -> Optional[tuple[str, int]]:
+    """(id, attempt) of the queued job due next: the tenant with the fewest running jobs first,
+    then the tenant whose last start is the oldest (never started first), then the oldest job."""
+    other = aliased(Job)
+    running = select(func.count()).where(other.tenant_id == Job.tenant_id, other.state == "running").scalar_subquery()
+    last_start = select(func.max(other.started_at)).where(other.tenant_id == Job.tenant_id).scalar_subquery()
+    with db.session() as s:
+        row = s.execute(
+            select(Job.id, Job.attempt).where(Job.state == "queued")
+            .order_by(running, last_start.asc().nulls_first(), Job.created_at, Job.id).limit(1)
+        ).first()
+    return None if row is None else (row[0], row[1])
+
+
+def _start(db: Database, job_id: str, state: str, attempt: int, worker: str) -> Optional[Claim]:
+    """Compare-and-set ``job_id`` from (state, attempt) to a new running attempt of ``worker``."""
+    now = utcnow()
+    with db.session() as s:
+        job = s.get(Job, job_id)
+        if job is None or (job.state, job.attempt) != (state, attempt):
+            return None
         created_at, queue_seconds = job.created_at, job.queue_seconds
         spec, dataset_id, tenant_id = job.spec, job.dataset_id, job.tenant_id
-    now = utcnow()
-    if state in TERMINAL_STATES:
-        return None, f"already {state}"
-    if state == "running":
-        if heartbeat_at is not None and heartbeat_at > now - timedelta(seconds=lease_seconds):
-            return None, "running elsewhere with a live lease"
-        if attempt >= max_attempts:
-            _fail_lost(db, job_id, attempt, now)
-            return None, "failed: worker lost too often"
     values = {
         "state": "running",
         "attempt": attempt + 1,
@@ -82,8 +122,8 @@ def claim(db: Database, job_id: str, worker: str, lease_seconds: float, max_atte
     if queue_seconds is None:
         values["queue_seconds"] = (now - created_at).total_seconds()
     if not _cas(db, job_id, [Job.state == state, Job.attempt == attempt], values):
-        return None, "claimed by another delivery"
-    return Claim(job_id, attempt + 1, now, spec, dataset_id, tenant_id), "claimed"
+        return None
+    return Claim(job_id, attempt + 1, now, spec, dataset_id, tenant_id)
 
 
 def _fail_lost(db: Database, job_id: str, attempt: int, now: datetime) -> bool:

@@ -153,14 +153,14 @@ def wait_http(url: str, timeout: float = 30.0, proc=None) -> None:
 class Server:
     """`qshape serve --data-dir DIR --port P` in a subprocess (its own session), as a user starts it."""
 
-    def __init__(self, data_dir: Path, *extra: str, env: dict | None = None):
+    def __init__(self, data_dir: Path, *extra: str, env: dict | None = None, cwd: Path = REPO):
         self.port = free_port()
         self.url = f"http://127.0.0.1:{self.port}"
         self.log = data_dir.parent / f"serve-{self.port}.log"
         self.env = env or clean_env()
         cmd = qshape_command("serve", "--data-dir", str(data_dir), "--port", str(self.port), *extra)
         with open(self.log, "wb") as fh:
-            self.proc = subprocess.Popen(cmd, env=self.env, stdout=fh, stderr=subprocess.STDOUT, cwd=REPO, start_new_session=True)
+            self.proc = subprocess.Popen(cmd, env=self.env, stdout=fh, stderr=subprocess.STDOUT, cwd=cwd, start_new_session=True)
         self.http = httpx.Client(base_url=self.url, timeout=30)
 
     def wait(self):

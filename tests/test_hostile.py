@@ -455,6 +455,72 @@ def test_one_tenant_cannot_queue_without_bound(tmp_path):
         assert client.post("/v1/jobs", json=body, headers=keys["a"]).status_code == 202
 
 
+def test_a_tenant_with_a_long_queue_does_not_delay_another(tmp_path):
+    """Fair scheduling: tenant a queues six jobs, then tenant b one; with one worker, b's job
+    is the first or second to start (after at most the job of a's already running), not the seventh."""
+    from service_helpers import wait_for_job
+
+    app = create_app(Settings(data_dir=tmp_path, auth_cache_seconds=0.0))
+    with local_client(app) as client:
+        keys = {name: {"Authorization": f"Bearer {create_key(app.state.services.db, name)[1]}"} for name in ("a", "b")}
+        jobs = []
+        for name, n in (("a", 6), ("b", 1)):
+            ds = client.post("/v1/datasets", files={"file": ("s.npz", npz_bytes(*small_sequence(0)))},
+                             headers=keys[name]).json()["id"]
+            for _ in range(n):
+                r = client.post("/v1/jobs", json={"dataset_id": ds, "method": "qpca", "n_components": 3, "folds": 4},
+                                headers=keys[name])
+                jobs.append((name, r.json()["id"]))
+        done = [(wait_for_job(lambda url, h=keys[name]: client.get(url, headers=h), job_id, timeout=120), name)
+                for name, job_id in jobs]
+        assert all(job["state"] == "succeeded" for job, _ in done)
+        order = [name for job, name in sorted(done, key=lambda d: d[0]["timings"]["started_at"])]
+        assert order.index("b") <= 1, order
+
+
+def test_the_due_job_goes_by_running_jobs_then_last_start_then_age(tmp_path):
+    from datetime import timedelta
+
+    from service import lifecycle
+    from service.db import Database, Tenant, new_id, utcnow
+
+    db = Database(f"sqlite:///{tmp_path / 'q.db'}")
+    db.create_all()
+    t0 = utcnow() - timedelta(hours=1)
+    with db.session() as s:
+        for name in "abc":
+            s.add(Tenant(id=name, name=name))
+        s.flush()
+
+        def job(tenant, state, minute, started=None):
+            s.add(Job(id=new_id("job"), tenant_id=tenant, dataset_id="ds", method="pca", spec={}, state=state,
+                      created_at=t0 + timedelta(minutes=minute), started_at=started, attempt=0))
+        job("a", "running", 0, started=t0)
+        job("a", "queued", 1)
+        job("b", "succeeded", 2, started=t0 + timedelta(minutes=5))
+        job("b", "queued", 3)
+        job("c", "succeeded", 4, started=t0 + timedelta(minutes=4))
+        job("c", "queued", 5)
+        s.commit()
+
+    def due():
+        with db.session() as s:
+            return s.get(Job, lifecycle.next_queued(db)[0]).tenant_id
+
+    def start_due():
+        job_id = lifecycle.next_queued(db)[0]
+        claim, _ = lifecycle.claim(db, job_id, "w", lease_seconds=60, max_attempts=3)
+        return claim.tenant_id
+
+    # a runs one job; of b and c (none running) c started last the longest ago
+    assert due() == "c" and start_due() == "c"
+    assert start_due() == "b"  # now c runs one too, and b none
+    assert start_due() == "a"  # every tenant runs one: a's last start is the oldest
+    assert lifecycle.next_queued(db) is None
+    claim, why = lifecycle.claim(db, "job_nope", "w", lease_seconds=60, max_attempts=3)
+    assert claim is None and why == "no job is queued"
+
+
 def test_queued_jobs_whose_messages_are_lost_run_within_seconds(tmp_path):
     """A broker restarted without persistence loses queued messages: with the queue empty, the
     reaper publishes such jobs again after one lease, not after redispatch_seconds."""

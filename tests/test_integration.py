@@ -149,8 +149,8 @@ def test_duplicate_deliveries_run_a_job_once(stack):
         assert len(stack.events("job_finished", job["id"])) == 1
         # the two extra messages, and any redelivery of a message held past the visibility timeout
         skipped = stack.events("job_skipped", job["id"])
-        # (two deliveries racing for the claim: the loser's compare-and-set fails, "claimed by another delivery")
-        reasons = ("running elsewhere with a live lease", "already succeeded", "claimed by another delivery")
+        # (a delivery whose job runs or ran takes the next queued job; there is none here)
+        reasons = ("no job is queued",)
         assert len(skipped) >= 2 and all(s["reason"] in reasons for s in skipped), [s["reason"] for s in skipped]
     finally:
         stack.kill(second, signal.SIGTERM)

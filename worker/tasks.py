@@ -2,7 +2,7 @@
 
 The task body is :meth:`Runtime.execute`; ``worker.celery_app`` registers it as the Celery task
 ``qshape.run_job``.  It is idempotent and safe to redeliver (see :mod:`service.lifecycle`): a
-delivery that cannot claim the job drops its message; an attempt that learns it was cancelled,
+delivery that finds no job to claim drops its message; an attempt that learns it was cancelled,
 taken over or is being shut down stops at its next progress call; the final state is a
 compare-and-set on the attempt, so a job ends exactly once.
 
@@ -183,16 +183,20 @@ class Runtime:
             log.warning("reaper pass failed", exc_info=True)
 
     # ------------------------------------------------------------------ the task body
-    def execute(self, job_id: str, worker: str) -> str:
-        with bind(job_id=job_id):
-            return self._execute(job_id, worker)
-
-    def _execute(self, job_id: str, worker: str) -> str:
+    def execute(self, message_job_id: str, worker: str) -> str:
+        """Run the job a delivery of ``message_job_id``'s message claims (:func:`service.lifecycle.claim`:
+        that job if its worker died, else the queued job due by fairness between tenants)."""
         s = self.settings
-        claim, why = lifecycle.claim(self.db, job_id, worker, s.lease_seconds, s.max_attempts)
+        claim, why = lifecycle.claim(self.db, message_job_id, worker, s.lease_seconds, s.max_attempts)
         if claim is None:
-            log_event(log, "job_skipped", reason=why, worker=worker)
+            with bind(job_id=message_job_id):
+                log_event(log, "job_skipped", reason=why, worker=worker)
             return "skipped"
+        with bind(job_id=claim.job_id):
+            return self._execute(claim, worker)
+
+    def _execute(self, claim: lifecycle.Claim, worker: str) -> str:
+        s, job_id = self.settings, claim.job_id
         with bind(attempt=claim.attempt, tenant_id=claim.tenant_id):
             log_event(log, "job_started", worker=worker, method=claim.spec.get("method"))
             reporter = Reporter(self.db, claim, s.progress_interval, self.shutdown)
