@@ -188,3 +188,66 @@ def local_client(app):
     from fastapi.testclient import TestClient
 
     return TestClient(app, base_url="http://127.0.0.1", client=("127.0.0.1", 50000))
+
+
+class Stack:
+    """Settings shared by the in-process API and the worker subprocesses, and those workers."""
+
+    def __init__(self, env: dict, data_dir: Path):
+        from service.settings import Settings
+
+        self.env, self.data_dir = env, data_dir
+        self.settings = Settings.from_env(env)
+        self.workers: list[subprocess.Popen] = []
+        self.logs: list[Path] = []
+
+    def start_worker(self, via: str = "qshape") -> subprocess.Popen:
+        log = self.data_dir / f"worker-{len(self.logs)}.log"
+        if via == "qshape":
+            cmd = [sys.executable, "-m", "service.cli", "worker", "--concurrency", "1"]
+        else:  # Celery's own command line on the module app
+            cmd = [sys.executable, "-m", "celery", "-A", "worker.celery_app", "worker", "--queues", self.settings.queue,
+                   "--concurrency", "1", "--without-gossip", "--without-mingle", "--hostname", f"celery-{len(self.logs)}@%h"]
+        fh = open(log, "wb")
+        proc = subprocess.Popen(cmd, env=self.env, stdout=fh, stderr=subprocess.STDOUT, cwd=REPO, start_new_session=True)
+        fh.close()
+        self.workers.append(proc)
+        self.logs.append(log)
+        deadline = time.monotonic() + 30
+        while b" ready." not in log.read_bytes():
+            if proc.poll() is not None or time.monotonic() > deadline:
+                raise AssertionError(f"worker did not start: {log.read_text()[-3000:]}")
+            time.sleep(0.1)
+        return proc
+
+    def kill(self, proc: subprocess.Popen, sig=signal.SIGKILL) -> None:
+        """Signal the worker's whole process group (the Celery parent and its pool children)."""
+        try:
+            os.killpg(proc.pid, sig)
+        except ProcessLookupError:
+            pass
+        proc.wait(timeout=30)
+
+    def stop_all(self) -> None:
+        for proc in self.workers:
+            if proc.poll() is None:
+                self.kill(proc, signal.SIGTERM)
+
+    def events(self, name: str, job_id: str) -> list[dict]:
+        out = []
+        for log in self.logs:
+            for line in log.read_text(errors="replace").splitlines():
+                if line.startswith("{"):
+                    try:
+                        rec = json.loads(line)
+                    except ValueError:
+                        continue
+                    if rec.get("message") == name and rec.get("job_id") == job_id:
+                        out.append(rec)
+        return out
+
+    def client(self, **overrides):
+        settings = self.settings.model_copy(update=overrides) if overrides else self.settings
+        from service.app import create_app
+
+        return local_client(create_app(settings))

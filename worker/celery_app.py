@@ -28,9 +28,11 @@ from .tasks import TASK_NAME, Runtime
 
 __all__ = ["make_celery", "worker_name", "RETRY_MAX_SECONDS"]
 
-#: the longest wait between two tries of a job whose database was unreachable
-RETRY_MAX_SECONDS = 30
-#: consecutive database failures after which a worker stops putting messages back (about 10 minutes)
+#: the longest wait between two tries of a job whose database was unreachable: a job starts at
+#: most this long after the database is back (one query every few seconds costs an outage nothing)
+RETRY_MAX_SECONDS = 8
+#: consecutive database failures after which a worker stops putting messages back (about 3 minutes;
+#: the reaper publishes the jobs again once the database answers)
 MAX_REQUEUES = 25
 
 _outage = {"failures": 0}  # consecutive database failures of this worker process
@@ -107,7 +109,7 @@ def make_celery(settings: Settings) -> Celery:
             result = runtime.execute(job_id, worker=worker_name(self.request.hostname))
         except (OperationalError, InterfaceError) as exc:
             # the database is unreachable (an outage, a restart): the job must not be lost with this
-            # message.  Wait (1, 2, 4 ... 30 s over consecutive failures; nothing else could run
+            # message.  Wait (1, 2, 4, 8, 8 ... s over consecutive failures; nothing else could run
             # meanwhile) and put the message back in the queue, to be claimed again; the claim's
             # compare-and-set keeps a redelivery harmless
             _outage["failures"] += 1
