@@ -7,6 +7,7 @@ body cap) and the bounds of ids, pages and upload formats.
 
 from __future__ import annotations
 
+import io
 import json
 import time
 
@@ -201,20 +202,25 @@ def test_metrics_are_for_the_operator(tmp_path):
         assert local.get("/metrics").status_code == 200
 
 
-def test_a_glb_cannot_decode_to_much_more_than_its_size(tmp_path):
-    """50 accessors of 999999 VEC3 without a bufferView: zeros of 600 MB from a 4 kB file."""
+def _glb(gltf: dict) -> bytes:
+    """A GLB of one JSON chunk and no binary chunk."""
     import struct
 
+    text = json.dumps(gltf).encode()
+    text += b" " * (-len(text) % 4)
+    return b"glTF" + struct.pack("<II", 2, 12 + 8 + len(text)) + struct.pack("<I", len(text)) + b"JSON" + text
+
+
+def test_a_glb_cannot_decode_to_much_more_than_its_size(tmp_path):
+    """50 accessors of 999999 VEC3 without a bufferView: zeros of 600 MB from a 4 kB file."""
     from qcore.io import LimitExceeded, ReadLimits, load_sequence
 
     n = 999_999
     gltf = {"asset": {"version": "2.0"}, "buffers": [], "bufferViews": [],
             "accessors": [{"componentType": 5126, "type": "VEC3", "count": n}] * 51,
             "meshes": [{"primitives": [{"attributes": {"POSITION": 0}, "targets": [{"POSITION": i} for i in range(1, 51)]}]}]}
-    text = json.dumps(gltf).encode()
-    text += b" " * (-len(text) % 4)
     path = tmp_path / "bomb.glb"
-    path.write_bytes(b"glTF" + struct.pack("<II", 2, 12 + 8 + len(text)) + struct.pack("<I", len(text)) + b"JSON" + text)
+    path.write_bytes(_glb(gltf))
     with pytest.raises(LimitExceeded, match="decoded size over file size"):
         load_sequence(path, ReadLimits(max_total_vertices=10**9, max_vertices=10**7))
 
@@ -607,3 +613,131 @@ def test_options_lists_every_method_of_the_path(keyless, path, methods):
     for method in {"GET", "POST", "DELETE", "PUT"} - methods:  # what Allow leaves out is refused
         assert client.request(method, path).status_code == 405
     assert client.options("/v1/nothing").status_code == 404
+
+
+# ------------------------------------------------------------------ peak memory through the worst of the above
+
+
+def _peak_rss(pid: int) -> int:
+    """VmHWM: the most resident memory the process has held since it started, in bytes."""
+    for line in open(f"/proc/{pid}/status"):
+        if line.startswith("VmHWM:"):
+            return int(line.split()[1]) * 1024
+    raise AssertionError("no VmHWM")
+
+
+def _raw_answer_while_sending(port: int, data: bytes, timeout: float = 30.0) -> bytes:
+    """Like :func:`_raw`, but reads while a thread sends: the answer to a request the server
+    refuses before reading it all (the server closes; the rest of ``data`` is not sent)."""
+    import socket
+    import threading
+
+    with socket.create_connection(("127.0.0.1", port), timeout=timeout) as sock:
+        def send():
+            try:
+                sock.sendall(data)
+            except OSError:
+                pass
+
+        sender = threading.Thread(target=send, daemon=True)
+        sender.start()
+        chunks = []
+        while True:
+            try:
+                chunk = sock.recv(65536)
+            except (TimeoutError, OSError):
+                break
+            if not chunk:
+                break
+            chunks.append(chunk)
+        sender.join(timeout)
+        return b"".join(chunks)
+
+
+def test_the_servers_peak_memory_stays_bounded(tmp_path):
+    """`qshape serve` through the worst requests at once: a 150 MB unauthenticated body, four 64 MB
+    headers, a GLB that decodes to 600 MB, six concurrent uploads of the largest size, a decode
+    of the largest allowed answer (glb) and one of far more frames.  Its peak resident memory stays
+    below start-up + upload_concurrency x 4 x max_upload_bytes + 64 MiB + max_decode_bytes x 6:
+    an upload holds its file and its arrays (float32, and the float64 checks), a decode its frames
+    in float64 and the file it answers, whatever the requests ask for."""
+    import subprocess
+    import threading
+
+    import httpx
+    import numpy as np
+
+    from service_helpers import REPO, Server, clean_env, qshape_command, wait_for_job
+
+    mib = 1 << 20
+    upload, decode_cap, concurrency = 24 * mib, 16 * mib, 2
+    data_dir = tmp_path / "data"
+    env = clean_env(QSHAPE_MAX_UPLOAD_BYTES=upload, QSHAPE_UPLOAD_CONCURRENCY=concurrency,
+                    QSHAPE_MAX_DECODE_BYTES=decode_cap, QSHAPE_AUTH_FAILURES_PER_MINUTE=1000)
+    key = subprocess.run(qshape_command("keys", "create", "--tenant", "t", "--data-dir", str(data_dir)), env=env,
+                         capture_output=True, text=True, check=True, cwd=REPO).stdout.strip()
+    auth = {"Authorization": f"Bearer {key}"}
+    server = Server(data_dir, env=env).wait()
+    try:
+        http = httpx.Client(base_url=server.url, timeout=120, headers=auth)
+        ds = http.post("/v1/datasets", files={"file": ("s.npz", npz_bytes(*small_sequence(0, n=2000)))}).json()["id"]
+        job = http.post("/v1/jobs", json={"dataset_id": ds, "method": "pca", "n_components": 4}).json()
+        assert wait_for_job(http.get, job["id"], timeout=60)["state"] == "succeeded"
+        start = _peak_rss(server.proc.pid)
+
+        def unauthenticated_body():
+            head = (b"POST /v1/jobs HTTP/1.1\r\nHost: 127.0.0.1\r\nContent-Type: application/json\r\n"
+                    b"Content-Length: %d\r\n\r\n" % (150 * mib))
+            return _raw_answer_while_sending(server.port, head + b"[" * (150 * mib))[:12]
+
+        def huge_header():
+            return _raw_answer_while_sending(
+                server.port, b"GET /healthz HTTP/1.1\r\nHost: 127.0.0.1\r\nX-Big: " + b"a" * (64 * mib) + b"\r\n\r\n")[:12]
+
+        frames = upload // (20000 * 12) - 3
+        big = npz_bytes(*small_sequence(1, frames=frames, n=20000))
+        assert upload - 2 * mib < len(big) < upload
+
+        def big_upload():
+            return httpx.post(server.url + "/v1/datasets", files={"file": ("big.npz", big)}, headers=auth,
+                              timeout=300).status_code
+
+        def glb_bomb():
+            gltf = {"asset": {"version": "2.0"}, "buffers": [{"byteLength": 4}],
+                    "accessors": [{"componentType": 5126, "count": 999999, "type": "VEC3"} for _ in range(50)],
+                    "meshes": [{"primitives": [{"attributes": {"POSITION": 0},
+                                                "targets": [{"POSITION": k} for k in range(1, 50)]}]}]}
+            return http.post("/v1/datasets", files={"file": ("b.glb", _glb(gltf))}).status_code
+
+        def decode(n_frames):
+            weights = io.BytesIO()
+            np.save(weights, np.zeros((n_frames, 4), np.float32))
+            r = http.post(f"/v1/jobs/{job['id']}/decode?format=glb", files={"weights": ("w.npy", weights.getvalue())})
+            return r.status_code
+
+        most = decode_cap // (2000 * 12)
+        work = [unauthenticated_body, *[huge_header] * 4, glb_bomb, *[big_upload] * 6,
+                lambda: decode(most), lambda: decode(10 * most)]
+        answers = [None] * len(work)
+
+        def run(i):
+            try:
+                answers[i] = work[i]()
+            except Exception as exc:  # noqa: BLE001 - reported by the assertion below
+                answers[i] = repr(exc)
+
+        threads = [threading.Thread(target=run, args=(i,)) for i in range(len(work))]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join(timeout=300)
+        peak = _peak_rss(server.proc.pid)
+        assert answers[0] == b"HTTP/1.1 401", answers
+        assert all(a == b"" or a.startswith(b"HTTP/1.1 4") for a in answers[1:5]), answers
+        assert answers[5] == 413 and answers[6:12] == [201] * 6 and answers[12:] == [200, 413], answers
+        bound = start + concurrency * 4 * upload + 64 * mib + 6 * decode_cap
+        print(f"peak RSS {peak / mib:.0f} MiB (start-up {start / mib:.0f} MiB, bound {bound / mib:.0f} MiB)")
+        assert peak < bound, (peak / mib, start / mib, bound / mib)
+        _healthy(http)
+    finally:
+        server.stop()
