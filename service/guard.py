@@ -17,7 +17,8 @@ In this order, each answering with the one error shape of :mod:`service.errors`:
 4. **Body size**: a request body, except on the routes that stream their own uploads (by path:
    ``POST /v1/datasets``, a job's ``encode`` and ``decode``), is read here up to
    ``max_json_bytes``, 413 beyond, whether the ``Content-Length`` says so up front or the stream
-   shows it, and handed to the route from memory; a pause longer than ``body_timeout`` is 408.
+   shows it, and handed to the route from memory.  Every body, here and in the streaming routes,
+   keeps the pace of :class:`BodyPace` (408 otherwise).
    JSON bodies are therefore small, and parsing them takes no noticeable time on the event loop.
 
 ``OPTIONS`` is answered here too (before authentication: it reveals only what the OpenAPI
@@ -39,7 +40,7 @@ from urllib.parse import urlsplit
 from .errors import ApiError, field
 from .settings import host_name, is_loopback
 
-__all__ = ["RequestGuard", "UNSAFE_METHODS"]
+__all__ = ["RequestGuard", "BodyPace", "UNSAFE_METHODS"]
 
 UNSAFE_METHODS = frozenset({"POST", "PUT", "PATCH", "DELETE"})
 
@@ -53,6 +54,29 @@ async def _answer(send, status: int, detail: str, errors=None, headers=None) -> 
     raw += [(k.lower().encode("latin-1"), v.encode("latin-1")) for k, v in (headers or {}).items()]
     await send({"type": "http.response.start", "status": status, "headers": raw})
     await send({"type": "http.response.body", "body": body})
+
+
+class BodyPace:
+    """The pace every request body keeps: no pause longer than ``body_timeout`` seconds, and once
+    ``body_timeout`` seconds have passed, an average of at least ``min_body_rate`` bytes a second.
+    A client trickling a byte now and then would otherwise hold its connection, its buffer or its
+    temporary file for as long as it likes (``max_connections`` such clients: the whole server)."""
+
+    def __init__(self, settings):
+        self.timeout, self.rate = settings.body_timeout, settings.min_body_rate
+        self._start, self._size = time.monotonic(), 0
+
+    def too_slow(self, n_bytes: int) -> str | None:
+        """Count ``n_bytes`` more; the reason for a 408 when the body is now behind its pace."""
+        self._size += n_bytes
+        elapsed = time.monotonic() - self._start
+        if self.rate and elapsed > self.timeout and self._size < self.rate * elapsed:
+            return (f"body: {self._size} bytes in {elapsed:.0f} s, slower than {self.rate} bytes/s "
+                    "(QSHAPE_MIN_BODY_RATE)")
+        return None
+
+    def stalled(self) -> str:
+        return f"body: nothing received for {self.timeout:g} s (QSHAPE_BODY_TIMEOUT)"
 
 
 #: the routes that stream their own (multipart) bodies within their own limits; every other body
@@ -179,13 +203,12 @@ class RequestGuard:
         if int(declared) > cap:
             await _answer(send, 413, too_large, [field("body", "too large")])
             return None
-        chunks, size, more = [], 0, True
+        chunks, size, more, pace = [], 0, True, BodyPace(self.svc.settings)
         while more:
             try:
-                message = await asyncio.wait_for(receive(), self.svc.settings.body_timeout)
+                message = await asyncio.wait_for(receive(), pace.timeout)
             except asyncio.TimeoutError:
-                await _answer(send, 408, f"body: nothing received for {self.svc.settings.body_timeout:g} s "
-                                         "(QSHAPE_BODY_TIMEOUT)", [field("body", "timed out")])
+                await _answer(send, 408, pace.stalled(), [field("body", "timed out")])
                 return None
             if message["type"] == "http.disconnect":
                 return None
@@ -193,6 +216,10 @@ class RequestGuard:
             size += len(chunk)
             if size > cap:
                 await _answer(send, 413, too_large, [field("body", "too large")])
+                return None
+            slow = pace.too_slow(len(chunk))
+            if slow:
+                await _answer(send, 408, slow, [field("body", "too slow")])
                 return None
             chunks.append(chunk)
             more = message.get("more_body", False)

@@ -86,6 +86,8 @@ class Settings(BaseModel):
     max_decode_bytes: int = Field(256 * MiB, ge=1, description="float32 frames one decode request may produce (413 beyond)")
     max_header_bytes: int = Field(64 * 1024, ge=4096, description="request line and headers of one request (400 beyond)")
     body_timeout: float = Field(30.0, gt=0, description="seconds a request body may pause between two chunks (408 beyond)")
+    min_body_rate: int = Field(16 * 1024, ge=0, description="bytes per second a request body must average once it has "
+                                                             "taken body_timeout seconds (408 below; 0: no floor)")
     header_timeout: float = Field(10.0, gt=0, description="seconds a connection has to send a request's line and headers")
     max_connections: int = Field(200, ge=1, description="connections served at once (503 beyond)")
     metrics_token: Optional[str] = Field(None, min_length=16, max_length=200, repr=False,
@@ -197,6 +199,7 @@ ENV_VARS: dict[str, str] = {
     "QSHAPE_MAX_ACTIVE_JOBS": "max_active_jobs",
     "QSHAPE_HEADER_TIMEOUT": "header_timeout",
     "QSHAPE_BODY_TIMEOUT": "body_timeout",
+    "QSHAPE_MIN_BODY_RATE": "min_body_rate",
     "QSHAPE_MAX_CONNECTIONS": "max_connections",
     "QSHAPE_LEASE_SECONDS": "lease_seconds",
     "QSHAPE_VISIBILITY_TIMEOUT": "visibility_timeout",

@@ -28,6 +28,7 @@ from starlette.requests import ClientDisconnect
 from qcore.io import LimitExceeded, MeshSequenceError, load_sequence
 
 from .errors import ApiError, field
+from .guard import BodyPace
 from .store import Store
 
 __all__ = ["Upload", "receive_upload", "read_sequence", "receive_parts", "UPLOAD_OPENAPI", "multipart_openapi"]
@@ -72,18 +73,21 @@ def _safe_filename(raw: str) -> str:
 
 
 async def body_chunks(request: Request):
-    """The body's chunks, each within ``body_timeout`` seconds of the previous one (408 when a client
-    stops sending: a stalled upload must not hold its connection and its temporary file)."""
-    timeout = request.app.state.services.settings.body_timeout
+    """The body's chunks at the pace of :class:`service.guard.BodyPace` (408 when a client stalls
+    or trickles: a slow upload must not hold its connection and its temporary file)."""
+    pace = BodyPace(request.app.state.services.settings)
     stream = request.stream().__aiter__()
     while True:
         try:
-            chunk = await asyncio.wait_for(stream.__anext__(), timeout)
+            chunk = await asyncio.wait_for(stream.__anext__(), pace.timeout)
         except StopAsyncIteration:
             return
         except asyncio.TimeoutError:
-            raise ApiError(408, f"body: nothing received for {timeout:g} s (QSHAPE_BODY_TIMEOUT)",
-                           [field("body", "timed out", "timeout")], headers={"Connection": "close"}) from None
+            raise ApiError(408, pace.stalled(), [field("body", "timed out", "timeout")],
+                           headers={"Connection": "close"}) from None
+        slow = pace.too_slow(len(chunk))
+        if slow:
+            raise ApiError(408, slow, [field("body", "too slow", "timeout")], headers={"Connection": "close"})
         yield chunk
 
 

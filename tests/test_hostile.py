@@ -334,6 +334,40 @@ def test_a_stalled_body_is_answered_408(served, kind):
     assert served.get("/v1/datasets").json()["items"] == []
 
 
+@pytest.mark.parametrize("kind", ["json", "multipart"])
+def test_a_trickled_body_is_answered_408(served, kind):
+    """A few bytes every half second never pause for body_timeout, but fall behind min_body_rate:
+    408 soon after body_timeout seconds, nothing kept."""
+    import socket
+
+    if kind == "json":
+        head = b"POST /v1/jobs HTTP/1.1\r\nHost: 127.0.0.1\r\nContent-Type: application/json\r\nContent-Length: 60000\r\n\r\n"
+        start = b'{"dataset_id": "'
+    else:
+        head = (b"POST /v1/datasets HTTP/1.1\r\nHost: 127.0.0.1\r\nContent-Type: multipart/form-data; boundary=XyZ\r\n"
+                b"Content-Length: 100000\r\n\r\n")
+        start = b'--XyZ\r\nContent-Disposition: form-data; name="file"; filename="s.npz"\r\n\r\nPK'
+    with socket.create_connection(("127.0.0.1", served.port), timeout=10) as sock:
+        t0 = time.perf_counter()
+        sock.sendall(head + start)
+        sock.settimeout(0.5)
+        answer = b""
+        while not answer and time.perf_counter() - t0 < 8:
+            try:
+                sock.sendall(b"a" * 16)
+                answer = sock.recv(65536)
+            except (TimeoutError, socket.timeout):
+                continue
+            except (BrokenPipeError, ConnectionResetError):
+                break
+        elapsed = time.perf_counter() - t0
+        while chunk := sock.recv(65536):  # the rest of the answer, until the server closes
+            answer += chunk
+        assert answer.startswith(b"HTTP/1.1 408") and b"QSHAPE_MIN_BODY_RATE" in answer, answer[:400]
+        assert 1.5 < elapsed < 4.0
+    assert served.get("/v1/datasets").json()["items"] == []
+
+
 def test_slow_headers_are_cut_off(served):
     """One byte at a time never completes the request: the connection closes at the deadline,
     and meanwhile the server answers others."""
