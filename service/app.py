@@ -14,6 +14,7 @@ import time
 from contextlib import asynccontextmanager
 
 from fastapi import FastAPI
+from fastapi.staticfiles import StaticFiles
 from starlette.concurrency import run_in_threadpool
 
 import qcore
@@ -24,7 +25,7 @@ from .errors import install_handlers
 from .guard import RequestGuard
 from .logs import bind, log_event
 from .metrics import Metrics
-from .routes import datasets, health, jobs
+from .routes import datasets, health, jobs, viewer
 from .settings import Settings
 
 __all__ = ["create_app"]
@@ -118,12 +119,16 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         finally:
             await run_in_threadpool(_stop, svc)
 
-    app = FastAPI(title="qshape", version=qcore.__version__, description=DESCRIPTION, lifespan=lifespan)
+    # /docs and /redoc come from service.routes.viewer, with their assets from the package (no CDN)
+    app = FastAPI(title="qshape", version=qcore.__version__, description=DESCRIPTION, lifespan=lifespan,
+                  docs_url=None, redoc_url=None)
     app.state.services = svc
     install_handlers(app)
     app.include_router(datasets.router)
     app.include_router(jobs.router)
     app.include_router(health.router)
+    app.include_router(viewer.router)
+    app.mount("/static", StaticFiles(directory=viewer.STATIC_DIR), name="static")
     app.add_middleware(RequestGuard, services=svc)  # inner: host, origin, key and body size, before any route
     app.add_middleware(_RequestContext, services=svc)
     return app

@@ -23,7 +23,7 @@ from .metrics import Metrics
 from .settings import Settings
 from .store import Store
 
-__all__ = ["Services", "services", "principal", "LRUCache"]
+__all__ = ["Services", "services", "principal", "LRUCache", "SESSION_COOKIE", "request_authorization"]
 
 #: shape spaces (model.npz) kept loaded for /encode and /decode
 SPACE_CACHE_SIZE = 8
@@ -132,6 +132,24 @@ _bearer = HTTPBearer(auto_error=False, description="an API key from `qshape keys
 _UNAUTHORIZED = {"WWW-Authenticate": "Bearer"}
 
 
+#: the cookie of the viewer's session (``POST /v1/session``): the API key the page's user entered,
+#: HttpOnly and SameSite=Strict, so that pages can be opened by URL without the key in the URL
+SESSION_COOKIE = "qshape_session"
+
+
+def request_authorization(headers) -> Optional[str]:
+    """The ``Authorization`` a request carries: its header, else the viewer's session cookie as a
+    bearer value.  ``headers``: any mapping with lower-case names (Starlette's, or the guard's dict)."""
+    authorization = headers.get("authorization")
+    if authorization:
+        return authorization
+    for part in (headers.get("cookie") or "").split(";"):
+        name, _, value = part.strip().partition("=")
+        if name == SESSION_COOKIE and value:
+            return f"Bearer {value.strip()}"
+    return None
+
+
 def bearer_token(authorization: Optional[str]) -> Optional[str]:
     """The token of an ``Authorization: Bearer <token>`` value (at most 200 characters), else None."""
     scheme, _, token = (authorization or "").strip().partition(" ")
@@ -140,7 +158,7 @@ def bearer_token(authorization: Optional[str]) -> Optional[str]:
 
 
 async def resolve_principal(svc: Services, authorization: Optional[str]) -> Principal:
-    """The tenant of a request from its ``Authorization`` header: its bearer key, or ``local`` on
+    """The tenant of a request from its ``Authorization`` (:func:`request_authorization`): its bearer key, or ``local`` on
     a keyless loopback server; :class:`ApiError` 401 otherwise.  The one rule, applied by
     :class:`service.guard.RequestGuard` before a body is read and reused by :func:`principal`.
 
@@ -181,4 +199,4 @@ async def principal(
     found = getattr(request.state, "principal", None)
     if found is not None:
         return found
-    return await resolve_principal(svc, request.headers.get("authorization"))
+    return await resolve_principal(svc, request_authorization(request.headers))

@@ -56,6 +56,18 @@ async def _answer(send, status: int, detail: str, errors=None, headers=None) -> 
     await send({"type": "http.response.body", "body": body})
 
 
+async def _sign_in_page(send, path: str) -> None:
+    """401 for a browser's page request without a valid key: the index page, which asks for the key
+    and opens ``path`` again once the session holds it."""
+    from .routes.viewer import sign_in_page
+
+    body, headers = sign_in_page(path)
+    raw = [(k.lower().encode("latin-1"), v.encode("latin-1")) for k, v in headers.items()]
+    raw += [(b"content-length", str(len(body)).encode())]
+    await send({"type": "http.response.start", "status": 401, "headers": raw})
+    await send({"type": "http.response.body", "body": body})
+
+
 class BodyPace:
     """The pace every request body keeps: no pause longer than ``body_timeout`` seconds, and once
     ``body_timeout`` seconds have passed, an average of at least ``min_body_rate`` bytes a second.
@@ -136,6 +148,8 @@ class RequestGuard:
             headers.setdefault(key.decode("latin-1").lower(), value.decode("latin-1"))
         host = headers.get("host", "")
         path = scope.get("path", "")
+        if "://" in path and not path.startswith("/"):  # absolute-form: its authority is the host (RFC 9112 3.2.2)
+            host = _netloc(path) or ""
         root = scope.get("root_path", "")
         if root and path.startswith(root):
             path = path[len(root):]
@@ -154,19 +168,22 @@ class RequestGuard:
         if scope.get("method") == "OPTIONS":
             return await self._options(scope, send)
         if path.startswith("/v1/"):
-            from .deps import known_principal, resolve_principal
+            from .deps import known_principal, request_authorization, resolve_principal
 
             client = (scope.get("client") or ("", 0))[0]
+            authorization = request_authorization(headers)
             wait = self.failures.retry_after(client, settings.auth_failures_per_minute)
-            if wait and known_principal(self.svc, headers.get("authorization")) is None:  # a known key passes
+            if wait and known_principal(self.svc, authorization) is None:  # a known key passes
                 return await _answer(send, 429, f"authorization: too many failed authentications from this address; "
                                                 f"retry in {wait} s", [field("authorization", "rate limited")],
                                      {"Retry-After": str(wait)})
             try:
-                principal = await resolve_principal(self.svc, headers.get("authorization"))
+                principal = await resolve_principal(self.svc, authorization)
             except ApiError as exc:
                 if exc.status == 401:
                     self.failures.add(client)
+                    if scope.get("method") == "GET" and "text/html" in headers.get("accept", ""):
+                        return await _sign_in_page(send, path)  # a person opened a viewer page
                 return await _answer(send, exc.status, exc.detail, exc.errors, exc.headers)
             scope.setdefault("state", {})["principal"] = principal
         if scope.get("method") in UNSAFE_METHODS and not _STREAMING.match(path):

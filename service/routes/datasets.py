@@ -126,3 +126,30 @@ def delete_dataset(dataset_id: DatasetId, who: Principal = Depends(principal), s
     svc.store.delete_dataset(dataset_id)
     log_event(log, "dataset_deleted", dataset_id=dataset_id, tenant_id=who.tenant_id)
     return Response(status_code=204)
+
+
+@router.get("/{dataset_id}/frames", response_class=Response, responses={**errors(401, 404), 200: {
+    "content": {"application/octet-stream": {}}, "description": "the frames (float32) then the faces (uint32)",
+    "headers": {h: {"schema": {"type": "integer"}} for h in ("X-QShape-Frames", "X-QShape-Vertices", "X-QShape-Faces")}}},
+    summary="The dataset's frames, raw")
+async def dataset_frames(dataset_id: DatasetId, who: Principal = Depends(principal), svc: Services = Depends(services)):
+    """The stored sequence as the viewer reads it: ``frames x n x 3`` little-endian float32, then
+    ``faces x 3`` little-endian uint32, with the three counts in ``X-QShape-Frames``,
+    ``X-QShape-Vertices`` and ``X-QShape-Faces``.  (A dataset is bounded by the upload limits.)"""
+    import numpy as np
+
+    from qcore.io import load_sequence
+
+    d = await run_in_threadpool(get_dataset, svc, who, dataset_id)
+    if d is None:
+        raise _not_found(dataset_id)
+
+    def raw() -> bytes:
+        sequence = load_sequence(svc.store.path(d.path), svc.settings.limits())
+        return (np.ascontiguousarray(sequence.vertices, dtype="<f4").tobytes()
+                + np.ascontiguousarray(sequence.faces, dtype="<u4").tobytes())
+
+    data = await svc.heavy(raw)
+    return Response(data, media_type="application/octet-stream", headers={
+        "X-QShape-Frames": str(d.n_frames), "X-QShape-Vertices": str(d.n_vertices), "X-QShape-Faces": str(d.n_faces),
+        "Cache-Control": "private, max-age=3600"})
