@@ -10,7 +10,8 @@ non-indexed primitives; strided buffer views; accessors without a buffer view (z
 accessors; float, and (KHR_mesh_quantization) byte/short components, normalized or not.  Positions
 are returned as float32 in the mesh's local space: node transforms (including the dequantizing
 transform of a quantized mesh) are not applied.  Refused: external URIs (an upload is one file),
-any other required extension (Draco, meshopt, ...), data outside its buffer.
+any other required extension (Draco, meshopt, ...), data outside its buffer, counts and indices
+that are not integers.
 
 Limits (:class:`qcore.io.ReadLimits`): ``max_total_bytes`` (file size), then ``max_frames``,
 ``max_vertices``, ``max_faces`` and ``max_total_vertices`` from the accessor counts, before any
@@ -103,12 +104,40 @@ def _json_text(data: bytes, source: str) -> str:
         raise MeshSequenceError(f"{source}: glTF JSON is not UTF-8 ({exc})") from None
 
 
+#: the integer properties of accessors, buffer views and mesh primitives that the reader uses
+_INTEGER_KEYS = frozenset({"buffer", "bufferView", "byteLength", "byteOffset", "byteStride", "componentType", "count",
+                           "indices", "mode", "POSITION"})
+
+
+def _check_integers(doc, source: str) -> None:
+    """The integer properties the reader uses, as the JSON states them: pygltflib turns ``"30"``
+    into 30 and 29.5 into 29, so a count that is not an integer would otherwise pass.  (An
+    integral number such as 30.0 is an integer, as JSON Schema counts.)"""
+    stack = [(doc.get(key), key) for key in ("accessors", "bufferViews", "meshes")] if isinstance(doc, dict) else []
+    while stack:  # no recursion: the document may nest as deep as the JSON parser allows
+        node, where = stack.pop()
+        if isinstance(node, list):
+            stack += [(value, f"{where}[{i}]") for i, value in enumerate(node)]
+        elif isinstance(node, dict):
+            for key, value in node.items():
+                if key in ("extras", "extensions"):
+                    continue
+                if isinstance(value, (dict, list)):
+                    stack.append((value, f"{where}.{key}"))
+                elif key in _INTEGER_KEYS and value is not None and (
+                        isinstance(value, bool) or not (isinstance(value, int) or (isinstance(value, float) and value.is_integer()))):
+                    raise MeshSequenceError(f"{source}: {where}.{key} must be an integer, got {value!r}")
+
+
 def _parse(text: str, source: str):
+    import json
+
     import pygltflib
 
     try:
+        _check_integers(json.loads(text), source)
         gltf = pygltflib.GLTF2.gltf_from_json(text)
-    except MemoryError:
+    except (MemoryError, MeshSequenceError):
         raise
     except Exception as exc:
         raise MeshSequenceError(f"{source}: not valid glTF JSON ({type(exc).__name__}: {exc})") from None

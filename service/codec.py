@@ -29,6 +29,7 @@ import numpy as np
 
 from qcore.atomic import write_bytes_atomic
 from qcore.metrics import squared_errors
+from qcore.preprocessing import MAX_COORDINATE
 from qcore.shape_space import ShapeSpace
 
 __all__ = ["CodecError", "FORMATS", "check_frames", "encode", "decode", "load_npy", "frames_file_bytes", "compression",
@@ -157,7 +158,8 @@ def check_decode_size(space: ShapeSpace, n_frames: int, limits, max_bytes: int |
 
 
 def decode(space: ShapeSpace, weights, centroids=None) -> tuple[np.ndarray, np.ndarray | None, np.ndarray]:
-    """(weights, centroids, frames) validated and decoded; frames are ``(frames, n, 3)`` float64."""
+    """(weights, centroids, frames) validated and decoded; frames are ``(frames, n, 3)`` float64,
+    and they, the weights and the centroids fit the single-precision files (|x| <= MAX_COORDINATE)."""
     try:
         w = space.check_weights(weights)
     except ValueError as exc:
@@ -166,7 +168,14 @@ def decode(space: ShapeSpace, weights, centroids=None) -> tuple[np.ndarray, np.n
         c = space.check_centroids(centroids, len(w))
     except ValueError as exc:
         raise CodecError("centroids", str(exc)) from None
-    return w, c, space.decode(w, c)
+    with np.errstate(over="ignore", invalid="ignore"):
+        frames = space.decode(w, c)
+    for name, values, blamed in (("weights", w, "weights"), ("centroids", c, "centroids"), ("frames", frames, "weights")):
+        largest = 0.0 if values is None or values.size == 0 else float(np.abs(values).max())
+        if not largest <= MAX_COORDINATE:  # also NaN, from inf - inf
+            raise CodecError(blamed, f"the {name} reach a magnitude of {largest:.3g}, beyond {MAX_COORDINATE:.0e}: the "
+                                    "single-precision frames would overflow")
+    return w, c, frames
 
 
 def frames_file_bytes(space: ShapeSpace, weights, centroids=None, fmt: str = "npz", *, fps: float = 24.0,

@@ -1,8 +1,11 @@
 """The HTTP server of ``qshape serve``: uvicorn with bounds on what a connection may hold.
 
 * Headers: the pure-Python h11 parser (httptools, uvicorn's default when installed, takes
-  headers of any size) with at most ``max_header_bytes`` of request line and headers; beyond
-  it the request is answered 400 and the connection closed.
+  headers of any size) with at most ``max_header_bytes`` of request line and headers, whether
+  they trickle in or arrive in one read (:class:`BoundedConnection`); beyond it the request is
+  answered 400 and the connection closed.
+* Framing: a request with both ``Content-Length`` and ``Transfer-Encoding`` is answered 400 and
+  the connection closed (RFC 9112 6.1: the sign of a request-smuggling attempt).
 * Slow headers: a request's line and headers must arrive within ``header_timeout`` seconds of
   the connection opening (or of the previous response), however slowly the bytes trickle in,
   else the connection is closed (:class:`BoundedH11Protocol`).  uvicorn's own keep-alive timer
@@ -15,13 +18,41 @@ from __future__ import annotations
 import h11
 from uvicorn.protocols.http.h11_impl import H11Protocol
 
-__all__ = ["BoundedH11Protocol", "serve"]
+__all__ = ["BoundedConnection", "BoundedH11Protocol", "serve"]
+
+
+class BoundedConnection(h11.Connection):
+    """h11's connection with two more refusals, raised as h11's own protocol errors (which uvicorn
+    answers 400, closing the connection): a request line and headers larger than
+    ``max_incomplete_event_size`` (h11 bounds only those still incomplete, so a larger head that
+    arrives in one read would pass), and a request framed by both Content-Length and
+    Transfer-Encoding."""
+
+    def __init__(self, our_role, max_incomplete_event_size: int):
+        super().__init__(our_role, max_incomplete_event_size=max_incomplete_event_size)
+        self.max_head_bytes = max_incomplete_event_size
+
+    def next_event(self):
+        event = super().next_event()
+        if isinstance(event, h11.Request):
+            names = [name for name, _ in event.headers]
+            size = len(event.method) + len(event.target) + 12 + sum(len(n) + len(v) + 4 for n, v in event.headers)
+            if size > self.max_head_bytes:
+                raise h11.RemoteProtocolError("request line and headers are too large", error_status_hint=431)
+            if b"content-length" in names and b"transfer-encoding" in names:
+                raise h11.RemoteProtocolError("both Content-Length and Transfer-Encoding", error_status_hint=400)
+        return event
 
 
 class BoundedH11Protocol(H11Protocol):
-    """uvicorn's h11 protocol with a deadline for each request's line and headers."""
+    """uvicorn's h11 protocol with a :class:`BoundedConnection` and a deadline for each request's
+    line and headers."""
 
     header_timeout = 10.0  # set from the settings by :func:`serve`
+
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        self.conn = BoundedConnection(h11.SERVER, self.config.h11_max_incomplete_event_size)
 
     def connection_made(self, transport) -> None:
         super().connection_made(transport)

@@ -72,11 +72,14 @@ def _safe_filename(raw: str) -> str:
     return "" if name.strip(". ") == "" else name
 
 
-async def body_chunks(request: Request):
+async def body_chunks(request: Request, limit: int):
     """The body's chunks at the pace of :class:`service.guard.BodyPace` (408 when a client stalls
-    or trickles: a slow upload must not hold its connection and its temporary file)."""
+    or trickles: a slow upload must not hold its connection and its temporary file), and at most
+    ``limit`` bytes in all (413 beyond: a chunked body has no Content-Length to refuse up front,
+    and what the parser skips, a preamble or part headers, must not stream without end)."""
     pace = BodyPace(request.app.state.services.settings)
     stream = request.stream().__aiter__()
+    size = 0
     while True:
         try:
             chunk = await asyncio.wait_for(stream.__anext__(), pace.timeout)
@@ -88,6 +91,9 @@ async def body_chunks(request: Request):
         slow = pace.too_slow(len(chunk))
         if slow:
             raise ApiError(408, slow, [field("body", "too slow", "timeout")], headers={"Connection": "close"})
+        size += len(chunk)
+        if size > limit:
+            raise _too_large(limit, "body")
         yield chunk
 
 
@@ -241,7 +247,7 @@ async def receive_upload(request: Request, store: Store, limit: int) -> Upload:
     try:
         try:
             with _multipart_errors():
-                async for chunk in body_chunks(request):
+                async for chunk in body_chunks(request, limit + _OVERHEAD_BYTES):
                     parser.write(chunk)
                     if rx.pending_bytes >= _FLUSH_BYTES:
                         await run_in_threadpool(rx.flush)
@@ -336,7 +342,7 @@ async def receive_parts(request: Request, allowed: tuple, required: tuple, limit
         "on_part_begin", "on_header_field", "on_header_value", "on_header_end", "on_headers_finished", "on_part_data", "on_part_end", "on_end")}
     parser = MultipartParser(params[b"boundary"], callbacks)
     with _multipart_errors():
-        async for chunk in body_chunks(request):
+        async for chunk in body_chunks(request, limit + _OVERHEAD_BYTES):
             parser.write(chunk)
         parser.finalize()
     rx.check_ended()

@@ -253,6 +253,9 @@ def test_the_pages_in_a_browser(site):
             ["input", sliders["w"], -1.5], ["positions", 1], ["positions", 0], ["plots"]]},
         {"name": "qpca-components", "path": f"/v1/jobs/{qpca}/view", "shots": {"qpca-components.png": "body"},
          "steps": [["setTab", "components"], ["input", sliders["x"], 2]]},
+        {"name": "qpca-gpu", "path": f"/v1/jobs/{qpca}/view", "shots": {"qpca-gpu.png": ".stage canvas"},
+         "steps": [["setDecoder", "gpu"], ["input", 'input[aria-label="frame"]', 4], ["setTab", "components"],
+                   ["input", sliders["x"], 2]]},
         {"name": "pca", "path": f"/v1/jobs/{pca}/view", "shots": {"pca.png": "body"}, "steps": [
             ["setTab", "components"], ["input", sliders["real"], -3], ["positions", 1], ["plots"]]},
         {"name": "qsplocs", "path": f"/v1/jobs/{sparse}/view", "shots": {"qsplocs.png": "body"}, "steps": [
@@ -273,7 +276,8 @@ def test_the_pages_in_a_browser(site):
         errors = [m for m in page["console"] if m["type"] == "error"]
         if name != "redoc":  # ReDoc's bundle asks for its logo from its CDN; the page's policy refuses it
             assert not errors, (name, errors)
-    for shot in ("qpca-frame.png", "qpca-components.png", "pca.png", "qsplocs.png", "compare.png"):
+    assert pages["qpca-gpu"]["values"][0] == "gpu"  # drawn by clients/three/quaternion-basis.js
+    for shot in ("qpca-frame.png", "qpca-components.png", "qpca-gpu.png", "pca.png", "qsplocs.png", "compare.png"):
         assert _variance(ARTIFACTS / shot) > 50, shot  # not a blank canvas
     diag = float(np.linalg.norm(site.vertices.reshape(-1, 3).max(axis=0) - site.vertices.reshape(-1, 3).min(axis=0)))
 

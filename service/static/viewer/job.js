@@ -7,11 +7,18 @@
 // a sparse method the component's magnitude per vertex on the rest shape, with its centre.  Below,
 // the job's curves from result.json.
 //
+// A quaternion job can also be drawn from basis.quaternion.glb by the project's own decoder
+// (clients/three/quaternion-basis.js: the quaternion product in the vertex shader); the error
+// colours need the positions on the CPU, so they are shown with basis.glb only.
+//
 // window.qshapeView is the page's interface for tests and the console: positions(view), setFrame,
-// setK, setTab, setComponent, setSteps, erms().
+// setK, setTab, setComponent, setSteps, setDecoder, erms(), plots().
 import {
   BasisModel, api, colours, config, diagonal, el, fmt, legend, loadFrames, main, session, showError, vertexErrors,
 } from './common.js';
+import { GLTFLoader } from 'three/addons/loaders/GLTFLoader.js';
+import { MeshoptDecoder } from 'three/addons/libs/meshopt_decoder.module.js';
+import { QuaternionBasis } from '/static/vendor/qshape/quaternion-basis.js';
 import { linePlot } from './plots.js';
 import { Stage, ShapeMesh } from './scene.js';
 
@@ -45,7 +52,8 @@ class JobView {
   constructor(job, name, result, model, frames) {
     Object.assign(this, { job, name, result, model, frames });
     this.diag = diagonal(frames.vertices);
-    this.state = { tab: 'animation', t: 0, K: model.K, k: 0, steps: [0, 0, 0, 0], playing: false };
+    this.state = { tab: 'animation', t: 0, K: model.K, k: 0, steps: [0, 0, 0, 0], playing: false, decoder: 'cpu' };
+    this.gpu = null; // {gltf, qb, mean, sigma} once basis.quaternion.glb is loaded
     this.build();
     this.stage.frame(this.original(0));
     this.update();
@@ -120,7 +128,15 @@ class JobView {
         ? 'Left: the component\'s magnitude |u_k| per vertex on the rest shape; the green dot is its centre (largest magnitude). Right: the rest shape moved by s standard deviations of the training weights.'
         : 'Left: the mean shape. Right: the mean shape moved by s standard deviations σ of the training weights along this component (σ = √(λ/f) of the eigenvalue λ over f frames).'),
       ...rows);
-    this.controls.replaceChildren(this.tabs, this.animationBox, this.componentsBox, this.stats);
+    const parts = [this.tabs, this.animationBox, this.componentsBox, this.stats];
+    if (this.result.artifacts && this.result.artifacts['basis.quaternion.glb']) {
+      this.decoderSelect = el('select', { 'aria-label': 'decoder' },
+        el('option', { value: 'cpu' }, 'basis.glb: morph targets'),
+        el('option', { value: 'gpu' }, 'basis.quaternion.glb: quaternion product on the GPU'));
+      this.decoderSelect.addEventListener('change', () => this.setDecoder(this.decoderSelect.value));
+      parts.splice(1, 0, el('div', { class: 'row' }, el('label', {}, 'Drawn from'), this.decoderSelect));
+    }
+    this.controls.replaceChildren(...parts);
   }
 
   buildPlots(result, name) {
@@ -160,6 +176,44 @@ class JobView {
   // ---------------------------------------------------------------- state
 
   setTab(tab) { this.state.tab = tab; this.update(); }
+
+  /** 'cpu': the reconstruction from basis.glb; 'gpu': from basis.quaternion.glb, decoded in the vertex shader. */
+  async setDecoder(decoder) {
+    if (decoder === 'gpu' && !this.gpu) {
+      const gltf = await new GLTFLoader().setMeshoptDecoder(MeshoptDecoder).loadAsync(`/v1/jobs/${this.job.id}/artifacts/basis.quaternion.glb`);
+      const qb = await QuaternionBasis.fromGLTF(gltf);
+      const K4 = 4 * qb.componentCount; const f = qb.frameCount;
+      const mean = new Float32Array(K4); const sigma = new Float32Array(K4);
+      for (let j = 0; j < K4; j += 1) {
+        let a = 0; let b = 0;
+        for (let t = 0; t < f; t += 1) { const w = qb.frameWeights[t * K4 + j]; a += w; b += w * w; }
+        mean[j] = a / f; sigma[j] = Math.sqrt(Math.max(0, b / f - (a / f) ** 2));
+      }
+      // the file's normals are the base shape's: shade from the decoded surface instead
+      gltf.scene.traverse((o) => { if (o.isMesh) { o.material.flatShading = true; o.material.needsUpdate = true; } });
+      this.gpu = { gltf, qb, mean, sigma };
+      this.stage.scenes[1].add(gltf.scene);
+    }
+    this.state.decoder = decoder === 'gpu' ? 'gpu' : 'cpu';
+    if (this.decoderSelect) this.decoderSelect.value = this.state.decoder;
+    this.update();
+    return this.state.decoder;
+  }
+
+  /** The GPU decoder's weights (4K) and centroid for the current state. */
+  gpuWeights() {
+    const { qb, mean, sigma } = this.gpu;
+    const { state } = this;
+    const K4 = 4 * qb.componentCount;
+    if (state.tab === 'animation') {
+      const w = Float32Array.from(qb.frameWeights.subarray(state.t * K4, (state.t + 1) * K4));
+      w.fill(0, 4 * state.K);
+      return { w, c: qb.translations ? Array.from(qb.translations.subarray(3 * state.t, 3 * state.t + 3)) : null };
+    }
+    const w = Float32Array.from(mean);
+    for (let d = 0; d < 4; d += 1) w[4 * state.k + d] += state.steps[d] * sigma[4 * state.k + d];
+    return { w, c: this.model.meanTranslation };
+  }
 
   setFrame(t) { this.state.t = Math.max(0, Math.min(this.model.f - 1, Math.round(t))); this.update(); }
 
@@ -202,6 +256,16 @@ class JobView {
     this.componentSelect.value = state.k;
     this.stepInputs.forEach(({ input, value }, d) => { input.value = state.steps[d]; value.textContent = `s = ${state.steps[d].toFixed(1)} σ`; });
     if (state.tab === 'animation') this.showFrame(); else this.showComponent();
+    const gpu = state.decoder === 'gpu' && this.gpu;
+    this.meshes[1].object.visible = !gpu;
+    if (this.gpu) this.gpu.gltf.scene.visible = Boolean(gpu);
+    if (gpu) {
+      const { w, c } = this.gpuWeights();
+      this.gpu.qb.setWeights(w);
+      if (c && this.gpu.qb.root) this.gpu.qb.root.position.set(c[0], c[1], c[2]);
+      this.labels[1].textContent += ' (basis.quaternion.glb, decoded on the GPU)';
+      this.legendBox.replaceChildren();
+    }
     this.stage.render();
   }
 
