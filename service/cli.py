@@ -379,7 +379,7 @@ def _schema(args) -> int:
 
 
 def _decompose(args) -> int:
-    from worker.pipeline import DecompositionSpec, decompose
+    from worker.pipeline import DecompositionSpec, dataset_name, decompose
 
     own, top = _method_params(args)
     params = {**own, **top}
@@ -389,7 +389,7 @@ def _decompose(args) -> int:
     if not spec.chooses_k:
         spec.estimator()  # validate parameters before reading the input
     sequence = load_sequence(args.input)
-    result = decompose(sequence, spec, args.out)
+    result = decompose(sequence, spec, args.out, name=dataset_name(args.input))
     if not args.quiet:
         curves = result["error_curves"]
         summary = {

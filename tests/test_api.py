@@ -274,11 +274,20 @@ def test_job_end_to_end_matches_qshape_decompose(client, dataset, seq, tmp_path,
     assert done["attempts"] == 1 and done["n_components"] == 4 and done["error"] is None
     t = done["timings"]
     assert t["queue_seconds"] >= 0 and t["run_seconds"] > 0 and t["finished_at"] >= t["started_at"] >= t["created_at"]
-    assert set(done["artifacts"]) >= {"result.json", "weights.npy"}
+    figures = {"error_curves.png", "variance.png", "rate_distortion.png", "components.png"}
+    assert set(done["artifacts"]) >= {"result.json", "weights.npy", "model.npz", "basis.glb"} | figures
     listing = client.get(f"/v1/jobs/{job['id']}/artifacts").json()["items"]
     assert {a["name"] for a in listing} == set(done["artifacts"])
+    assert {a["name"] for a in listing if a["media_type"] == "image/png"} == figures
     result = client.get(f"/v1/jobs/{job['id']}/artifacts/result.json")
     assert result.headers["content-type"].startswith("application/json")
+    assert result.headers["content-disposition"].startswith("attachment")
+    for name in sorted(figures):  # the figures open in a browser: image/png, inline
+        png = client.get(f"/v1/jobs/{job['id']}/artifacts/{name}")
+        assert png.status_code == 200 and png.content.startswith(b"\x89PNG\r\n\x1a\n"), name
+        assert png.headers["content-type"] == "image/png"
+        assert png.headers["content-disposition"].startswith("inline") and name in png.headers["content-disposition"]
+    assert result.json()["dataset_name"] == "seq"  # the uploaded file's name, in the figures' titles
     weights = client.get(f"/v1/jobs/{job['id']}/artifacts/weights.npy").content
     local, local_weights = decompose_locally(tmp_path, npz_bytes(*seq), "seq.npz",
                                              ["--method", method, "-k", "4", "--folds", "4", "--mass", "--center", "mass",

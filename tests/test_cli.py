@@ -43,6 +43,9 @@ def test_decompose_writes_the_contracted_artifacts(tmp_path, sequence_file, meth
     per = 3 if method == "pca" else 4
     assert curves["memory_floats"] == [k * per * 30 for k in (1, 2, 3, 4)]
     assert result["timings"]["fit_seconds"] >= 0
+    assert result["dataset_name"] == "seq"  # INPUT's name, in the figures' titles
+    for figure in ("error_curves.png", "variance.png", "rate_distortion.png", "components.png"):
+        assert (out / figure).read_bytes().startswith(b"\x89PNG\r\n\x1a\n"), figure
     weights = np.load(out / "weights.npy")
     assert weights.shape == weights_shape
     assert not list(out.glob(".*.tmp"))  # no temporary files left behind

@@ -73,6 +73,9 @@ def test_the_schema_tells_the_methods_apart(results, validator):
     assert errors(validator, {**pca, "error_curves": {**curves, "train_erms": [-1.0] * len(curves["train_erms"])}})
     assert errors(validator, {**pca, "error_curves": {**curves, "folds": None, "test_erms": [0.1]}})
     assert errors(validator, {**pca, "more": "welcome"}) == []  # more keys are welcome
+    assert pca["dataset_name"] is None  # decompose() without a name
+    assert errors(validator, {**pca, "dataset_name": "horse-gallop"}) == []
+    assert errors(validator, {**pca, "dataset_name": 3})
 
 
 def test_optional_compression_block_validates(results, validator):

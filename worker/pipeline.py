@@ -4,8 +4,8 @@
 writes the artifacts of DESIGN.md into a folder: ``result.json``, ``weights.npy`` (and for
 pca/qpca the frames' ``centroids.npy``), ``basis.glb``
 (and its quantized sibling ``basis.compact.glb``), ``model.npz`` (the shape space that encodes
-and decodes new frames) and the figures ``error_curves.png``, ``variance.png`` or
-``convergence.png``.
+and decodes new frames) and the figures ``error_curves.png``, ``rate_distortion.png``,
+``components.png`` and ``variance.png`` or ``convergence.png``.
 """
 
 from __future__ import annotations
@@ -33,7 +33,7 @@ from qcore.threads import fit_threads
 
 from .artifacts import write_json_atomic, write_npy_atomic
 
-__all__ = ["DecompositionSpec", "decompose", "job_memory_bytes", "check_job_memory"]
+__all__ = ["DecompositionSpec", "decompose", "dataset_name", "job_memory_bytes", "check_job_memory"]
 
 Progress = Callable[[str, float, Optional[int]], None]
 
@@ -192,15 +192,35 @@ def _truncate_curves(curves: dict, k: int) -> dict:
     return out
 
 
-def decompose(sequence: MeshSequence, spec: DecompositionSpec, out_dir, progress: Progress | None = None) -> dict:
+#: file name endings that :func:`dataset_name` drops
+_INPUT_SUFFIXES = (".npz", ".zip", ".glb", ".gltf", ".obj", ".ply", ".off")
+
+
+def dataset_name(filename) -> str | None:
+    """The name of a dataset for titles: its file (or folder) name without the folder and the
+    input format's ending, e.g. ``horse-gallop`` for ``../datasets/horse-gallop.npz``; at most 100
+    printable characters; None when nothing is left."""
+    if filename is None:
+        return None
+    name = str(filename).replace("\\", "/").rstrip("/").rsplit("/", 1)[-1]
+    if name.lower().endswith(_INPUT_SUFFIXES):
+        name = name.rsplit(".", 1)[0]
+    name = "".join(ch if ch.isprintable() else "_" for ch in name).strip()[:100]
+    return name or None
+
+
+def decompose(sequence: MeshSequence, spec: DecompositionSpec, out_dir, progress: Progress | None = None,
+              name: str | None = None) -> dict:
     """Run ``spec`` on ``sequence``, write the artifacts into ``out_dir`` and return result.json's content.
 
-    Everything runs with the process's thread setting (:mod:`qcore.threads`)."""
+    ``name`` is the dataset's name for result.json's ``dataset_name`` and the figures' titles (see
+    :func:`dataset_name`).  Everything runs with the process's thread setting (:mod:`qcore.threads`)."""
     with fit_threads():
-        return _decompose(sequence, spec, out_dir, progress)
+        return _decompose(sequence, spec, out_dir, progress, name)
 
 
-def _decompose(sequence: MeshSequence, spec: DecompositionSpec, out_dir, progress: Progress | None) -> dict:
+def _decompose(sequence: MeshSequence, spec: DecompositionSpec, out_dir, progress: Progress | None,
+               name: str | None = None) -> dict:
     report = progress or (lambda stage, fraction, iteration=None: None)
     v, faces = sequence.vertices, sequence.faces
     estimator = spec.estimator(v.shape[0])
@@ -287,6 +307,7 @@ def _decompose(sequence: MeshSequence, spec: DecompositionSpec, out_dir, progres
     params = {k: _jsonable(val) for k, val in model.get_params().items() if k != "n_components"}
     result = {
         "method": spec.method,
+        "dataset_name": name,
         "quaternion": spec.method in QUATERNION_METHODS,
         "n_vertices": int(v.shape[1]),
         "n_frames": int(v.shape[0]),
@@ -321,7 +342,9 @@ def _decompose(sequence: MeshSequence, spec: DecompositionSpec, out_dir, progres
         result["explained_variance_ratio"] = (eigenvalues / total if total > 0 else np.zeros_like(eigenvalues)).tolist()
     timings["write_seconds"] = time.perf_counter() - t0
     result["timings"] = timings
-    write_plots(result, out)
+    t0 = time.perf_counter()
+    write_plots(result, out, space=space, weights=weights)
+    timings["plots_seconds"] = time.perf_counter() - t0
     write_json_atomic(out / "result.json", result)
     report("done", 1.0, None)
     return result

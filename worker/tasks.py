@@ -27,7 +27,7 @@ from service.logs import bind, log_event
 from service.settings import Settings
 from service.store import Store
 
-from .pipeline import DecompositionSpec, decompose
+from .pipeline import DecompositionSpec, dataset_name, decompose
 
 __all__ = ["Runtime", "TASK_NAME", "JobStopped", "JobCancelled", "LeaseLost", "WorkerShutdown", "Reporter"]
 
@@ -203,9 +203,10 @@ class Runtime:
             staging = self.store.staging_dir(job_id, claim.attempt)
             try:
                 with reporter.heartbeating(period=max(s.lease_seconds / 4, 0.05)):
-                    sequence = self._load(claim)
+                    sequence, filename = self._load(claim)
                     reporter("loaded", 0.0, None)
-                    result = decompose(sequence, DecompositionSpec(**claim.spec), staging, reporter)
+                    result = decompose(sequence, DecompositionSpec(**claim.spec), staging, reporter,
+                                       name=dataset_name(filename))
                     reporter.check()
                     published = self.store.publish(staging, job_id, claim.attempt)
             except JobStopped as stop:
@@ -239,9 +240,11 @@ class Runtime:
             return "superseded"
 
     def _load(self, claim: lifecycle.Claim):
+        """The job's mesh sequence and its dataset's uploaded file name."""
         with self.db.session() as session:
             dataset = session.get(Dataset, claim.dataset_id)
             path = None if dataset is None else dataset.path
+            filename = None if dataset is None else dataset.filename
         if path is None:
             raise ValueError(f"dataset {claim.dataset_id} was deleted before the job ran")
-        return load_sequence(self.store.path(path), self.settings.limits())
+        return load_sequence(self.store.path(path), self.settings.limits()), filename

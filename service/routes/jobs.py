@@ -236,17 +236,27 @@ def _media_type(name: str) -> str:
     return MEDIA_TYPES.get("." + name.rsplit(".", 1)[-1].lower(), "application/octet-stream")
 
 
+#: media types a browser shows in place: served inline, everything else as an attachment
+INLINE_MEDIA_TYPES = frozenset({"image/png"})
+
+
 @router.get("/{job_id}/artifacts/{name}", responses={**errors(401, 404, 409), 200: {"content": {
-    "application/json": {}, "application/octet-stream": {}, "model/gltf-binary": {}}, "description": "the artifact"}},
+    "application/json": {}, "application/octet-stream": {}, "model/gltf-binary": {}, "image/png": {}},
+    "description": "the artifact"}},
     response_class=FileResponse, summary="Download an artifact")
 def download_artifact(job_id: JobId, name: Annotated[str, FastAPIPath(pattern=r"^[A-Za-z0-9._-]{1,100}$")], who: Principal = Depends(principal), svc: Services = Depends(services)):
-    """``result.json``, ``weights.npy``, ``basis.glb`` (when written): the files ``qshape decompose`` writes."""
+    """``result.json``, ``weights.npy``, ``basis.glb`` (when written): the files ``qshape decompose`` writes.
+
+    The figures (``*.png``) are served as ``image/png`` with ``Content-Disposition: inline`` (a
+    browser shows them); every other file is an attachment."""
     job = _succeeded(svc, who, job_id)
     path = svc.store.artifact_file(job.artifacts_path, name)
     if path is None:
         available = ", ".join(svc.store.artifact_names(job.artifacts_path))
         raise ApiError(404, f"job {job_id} has no artifact {name!r}; available: {available}")
-    return FileResponse(path, media_type=_media_type(name), filename=name)
+    media_type = _media_type(name)
+    disposition = "inline" if media_type in INLINE_MEDIA_TYPES else "attachment"
+    return FileResponse(path, media_type=media_type, filename=name, content_disposition_type=disposition)
 
 
 # ------------------------------------------------------------------------------------------------

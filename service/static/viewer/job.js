@@ -316,8 +316,9 @@ class JobView {
     const top = Math.max(...errors);
     this.meshes[1].set(moved, top > 0 ? colours(errors, top, 'heat') : null);
     this.meshes[1].mark(null);
-    const dims = model.quaternion ? DIMS.map((d, i) => `${state.steps[i].toFixed(1)}σ_${d}`).join(' ') : `${state.steps[0].toFixed(1)}σ`;
-    this.labels[1].textContent = `${model.sparse ? 'rest' : 'mean'} + ${dims} along component ${k + 1}`;
+    const terms = (model.quaternion ? DIMS : ['']).map((d, i) => [state.steps[i], d ? `σ_${d}` : 'σ'])
+      .filter(([s]) => s !== 0).map(([s, sym]) => `${s < 0 ? '−' : '+'} ${Math.abs(s).toFixed(1)} ${sym}`);
+    this.labels[1].textContent = `${model.sparse ? 'rest shape' : 'mean shape'} ${terms.length ? `${terms.join(' ')} along component ${k + 1}` : '(move a slider)'}`;
     if (top > 0 && !model.sparse) this.legendBox.replaceChildren(legend('displacement per vertex', top, 'heat'));
     this.stats.replaceChildren(el('p', {}, `Component ${k + 1} of ${model.K}: ${sigmas}.`),
       el('p', { class: 'muted' }, `Largest displacement: ${fmt(top)} (${fmt(100 * top / this.diag, 3)} % of the diagonal).`));
