@@ -19,8 +19,11 @@ standard deviation.  The optimization alternates a block-coordinate descent on t
 the constraint max|w_i| = 1 of (5.2), the support maps of (5.5) recomputed from each component's
 centre (all components' geodesic distances solved together), and ADMM on the components
 (Algorithms 4, 5, 6) with the small system factorized once per outer iteration and the sparse
-Laplacian system (λ1 L + ρ I) factorized once per fit.  Components and weights are returned in
-the input's units; projection of new frames is least squares (5.24-5.28).
+Laplacian system (λ1 L + ρ I) factorized once per fit; the geodesic distances are accurate up to
+d_max (:class:`~qcore.operators.HeatGeodesics` with ``reach=d_max``), and infinite on other
+connected pieces.  The final weights are least squares (5.26) unless that raises the objective
+(``_final_step``).  Components and weights are returned in the input's units; projection of new
+frames is least squares (5.24-5.28).
 """
 
 from __future__ import annotations
@@ -285,16 +288,23 @@ class _SparseComponents:
             laplacian = state["lap_solver"].energy(A.columns(X)) if state["lap_solver"] is not None else 0.0
         return {"data": max(float(data), 0.0), "sparsity": sparsity, "laplacian": laplacian}
 
-    def _record(self, phase: str, X, W, state, sums=None, products=None, laplacian=None):
-        """Append the objective at (X, W) to ``history_`` and report progress (``sums``,
-        ``products`` and ``laplacian`` as for :meth:`_terms`)."""
+    def _objective(self, X, W, state, new_weights: bool, sums=None, products=None, laplacian=None) -> dict:
+        """The terms of :meth:`_terms` and their ``total`` at (X, W); ``new_weights``: W is not the
+        last record's, so the products Y W* and W W* the data term needs are made first."""
         A = self._algebra
-        if phase != "admm":  # a new W: refresh the products the data term needs
+        if new_weights:
             right = A.rmul_matrix(A.adj(W))  # Y W* = Y @ right, its row halves on two threads
             state["ywt"] = row_product(state["Y"], right, np.empty((state["Y"].shape[0], right.shape[1])))
             state["wwt"] = W @ A.adj(W)
         t = self._terms(X, W, state, sums, products, laplacian)
         t["total"] = t["data"] + t["sparsity"] + t["laplacian"]
+        return t
+
+    def _record(self, phase: str, X, W, state, sums=None, products=None, laplacian=None, terms=None):
+        """Append the objective at (X, W) to ``history_`` and report progress (``sums``,
+        ``products`` and ``laplacian`` as for :meth:`_terms`; ``terms``: the :meth:`_objective`
+        at (X, W) when it is known already)."""
+        t = terms if terms is not None else self._objective(X, W, state, phase != "admm", sums, products, laplacian)
         if not np.isfinite(t["total"]):
             raise ValueError(f"the objective is {t['total']} at record {len(self.history_)} ({phase}): the data or "
                              f"the parameters (sparsity = {self.sparsity!r}, rho = {self.rho!r}, laplacian = "
@@ -502,7 +512,7 @@ class _SparseComponents:
         rest_scaled = (rest - offset) * box
 
         Y = A.data(disp)
-        heat = HeatGeodesics(rest_scaled, faces)
+        heat = HeatGeodesics(rest_scaled, faces, reach=float(self.d_max))  # accurate up to d_max of (5.5)
         geo = _DistanceFields(heat)
         lap_weight = 0.0
         if self.laplacian is not None:
@@ -558,9 +568,70 @@ class _SparseComponents:
             # U is the last record's (the initialization's or the last ADMM run's): so is its Laplacian term
             self._record("weights", U, W, state, products=products, laplacian=self.history_[-1]["laplacian"])
             U = self._admm(U, W, state)
-        U, W = self._final_weights(Y, U)
-        self._record("final", U, W, state)
+        U, W = self._final_step(Y, U, W, state)
         return U, W, centres
+
+    def _final_step(self, Y, U, W, state):
+        """The returned components and weights: of two final weight steps on the last components,
+        the one with the lower objective, which is never above the last record's.
+
+        (U, W) are the last ADMM iterate's components and the block-coordinate weights (5.2)
+        they were fitted with (after ``n_iter = 0``, the initialization's); the last record is
+        their objective -- (5.1) with (5.4) and (5.5), (5.6) with (5.7), (5.12), (5.20).  The
+        two steps:
+
+        * least squares (5.26), each row's peak moved into its component so that max|w_k| = 1
+          (5.2) (:meth:`_final_weights`): the best fit U allows, but it minimizes only the data
+          term, and moving the peaks rescales the components' sparsity and Laplacian terms.
+          Where the regularization has shrunk the components, least squares wants weights above
+          1 and the regularizers grow by more than the data term falls (the Laplacian variants
+          on every data set tried); with more components than the frames can tell apart (K > f,
+          or nearly collinear components) it puts large weights of opposite signs on them, and
+          the objective grows by orders of magnitude;
+        * the weights under the constraint, relaxed to max|w_k| <= 1, for the fixed U
+          (:meth:`_bounded_weights`), each row's peak then moved into its component.  Starting
+          from W, which is feasible, it cannot raise the data term, and a peak p <= 1 moved into
+          a component scales its sparsity term by p and its Laplacian term by p^2, so its
+          objective is at most the last record's (up to rounding).
+
+        So the final record never exceeds the last ADMM iterate's objective, and ``weights_`` is
+        least squares whenever least squares does not raise the objective (:meth:`transform` is
+        least squares (5.26) either way)."""
+        last = self.history_[-1]
+        U_ls, W_ls = self._final_weights(Y, U)
+        least_squares = self._objective(U_ls, W_ls, state, new_weights=True)
+        if least_squares["total"] <= last["total"]:
+            self._record("final", U_ls, W_ls, state, terms=least_squares)
+            return U_ls, W_ls
+        U, W = self._bounded_weights(Y, U, W)
+        self._record("final", U, W, state)
+        return U, W
+
+    def _bounded_weights(self, Y, U, W, sweeps: int = 10):
+        """``argmin ||Y - U W||^2`` over W with every |w_kt| <= 1 (the constraint (5.2) relaxed to
+        a bound), by ``sweeps`` block-coordinate sweeps over the rows from the feasible ``W``
+        (each row's minimizer given the others, clipped to the bound: exact for a row, whose
+        terms are separate per frame; with ``nonnegative_weights`` to [0, 1]); then each row's
+        peak moved into its component, so that max|w_k| = 1 (5.2).  Each row step lowers the
+        data term or leaves it."""
+        A = self._algebra
+        W = W.copy()
+        G = A.gram(U)
+        P = A.gram(U, Y)
+        diag = A.diagonal(G)
+        scale = max(float(diag.max(initial=0.0)), np.finfo(float).tiny)
+        for _ in range(sweeps):
+            for k in range(W.shape[0]):
+                gkk = float(diag[k])
+                if gkk <= 1e-12 * scale:
+                    continue
+                w = (P[k : k + 1] - G[k : k + 1] @ W + W[k : k + 1] * gkk) / gkk
+                if self.nonnegative_weights:
+                    w = np.maximum(w, 0.0)
+                W[k : k + 1] = w * (1.0 / np.maximum(A.modulus(w), 1.0))
+        peak = A.modulus(W).max(axis=1)
+        peak[peak <= 0] = 1.0
+        return A.scale_columns(U, peak), W * (1.0 / peak)[:, None]
 
     def _energy_order(self, U, W) -> np.ndarray:
         """Components sorted by the squared norm of their contribution, ||u_k||^2 ||w_k||^2."""
@@ -695,15 +766,17 @@ class SPLOCS(_SparseComponents):
     nonnegative_weights : bool
         Keep every weight >= 0 (the reference implementation's convention, and what animators
         expect of blend shapes): each weight update projects onto w >= 0 and the final weights
-        are non-negative least squares.  The thesis's (5.2) allows signed weights (the default).
-        Real methods only.
+        are non-negative least squares (or bounded to [0, 1], as ``weights_`` says).  The
+        thesis's (5.2) allows signed weights (the default).  Real methods only.
 
     Attributes
     ----------
     components_ : ndarray (K, n, 3)
         Sparse displacement components in input units, sorted by their contribution.
     weights_ : ndarray (frames, K)
-        Weights of the training frames, each component's max |w| = 1 (5.2).
+        Weights of the training frames, each component's max |w| = 1 (5.2): least squares (5.26)
+        unless that would raise the objective above the last ADMM iterate's, else the best fit
+        under |w| <= 1 (see ``_final_step``; :meth:`transform` is least squares either way).
     rest_shape_ : ndarray (n, 3)
     history_ : list of dict
         After the initialization, every weight update and every ADMM iteration: ``data``,

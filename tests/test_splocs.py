@@ -52,29 +52,38 @@ def test_admm_never_raises_the_objective(fitted, name):
     assert h[-1]["total"] < h[0]["total"]
 
 
-@pytest.mark.parametrize("name", METHODS)
-def test_history_is_the_minimized_objective(fitted, planted, name):
-    """Recompute the objective of (5.1)/(5.6)/(5.12)/(5.20) from the returned model, independently."""
-    v, faces, _ = planted
-    m = fitted[name]
+def objective(m, v, faces, components, weights) -> dict:
+    """The terms of (5.1)/(5.6)/(5.12)/(5.20), in normalized units, of a fitted model's frames
+    ``v`` at these components (K, n, 3|4) and weights (f, K) | (f, K, 4) in input units, with
+    the model's final strengths and Laplacian weight: computed here, independently of the fit."""
     box, std = m.scale_, m.std_
     Y = (v - m.rest_shape_[None]) * box / std
-    U = m.components_ * box / std  # (K, n, 3|4) in normalized units
+    U = components * box / std  # (K, n, 3|4) in normalized units
     if isinstance(m, QSPLOCS):
         Uq = QArray.from_array(U).T  # (n, K)
-        Wq = QArray.from_array(m.weights_).T  # (K, f)
+        Wq = QArray.from_array(weights).T  # (K, f)
         data = (pure(Y).T - Uq @ Wq).norm2().sum()
     else:
-        data = ((Y - np.einsum("fk,knc->fnc", m.weights_, U)) ** 2).sum()
+        data = ((Y - np.einsum("fk,knc->fnc", weights, U)) ** 2).sum()
     norms = np.sqrt((U**2).sum(axis=-1)).T  # (n, K)
     sparsity = (m.regularization_ * norms).sum()
     lap = 0.0
     if m.laplacian_weight_:
         L = cotangent_laplacian((m.rest_shape_ - m.offset_) * box, faces)
         lap = 0.5 * m.laplacian_weight_ * sum(float(np.vdot(U[k], L @ U[k])) for k in range(len(U)))
+    return {"data": float(data), "sparsity": float(sparsity), "laplacian": lap, "total": float(data + sparsity + lap)}
+
+
+@pytest.mark.parametrize("name", METHODS)
+def test_history_is_the_minimized_objective(fitted, planted, name):
+    """Recompute the objective of (5.1)/(5.6)/(5.12)/(5.20) from the returned model, independently."""
+    v, faces, _ = planted
+    m = fitted[name]
+    got = objective(m, v, faces, m.components_, m.weights_)
     last = m.history_[-1]
-    np.testing.assert_allclose([last["data"], last["sparsity"], last["laplacian"]], [data, sparsity, lap], rtol=1e-8, atol=1e-9)
-    np.testing.assert_allclose(last["total"], data + sparsity + lap, rtol=1e-8)
+    np.testing.assert_allclose([last["data"], last["sparsity"], last["laplacian"]],
+                               [got["data"], got["sparsity"], got["laplacian"]], rtol=1e-8, atol=1e-9)
+    np.testing.assert_allclose(last["total"], got["total"], rtol=1e-8)
 
 
 @pytest.mark.parametrize("name", ["splocs", "qsplocs", "splocs_lap", "qsplocs_combined"])
@@ -209,14 +218,41 @@ def test_inputs_are_validated(planted):
         make_estimator("splocs", 3, {"laplacian": 1.0})
 
 
+def _modulus(w):
+    return np.sqrt((w**2).sum(axis=-1)) if w.ndim == 3 else np.abs(w)
+
+
 @pytest.mark.parametrize("name", METHODS)
-def test_training_weights_are_the_least_squares_fit(fitted, planted, name):
-    """weights_ reproduce the frames as well as least squares (5.26) does, under max|w| = 1 (5.2)."""
-    v, _, _ = planted
+def test_training_weights_are_least_squares_unless_that_raises_the_objective(fitted, planted, name):
+    """weights_ are least squares (5.26), each component's peak moved into it (5.2), when that
+    does not raise the objective above the last ADMM iterate's; else they are the best fit
+    under |w| <= 1 (no feasible perturbation fits better), with max|w_k| = 1.  The Laplacian
+    variants are the second case here: least squares undoes the shrinkage of their components
+    and the regularizers grow by more than the data term falls."""
+    v, faces, _ = planted
     m = fitted[name]
-    fit = ((m.inverse_transform(m.weights_) - v) ** 2).sum()
-    best = ((m.inverse_transform(m.transform(v)) - v) ** 2).sum()
-    np.testing.assert_allclose(fit, best, rtol=1e-8, atol=1e-14)
+    last_admm = [h for h in m.history_ if h["phase"] == "admm"][-1]["total"]
+    assert m.history_[-1]["phase"] == "final" and m.history_[-1]["total"] <= last_admm * (1 + 1e-12)
+
+    def error(w):
+        return ((m.inverse_transform(w) - v) ** 2).sum()
+
+    lsq = m.transform(v)
+    peak = _modulus(lsq).max(axis=0)
+    scale = peak[:, None, None]
+    weights = lsq / (peak[None, :, None] if lsq.ndim == 3 else peak[None, :])
+    least_squares = objective(m, v, faces, m.components_ * scale, weights)["total"]
+    if least_squares <= last_admm:
+        np.testing.assert_allclose(error(m.weights_), error(lsq), rtol=1e-8, atol=1e-14)
+        return
+    assert m.history_[-1]["total"] < least_squares
+    w = m.weights_
+    np.testing.assert_allclose(_modulus(w).max(axis=0), 1.0)
+    rng = np.random.default_rng(0)
+    for _ in range(5):
+        moved = w + 1e-3 * rng.standard_normal(w.shape)
+        moved = moved / np.maximum(_modulus(moved), 1.0)[..., None] if w.ndim == 3 else np.clip(moved, -1.0, 1.0)
+        assert error(w) <= error(moved) * (1 + 1e-9)
 
 
 def test_static_frames_and_bad_seeds_are_rejected(planted):
@@ -482,3 +518,48 @@ def test_weight_update_products_give_the_same_objective(planted, cls):
     for term in ("data", "sparsity", "total"):
         np.testing.assert_allclose(with_products[term], direct[term], rtol=1e-10)
     assert direct["data"] > 0.01 * state["yy"]  # a real fit residual, not a cancellation
+
+
+@pytest.mark.parametrize("name", METHODS)
+def test_the_final_step_never_raises_the_objective_with_more_components_than_frames(name):
+    """9 frames, K = 20: least squares (5.26) on nearly collinear components gives huge weights of
+    opposite signs, moved into the components by (5.2); the final step keeps the objective at
+    most the last ADMM iterate's and the components within a small multiple of the data."""
+    v, faces, _ = planted_deformations(9, regions=3, direction="random", seed=0)
+    m = make_estimator(name, 20, {"random_state": 0}).fit(v, faces)
+    last_admm = [h for h in m.history_ if h["phase"] == "admm"][-1]["total"]
+    assert m.history_[-1]["phase"] == "final"
+    assert m.history_[-1]["total"] <= last_admm * (1 + 1e-9), (m.history_[-1], last_admm)
+    Y = (v - m.rest_shape_[None]) * m.scale_ / m.std_
+    U = m.components_ * m.scale_ / m.std_
+    assert np.abs(U).max() <= 2 * np.abs(Y).max()
+    assert np.isfinite(m.weights_).all() and _modulus(m.weights_).max() <= 1 + 1e-12
+
+
+def two_pieces(frames=12):
+    """Two separate grids, 3 apart, each with one planted bump moving with its own weights:
+    (vertices, faces, vertices of the first piece)."""
+    va, fa, _ = planted_deformations(frames, regions=1, nx=12, ny=12, seed=1)
+    vb, fb, _ = planted_deformations(frames, regions=1, nx=12, ny=12, seed=2)
+    n = va.shape[1]
+    return np.concatenate([va, vb + np.array([3.0, 0.0, 0.0])], axis=1), np.concatenate([fa, fb + n]), n
+
+
+@pytest.mark.parametrize("name", METHODS)
+def test_support_maps_do_not_reach_another_piece(name):
+    """The distances from a centre to the other piece are inf, so Λ (5.5) has the full strength λ
+    there (as everywhere for the Laplacian variants), and with support maps and no Laplacian
+    term the components centred on one piece are exactly zero on the other (with finite
+    distances there, e.g. 0, the first piece's component picks up the second's bump).  The
+    Laplacian term of (5.12)/(5.20) is quadratic, so it rewards splitting a deformation between
+    components whose weights correlate: there a component may keep entries on the other piece,
+    penalized by the full λ like any entry beyond d_max."""
+    v, faces, n = two_pieces()
+    m = make_estimator(name, 2, {"random_state": 0}).fit(v, faces)
+    first = m.centres_ < n
+    assert sorted(first) == [False, True], "one component centred on each piece"
+    other = np.where(first[None, :], np.arange(len(v[0]))[:, None] >= n, np.arange(len(v[0]))[:, None] < n)  # (n, K)
+    np.testing.assert_array_equal(m.regularization_[other], float(m.sparsity))
+    if name in ("splocs", "qsplocs"):
+        norms = np.sqrt((m.components_**2).sum(axis=-1)).T  # (n, K)
+        assert np.all(norms[other] == 0.0) and np.all(norms[~other].max(axis=0) > 0)
