@@ -313,21 +313,24 @@ def test_oversized_headers_are_refused_and_the_server_stays_responsive(served):
     assert served.get("/healthz").status_code == 200
 
 
+def _body_start(kind: str) -> bytes:
+    """A request's headers and the start of a body that promises far more (a JSON job, or an upload)."""
+    if kind == "json":
+        return (b"POST /v1/jobs HTTP/1.1\r\nHost: 127.0.0.1\r\nContent-Type: application/json\r\n"
+                b"Content-Length: 60000\r\n\r\n" b'{"dataset_id": "')
+    return (b"POST /v1/datasets HTTP/1.1\r\nHost: 127.0.0.1\r\nContent-Type: multipart/form-data; boundary=XyZ\r\n"
+            b"Content-Length: 100000\r\n\r\n"
+            b'--XyZ\r\nContent-Disposition: form-data; name="file"; filename="s.npz"\r\n\r\nPK')
+
+
 @pytest.mark.parametrize("kind", ["json", "multipart"])
 def test_a_stalled_body_is_answered_408(served, kind):
     """Headers complete, then the body stops: 408 after QSHAPE_BODY_TIMEOUT, nothing kept."""
     import socket
 
-    if kind == "json":
-        head = b"POST /v1/jobs HTTP/1.1\r\nHost: 127.0.0.1\r\nContent-Type: application/json\r\nContent-Length: 1000\r\n\r\n"
-        start = b'{"dataset_id": '
-    else:
-        head = (b"POST /v1/datasets HTTP/1.1\r\nHost: 127.0.0.1\r\nContent-Type: multipart/form-data; boundary=XyZ\r\n"
-                b"Content-Length: 100000\r\n\r\n")
-        start = b'--XyZ\r\nContent-Disposition: form-data; name="file"; filename="s.npz"\r\n\r\nPK'
     with socket.create_connection(("127.0.0.1", served.port), timeout=10) as sock:
         t0 = time.perf_counter()
-        sock.sendall(head + start)
+        sock.sendall(_body_start(kind))
         answer = sock.recv(65536)
         assert answer.startswith(b"HTTP/1.1 408"), answer[:300]
         assert 1.0 < time.perf_counter() - t0 < 5.0
@@ -340,16 +343,9 @@ def test_a_trickled_body_is_answered_408(served, kind):
     408 soon after body_timeout seconds, nothing kept."""
     import socket
 
-    if kind == "json":
-        head = b"POST /v1/jobs HTTP/1.1\r\nHost: 127.0.0.1\r\nContent-Type: application/json\r\nContent-Length: 60000\r\n\r\n"
-        start = b'{"dataset_id": "'
-    else:
-        head = (b"POST /v1/datasets HTTP/1.1\r\nHost: 127.0.0.1\r\nContent-Type: multipart/form-data; boundary=XyZ\r\n"
-                b"Content-Length: 100000\r\n\r\n")
-        start = b'--XyZ\r\nContent-Disposition: form-data; name="file"; filename="s.npz"\r\n\r\nPK'
     with socket.create_connection(("127.0.0.1", served.port), timeout=10) as sock:
         t0 = time.perf_counter()
-        sock.sendall(head + start)
+        sock.sendall(_body_start(kind))
         sock.settimeout(0.5)
         answer = b""
         while not answer and time.perf_counter() - t0 < 8:

@@ -8,10 +8,7 @@
 // on stderr) when a page's promise rejects or the browser cannot start, 2 on bad usage.  Used by
 // tests/test_browser_decoder.py with tools/gltf/readback.html.  No browser is downloaded: the
 // executable is given (default /usr/bin/chromium, or $CHROMIUM).
-import { mkdtemp, rm } from 'node:fs/promises';
-import { tmpdir } from 'node:os';
-import { join } from 'node:path';
-import { chromium } from 'playwright-core';
+import { watchedPage, withChromium } from './chromium.mjs';
 
 const args = process.argv.slice(2);
 const option = (name, fallback) => {
@@ -27,25 +24,10 @@ if (args.length === 0) {
   process.exit(2);
 }
 
-const FLAGS = [
-  '--headless', '--no-sandbox', '--disable-gpu', '--disable-quic', '--no-first-run',
-  '--disable-background-networking', '--disable-component-update', '--disable-sync',
-  '--use-angle=swiftshader', '--enable-unsafe-swiftshader', // WebGL2 on the CPU
-];
-
-const profile = await mkdtemp(join(tmpdir(), 'qshape-chromium-'));
-let context = null;
-let status = 0;
-try {
-  context = await chromium.launchPersistentContext(profile, { executablePath, headless: true, args: FLAGS, timeout });
+await withChromium({ executablePath, timeout }, async (context) => {
   const pages = [];
   for (const url of args) {
-    const page = await context.newPage();
-    const messages = [];
-    const pageErrors = [];
-    page.on('console', (m) => messages.push({ type: m.type(), text: m.text() }));
-    page.on('pageerror', (e) => pageErrors.push(String(e && e.stack ? e.stack : e)));
-    page.setDefaultTimeout(timeout);
+    const { page, messages, pageErrors } = await watchedPage(context, timeout);
     await page.goto(url, { waitUntil: 'load', timeout });
     await page.waitForFunction(() => window.qshapeResult !== undefined, null, { timeout });
     let result;
@@ -57,12 +39,5 @@ try {
     pages.push({ url, result, console: messages, pageErrors });
     await page.close();
   }
-  process.stdout.write(JSON.stringify({ pages }) + '\n');
-} catch (err) {
-  console.error(String(err && err.stack ? err.stack : err));
-  status = 1;
-} finally {
-  if (context) await context.close().catch(() => {});
-  await rm(profile, { recursive: true, force: true }).catch(() => {});
-}
-process.exit(status);
+  return { pages };
+});

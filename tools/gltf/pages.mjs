@@ -13,27 +13,13 @@
 // "responses": [URL...] (answered; a request the page's policy refused has none)};
 // exit 1 on a failure to drive the browser (the error on stderr).
 import { readFileSync } from 'node:fs';
-import { mkdtemp, rm } from 'node:fs/promises';
-import { tmpdir } from 'node:os';
 import { join } from 'node:path';
-import { chromium } from 'playwright-core';
+import { watchedPage, withChromium } from './chromium.mjs';
 
 const plan = JSON.parse(readFileSync(process.argv[2], 'utf8'));
 const executablePath = plan.chromium || process.env.CHROMIUM || '/usr/bin/chromium';
 const timeout = 1000 * (plan.timeout || 120);
-const FLAGS = [
-  '--headless', '--no-sandbox', '--disable-gpu', '--disable-quic', '--no-first-run',
-  '--disable-background-networking', '--disable-component-update', '--disable-sync',
-  '--use-angle=swiftshader', '--enable-unsafe-swiftshader',
-];
-
-const profile = await mkdtemp(join(tmpdir(), 'qshape-chromium-'));
-let context = null;
-let status = 0;
-try {
-  context = await chromium.launchPersistentContext(profile, {
-    executablePath, headless: true, args: FLAGS, timeout, viewport: { width: 1400, height: 1000 },
-  });
+await withChromium({ executablePath, timeout, viewport: { width: 1400, height: 1000 } }, async (context) => {
   const requests = [];
   const responses = [];
   context.on('request', (r) => requests.push(r.url()));
@@ -48,12 +34,7 @@ try {
   }
   const pages = [];
   for (const spec of plan.pages) {
-    const page = await context.newPage();
-    const messages = [];
-    const pageErrors = [];
-    page.on('console', (m) => messages.push({ type: m.type(), text: m.text() }));
-    page.on('pageerror', (e) => pageErrors.push(String(e && e.stack ? e.stack : e)));
-    page.setDefaultTimeout(timeout);
+    const { page, messages, pageErrors } = await watchedPage(context, timeout);
     const response = await page.goto(`${plan.base}${spec.path}`, { waitUntil: 'load', timeout });
     const values = [];
     if (response.status() === 200) {
@@ -80,12 +61,5 @@ try {
       text: (await page.textContent('body')) || '' });
     await page.close();
   }
-  process.stdout.write(JSON.stringify({ pages, requests, responses }) + '\n');
-} catch (err) {
-  console.error(String(err && err.stack ? err.stack : err));
-  status = 1;
-} finally {
-  if (context) await context.close().catch(() => {});
-  await rm(profile, { recursive: true, force: true }).catch(() => {});
-}
-process.exit(status);
+  return { pages, requests, responses };
+});
