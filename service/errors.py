@@ -18,7 +18,7 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from .schemas import METHOD_PARAMS
 
-__all__ = ["ApiError", "install_handlers", "field_errors"]
+__all__ = ["ApiError", "install_handlers", "field_errors", "envelope", "STATUS_TYPES"]
 
 log = logging.getLogger("qshape.api")
 
@@ -94,8 +94,25 @@ def _raw_errors(exc: RequestValidationError) -> list[dict]:
     return out
 
 
+#: the ``type`` of an answer's one entry when the route named no field: what kind of refusal it is
+STATUS_TYPES = {400: "malformed_request", 401: "unauthorized", 403: "forbidden", 404: "not_found", 405: "method_not_allowed",
+                408: "timeout", 409: "conflict", 413: "too_large", 415: "unsupported_media_type", 422: "value_error",
+                429: "rate_limited", 500: "internal_error", 503: "unavailable", 507: "insufficient_storage"}
+
+
+def envelope(status: int, detail: str, errors=None) -> dict:
+    """The error answer's body.  Every answer names at least one entry: the routes' fields, or else
+    the subject its detail starts with ("authorization: ...", "job job_...") and the kind of refusal."""
+    if not errors:
+        head = detail.split(":", 1)[0] if ":" in detail[:40] else detail.split(" ", 1)[0]
+        named = head.replace("_", "").replace(".", "").replace("-", "").isalnum() and head.islower()
+        subject = head if named and (":" in detail[:40] or head in ("job", "dataset")) else "request"
+        errors = [field(subject, detail, STATUS_TYPES.get(status, "error"))]
+    return {"detail": detail, "errors": errors}
+
+
 def _response(status: int, detail: str, errors=None, headers=None) -> JSONResponse:
-    return JSONResponse({"detail": detail, "errors": errors or []}, status_code=status, headers=headers)
+    return JSONResponse(envelope(status, detail, errors), status_code=status, headers=headers)
 
 
 def install_handlers(app: FastAPI) -> None:

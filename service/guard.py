@@ -37,7 +37,7 @@ import re
 import time
 from urllib.parse import urlsplit
 
-from .errors import ApiError, field
+from .errors import ApiError, envelope, field
 from .settings import host_name, is_loopback
 
 __all__ = ["RequestGuard", "BodyPace", "UNSAFE_METHODS"]
@@ -46,7 +46,7 @@ UNSAFE_METHODS = frozenset({"POST", "PUT", "PATCH", "DELETE"})
 
 
 async def _answer(send, status: int, detail: str, errors=None, headers=None) -> None:
-    body = json.dumps({"detail": detail, "errors": errors or []}).encode()
+    body = json.dumps(envelope(status, detail, errors)).encode()
     # the client may still be sending the body it was refused: close the connection after the answer
     # rather than drain that body (a trickle would otherwise hold the connection with no timer)
     raw = [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode()),

@@ -161,6 +161,9 @@ class _Receiver(_PartHeaders):
     def on_headers_finished(self):
         name = self.disposition()
         if name != "file":
+            if self.disposition(b"filename"):  # a file under another name: say what is missing, now
+                message = f"field required: the file came in a part named {name[:40]!r}; name that part 'file'"
+                raise _Stop(ApiError(422, f"file: {message}", [field("file", message, "missing")]))
             self.part = "other"
             return
         if self.file_seen:
@@ -184,7 +187,8 @@ class _Receiver(_PartHeaders):
         else:
             self.other_bytes += n
             if self.other_bytes > _MAX_FIELD_BYTES:
-                raise _Stop(ApiError(422, "body: form fields other than 'file' are too large"))
+                raise _Stop(ApiError(422, "body: form fields other than 'file' are too large",
+                                     [field("body", f"fields other than 'file' over {_MAX_FIELD_BYTES} bytes", "too_large")]))
 
     def on_part_end(self):
         self.part = None

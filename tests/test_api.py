@@ -120,11 +120,15 @@ def test_readiness_reports_a_broken_store(tmp_path):
 # ------------------------------------------------------------------------------------------------
 
 
-def test_dataset_upload_get_list_delete(client, svc, seq):
+def test_dataset_upload_get_list_delete(client, svc):
+    seq = small_sequence(7)  # bytes no other test uploads: the same bytes again answer 200
     data = npz_bytes(*seq)
     r = upload(client, "walk.npz", data)
     assert r.status_code == 201
     d = r.json()
+    again = upload(client, "walk-again.npz", data)  # a retried upload: the same dataset, stored once
+    assert again.status_code == 200 and again.json() == d and again.headers["location"] == f"/v1/datasets/{d['id']}"
+    assert len(list((svc.store.root / "datasets").glob(f"{d['id']}*"))) == 1
     assert r.headers["location"] == f"/v1/datasets/{d['id']}"
     assert (d["n_frames"], d["n_vertices"], d["n_faces"]) == (16, 30, 28)
     assert d["sha256"] == hashlib.sha256(data).hexdigest() and d["size_bytes"] == len(data)
@@ -138,6 +142,19 @@ def test_dataset_upload_get_list_delete(client, svc, seq):
     assert client.get(f"/v1/datasets/{d['id']}").status_code == 404
     assert client.delete(f"/v1/datasets/{d['id']}").status_code == 404
     assert not (svc.store.root / "datasets" / d["id"]).exists()
+    fresh = upload(client, "walk.npz", data)  # deleted: the same bytes make a new dataset
+    assert fresh.status_code == 201 and fresh.json()["id"] != d["id"]
+    assert client.delete(f"/v1/datasets/{fresh.json()['id']}").status_code == 204
+
+
+def test_the_same_bytes_of_another_tenant_are_its_own_dataset(tmp_path):
+    app = create_app(Settings(data_dir=tmp_path, auth_cache_seconds=0.0))
+    with local_client(app) as c:
+        keys = [{"Authorization": f"Bearer {create_key(app.state.services.db, name)[1]}"} for name in ("a", "b")]
+        data = npz_bytes(*small_sequence(9))
+        a, b = (upload(c, "s.npz", data, headers=h) for h in keys)
+        assert a.status_code == b.status_code == 201 and a.json()["id"] != b.json()["id"]
+        assert upload(c, "s.npz", data, headers=keys[1]).json()["id"] == b.json()["id"]
 
 
 def test_upload_formats_zip_obj_ply_off_and_glb(client, seq):
@@ -158,7 +175,7 @@ def test_upload_formats_zip_obj_ply_off_and_glb(client, seq):
     assert r.status_code == 201, r.text
     assert (r.json()["n_frames"], r.json()["n_vertices"], r.json()["format"]) == (16, 30, "glb")
     # a file without a name is recognised by its content
-    r = upload(client, "", npz_bytes(v, f))
+    r = upload(client, "", npz_bytes(*small_sequence(8)))
     assert r.status_code == 201 and r.json()["filename"] == "upload"
 
 
@@ -530,7 +547,7 @@ def test_cancel_queued_and_running_jobs(client, svc):
 
 
 def test_delete_rules_for_jobs_and_datasets(client, svc, seq):
-    d = upload(client, "del.npz", npz_bytes(*seq)).json()
+    d = upload(client, "del.npz", npz_bytes(*small_sequence(11))).json()  # its own bytes: it is deleted below
     job = client.post("/v1/jobs", json={"dataset_id": d["id"], "method": "pca", "n_components": 2}).json()
     r = client.delete(f"/v1/datasets/{d['id']}")
     if r.status_code == 409:  # still queued or running
@@ -592,10 +609,10 @@ def coded(app_and_client, dataset):
 
 
 def test_encode_reports_centroids_and_compression_and_needs_no_dataset(client, svc, seq):
-    d = upload(client, "gone.npz", npz_bytes(*seq)).json()
+    d = upload(client, "gone.npz", npz_bytes(*small_sequence(12))).json()  # its own bytes: it is deleted below
     done = wait_for_job(client.get, client.post("/v1/jobs", json={"dataset_id": d["id"], "method": "pca", "n_components": 3}).json()["id"])
     assert client.delete(f"/v1/datasets/{d['id']}").status_code == 204  # the model is the job's model.npz: no refit
-    v, f = seq
+    v, f = small_sequence(12)
     r = client.post(f"/v1/jobs/{done['id']}/encode", files={"file": ("all.npz", npz_bytes(v, f))})
     assert r.status_code == 200, r.text
     body = r.json()
@@ -892,3 +909,22 @@ def test_no_input_gets_a_5xx(client, dataset):
                 else:
                     r = client.request(method.upper(), url, content=body, headers={"content-type": ctype})
                 assert r.status_code < 500, (method, url, body[:40], ctype, r.status_code, r.text[:300])
+
+
+def test_every_error_names_a_field_and_a_type(client, tmp_path):
+    """401, 404 and 409 answers carry the same envelope as 422s: an entry with a field and a type."""
+    r = client.get(f"/v1/jobs/job_{'0' * 24}")
+    assert r.status_code == 404 and r.json()["errors"] == [{"field": "job", "message": r.json()["detail"], "type": "not_found"}]
+    keyed = create_app(Settings(data_dir=tmp_path, auth_cache_seconds=0.0))
+    with local_client(keyed) as c:
+        create_key(keyed.state.services.db, "t")
+        r = c.get("/v1/jobs")
+        assert r.status_code == 401 and r.json()["errors"][0]["field"] == "authorization"
+        assert r.json()["errors"][0]["type"] == "unauthorized"
+
+
+def test_a_file_under_another_field_name_says_the_file_field_is_missing(client):
+    r = client.post("/v1/datasets", files={"upload": ("s.npz", npz_bytes(*small_sequence(13)))})
+    assert r.status_code == 422, r.text
+    (error,) = r.json()["errors"]
+    assert error["field"] == "file" and error["type"] == "missing" and "'upload'" in error["message"]

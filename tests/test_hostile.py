@@ -154,7 +154,7 @@ def test_malformed_ids_never_reach_the_database(keyless, path):
 @pytest.mark.parametrize("filename", ["data.npzaaaaaaaaaaaaaaaaaaaaaaaaaaaaaa", "no-suffix", "frames.obj", "x." + "y" * 300])
 def test_the_format_comes_from_the_content(keyless, filename):
     _, client = keyless
-    r = client.post("/v1/datasets", files={"file": (filename, npz_bytes(*small_sequence(0)))})
+    r = client.post("/v1/datasets", files={"file": (filename, npz_bytes(*small_sequence(200 + len(filename))))})
     assert r.status_code == 201, r.text
     assert r.json()["format"] == "npz"
     assert client.delete(f"/v1/datasets/{r.json()['id']}").status_code == 204
@@ -452,7 +452,7 @@ def test_a_ply_must_hold_what_its_header_declares(tmp_path):
 def test_a_truncated_multipart_body_is_not_stored(keyless, cut):
     app, client = keyless
     before = _counts(app)
-    data = npz_bytes(*small_sequence(0))
+    data = npz_bytes(*small_sequence(100 + len(cut)))  # bytes of its own: an earlier upload would answer 200
     body = (b"--XyZ\r\nContent-Disposition: form-data; name=\"file\"; filename=\"s.npz\"\r\n"
             b"Content-Type: application/octet-stream\r\n\r\n" + data + b"\r\n--XyZ--\r\n")
     body = {"no closing boundary": body[:-len(b"\r\n--XyZ--\r\n")], "half a boundary": body[:-6],
@@ -725,11 +725,11 @@ def test_the_servers_peak_memory_stays_bounded(tmp_path):
                 server.port, b"GET /healthz HTTP/1.1\r\nHost: 127.0.0.1\r\nX-Big: " + b"a" * (64 * mib) + b"\r\n\r\n")[:12]
 
         frames = upload // (20000 * 12) - 3
-        big = npz_bytes(*small_sequence(1, frames=frames, n=20000))
-        assert upload - 2 * mib < len(big) < upload
+        bigs = [npz_bytes(*small_sequence(10 + i, frames=frames, n=20000)) for i in range(6)]  # six different files
+        assert all(upload - 2 * mib < len(big) < upload for big in bigs)
 
-        def big_upload():
-            return httpx.post(server.url + "/v1/datasets", files={"file": ("big.npz", big)}, headers=auth,
+        def big_upload(i):
+            return httpx.post(server.url + "/v1/datasets", files={"file": ("big.npz", bigs[i])}, headers=auth,
                               timeout=300).status_code
 
         def glb_bomb():
@@ -746,7 +746,7 @@ def test_the_servers_peak_memory_stays_bounded(tmp_path):
             return r.status_code
 
         most = decode_cap // (2000 * 12)
-        work = [unauthenticated_body, *[huge_header] * 4, glb_bomb, *[big_upload] * 6,
+        work = [unauthenticated_body, *[huge_header] * 4, glb_bomb, *[lambda i=i: big_upload(i) for i in range(6)],
                 lambda: decode(most), lambda: decode(10 * most)]
         answers = [None] * len(work)
 

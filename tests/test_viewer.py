@@ -145,9 +145,13 @@ def _session_checks(site, http):
 
 def test_foreign_and_unknown_jobs_are_404(site):
     alice_job, bob_job = site.alice["qpca"]["id"], site.bob["pca"]["id"]
-    for path in (f"/v1/jobs/{alice_job}/view", f"/v1/datasets/{site.alice['dataset']['id']}/compare?jobs={alice_job}"):
-        r = site.get(path, who="bob")
-        assert r.status_code == 404 and alice_job[:8] not in json.dumps(r.json().get("errors", [])), r.text
+    unknown = f"job_{'0' * 24}"
+    for path in ("/v1/jobs/{}/view", f"/v1/datasets/{site.bob['dataset']['id']}/compare?jobs={{}}"):
+        foreign = site.get(path.format(alice_job), who="bob")
+        absent = site.get(path.format(unknown), who="bob")
+        # another tenant's job answers exactly as a job that does not exist: nothing tells it is there
+        assert foreign.status_code == absent.status_code == 404
+        assert foreign.text.replace(alice_job, unknown) == absent.text, (foreign.text, absent.text)
     assert site.get(f"/v1/jobs/job_{'0' * 24}/view").status_code == 404
     r = site.get(f"/v1/datasets/{site.alice['dataset']['id']}/compare?jobs={alice_job},{bob_job}")
     assert r.status_code == 404 and bob_job in r.json()["detail"]

@@ -41,16 +41,32 @@ def _not_found(dataset_id: str) -> ApiError:
     return ApiError(404, f"dataset {dataset_id} not found")
 
 
-@router.post("", status_code=201, response_model=DatasetOut, responses=errors(401, 413, 415, 422, 507),
-             openapi_extra=UPLOAD_OPENAPI, summary="Upload a mesh sequence")
+def _same_upload(svc: Services, who: Principal, sha256: str) -> Dataset | None:
+    """The tenant's dataset uploaded from the same bytes, if any (the oldest)."""
+    with svc.db.session() as s:
+        return s.execute(select(Dataset).where(Dataset.tenant_id == who.tenant_id, Dataset.sha256 == sha256)
+                         .order_by(Dataset.created_at, Dataset.id).limit(1)).scalar_one_or_none()
+
+
+@router.post("", status_code=201, response_model=DatasetOut, responses={
+    **errors(401, 413, 415, 422, 507),
+    200: {"model": DatasetOut, "description": "these bytes were uploaded before: that dataset, stored once"}},
+    openapi_extra=UPLOAD_OPENAPI, summary="Upload a mesh sequence")
 async def create_dataset(request: Request, response: Response, who: Principal = Depends(principal),
                          svc: Services = Depends(services)):
     """Multipart field ``file``: ``.npz``, a ``.zip`` of OBJ/PLY/OFF frames, or glTF/GLB with morph targets.
 
     The body is streamed to disk; limits answer 413, unreadable or inconsistent input 422, and
-    nothing is kept in either case.
+    nothing is kept in either case.  Bytes this tenant uploaded before answer 200 with that
+    dataset (the same id, one stored copy): a pipeline may retry an upload safely.
     """
     upload = await receive_upload(request, svc.store, svc.settings.max_upload_bytes)
+    earlier = await run_in_threadpool(_same_upload, svc, who, upload.sha256)
+    if earlier is not None:
+        upload.remove()
+        response.status_code = 200
+        response.headers["Location"] = f"/v1/datasets/{earlier.id}"
+        return dataset_out(earlier)
     dataset_id = new_id("ds")
 
     def ingest() -> Dataset:
