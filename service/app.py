@@ -20,6 +20,7 @@ from starlette.concurrency import run_in_threadpool
 import qcore
 from worker.celery_app import make_celery
 
+from .db import redact_url
 from .deps import Services
 from .errors import install_handlers
 from .guard import RequestGuard
@@ -91,7 +92,7 @@ def _start(svc: Services) -> None:
         svc.embedded_worker = EmbeddedWorker(svc.celery, svc.settings.queue)
         svc.embedded_worker.start()
     log_event(log, "api_started", mode="embedded" if svc.settings.embedded else "distributed",
-              database=_redact(svc.settings.resolved_database_url), store=str(svc.store.root))
+              database=redact_url(svc.settings.resolved_database_url), store=str(svc.store.root))
 
 
 def _stop(svc: Services) -> None:
@@ -99,10 +100,6 @@ def _stop(svc: Services) -> None:
         svc.embedded_worker.stop()
         svc.embedded_worker = None
     svc.db.dispose()
-
-
-def _redact(url: str) -> str:
-    return re.sub(r"//([^:/@]+):[^@]+@", r"//\1:***@", url)
 
 
 def create_app(settings: Settings | None = None) -> FastAPI:

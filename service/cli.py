@@ -12,6 +12,10 @@ The client of a server (``--server URL --api-key KEY``, or ``QSHAPE_SERVER`` and
     qshape download JOB [NAME ...] [--out DIR]
     qshape encode JOB FRAMES [--out weights.npy|.npz]    (or --model model.npz FRAMES: locally)
     qshape decode JOB WEIGHTS --out frames.npz|.glb      (or --model model.npz WEIGHTS: locally)
+    qshape datasets [--json]                             -> one line per dataset, every page
+    qshape jobs [--state S ...] [--dataset DS] [--method M] [--limit N] [--offset N] [--json]
+    qshape cancel JOB                                    -> job id
+    qshape delete ID [ID ...]                            (job_... or ds_...) -> each id deleted
 
 ``qshape serve [--host H] [--port P] [--data-dir DIR]`` runs the HTTP API; with no configuration
 it also runs the worker in-process (embedded mode), with ``QSHAPE_BROKER_URL`` set it only
@@ -217,6 +221,8 @@ def build_parser() -> argparse.ArgumentParser:
     dco.add_argument("--out", required=True, metavar="FRAMES", help="output: .npz or .glb")
     dco.add_argument("--fps", type=_positive_float, default=24.0, help=".glb: frames per second of the animation (default 24)")
 
+    _listing_parsers(sub, client)
+
     srv = sub.add_parser("serve", help="run the HTTP API (and, without QSHAPE_BROKER_URL, its worker in-process)")
     srv.add_argument("--host", help="address to bind (default 127.0.0.1; beyond loopback only with API keys)")
     srv.add_argument("--port", type=int, help="port (default 8000)")
@@ -246,6 +252,46 @@ def build_parser() -> argparse.ArgumentParser:
     sch.add_argument("--out", help="file to write (default: stdout)")
     sch.add_argument("--check", action="store_true", help="exit 1 if --out differs from the generated document")
     return parser
+
+
+_page_size = _checked(int, lambda v: 1 <= v <= 1000, "--page-size takes 1 to 1000")
+
+
+def _listing_parsers(sub, client) -> None:
+    """`qshape datasets`, `jobs`, `cancel` and `delete`: the caller's datasets and jobs on a server."""
+    from .client import STATES
+
+    pages = argparse.ArgumentParser(add_help=False)
+    pages.add_argument("--page-size", type=_page_size, default=100, metavar="N",
+                       help="items per request; every page is fetched (default 100)")
+    pages.add_argument("--json", action="store_true", help="print the list as JSON (else one line per item)")
+
+    sub.add_parser("datasets", parents=[client, pages], help="list your datasets, newest first",
+                   description="List the caller's datasets, newest first, one line each: id, frames, vertices, "
+                               "triangles, upload time, file name.")
+    jl = sub.add_parser("jobs", parents=[client, pages], help="list your jobs, newest first, optionally filtered",
+                        description="List the caller's jobs, newest first, one line each: id, method, K, state, "
+                                    "progress, dataset.")
+    jl.add_argument("--state", action="append", choices=STATES, help="only jobs in this state (repeatable)")
+    jl.add_argument("--dataset", dest="dataset_id", metavar="DATASET", help="only jobs of this dataset (ds_...)")
+    jl.add_argument("--method", choices=sorted(METHODS), help="only jobs of this method")
+    jl.add_argument("--limit", type=_positive_int, metavar="N", help="at most N jobs (default: all)")
+    jl.add_argument("--offset", type=_nonnegative_int, default=0, metavar="N", help="skip the newest N jobs")
+
+    cn = sub.add_parser("cancel", parents=[client], help="cancel a queued or running job; prints its id",
+                        description="Cancel a job: a queued job never starts, a running one stops at its next "
+                                    "progress report and keeps no artifacts. A finished job is refused (exit 2).")
+    cn.add_argument("job", metavar="JOB", help="job id (job_...)")
+    cn.add_argument("--json", action="store_true", help="print the cancelled job as JSON (else its id)")
+    cn.add_argument("--quiet", action="store_true", help="no message on stderr")
+
+    de = sub.add_parser("delete", parents=[client], help="delete finished jobs and datasets; prints each id deleted",
+                        description="Delete jobs (job_...: with their artifacts; a queued or running job must be "
+                                    "cancelled first) and datasets (ds_...: refused while a job on it is queued or "
+                                    "running; finished jobs keep their artifacts), in the order given. Stops at the "
+                                    "first refusal; the ids printed are those deleted.")
+    de.add_argument("ids", nargs="+", metavar="ID", help="a job id (job_...) or a dataset id (ds_...)")
+    de.add_argument("--quiet", action="store_true", help="no message on stderr")
 
 
 def _data_dir_option(p) -> None:
@@ -326,16 +372,44 @@ def _warm_worker_kernels(pool: str) -> None:
 
 
 def _keys(args) -> int:
-    from service.auth import create_key, list_keys, revoke_key
-    from service.db import Database
+    """`qshape keys create|list|revoke` on the database of the settings; exit 1, naming it, when it cannot be used."""
+    from sqlalchemy.exc import SQLAlchemyError
 
-    settings = _settings(args)
-    db = Database(settings.resolved_database_url)
+    from service.db import Database, redact_url
+
+    url = _settings(args).resolved_database_url
+    db = Database(url)
+    try:
+        return _keys_on(db, args)
+    except (SQLAlchemyError, OSError, ImportError) as exc:  # unreachable, refused, unwritable, no driver
+        reason = redact_url(str(exc).splitlines()[0] if str(exc) else type(exc).__name__)
+        print(f"qshape: error: cannot use the database {redact_url(url)}: {reason}", file=sys.stderr)
+        return 1
+    finally:
+        db.dispose()
+
+
+def _keys_on(db, args) -> int:
+    from pathlib import Path
+
+    from sqlalchemy.engine import make_url
+
+    from service.auth import LOCAL_TENANT, any_active_keys, create_key, list_keys, revoke_key
+    from service.db import redact_url
+
+    new = db.is_sqlite and not Path(make_url(db.url).database or "").exists()
     db.create_all()
     if args.keys_command == "create":
+        first = not any_active_keys(db)
         key_id, key = create_key(db, args.tenant, args.name)
-        print(f"qshape: created key {key_id} for tenant {args.tenant!r}; it is shown only now:", file=sys.stderr)
+        where = redact_url(db.url)
+        if new:
+            print(f"qshape: note: {where} is a new database; serve with the same --data-dir or QSHAPE_DATABASE_URL "
+                  f"for the server to know this key", file=sys.stderr)
+        print(f"qshape: key created in {where}: id {key_id}, tenant {args.tenant!r}; it is shown only now:", file=sys.stderr)
         print(key)
+        if first and args.tenant.strip() != LOCAL_TENANT:
+            _warn_local_data(db, args)
     elif args.keys_command == "list":
         rows = list_keys(db)
         if args.json:
@@ -347,8 +421,26 @@ def _keys(args) -> int:
     else:
         revoke_key(db, args.key_id)
         print(f"qshape: revoked key {args.key_id}", file=sys.stderr)
-    db.dispose()
     return 0
+
+
+def _warn_local_data(db, args) -> None:
+    """After the first active key: the datasets and jobs made without a key (tenant ``local``), now out of sight."""
+    from sqlalchemy import func, select
+
+    from service.auth import LOCAL_TENANT
+    from service.db import Dataset, Job, Tenant
+
+    with db.session() as s:
+        tid = s.execute(select(Tenant.id).where(Tenant.name == LOCAL_TENANT)).scalar_one_or_none()
+        n_ds, n_jobs = (s.scalar(select(func.count()).select_from(t).where(t.tenant_id == tid)) for t in (Dataset, Job))
+    if not (n_ds or n_jobs):
+        return
+    again = "qshape keys create --tenant local" + (f" --data-dir {args.data_dir}" if args.data_dir else "")
+    print(f"qshape: warning: this is the first API key, so from now on every request needs one. The {n_ds} "
+          f"dataset{'s' if n_ds != 1 else ''} and {n_jobs} job{'s' if n_jobs != 1 else ''} made without a key belong "
+          f"to the tenant {LOCAL_TENANT!r}, which a key of tenant {args.tenant!r} does not see; to reach them, create a "
+          f"key for that tenant: `{again}`", file=sys.stderr)
 
 
 def openapi_document() -> str:

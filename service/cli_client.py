@@ -1,15 +1,17 @@
-"""The client commands of `qshape`: upload, submit, status, download, encode, decode.
+"""The client commands of `qshape`: upload, submit, status, download, encode, decode, datasets, jobs,
+cancel, delete.
 
 They talk to ``--server URL`` (default ``$QSHAPE_SERVER``, else http://127.0.0.1:8000) with
 ``--api-key`` (default ``$QSHAPE_API_KEY``) through :class:`service.client.QShapeClient`;
 ``encode`` and ``decode`` also run locally on a job's ``model.npz`` (``--model``), with the same
 code as the server (:mod:`service.codec`).
 
-Output: what a script wants on stdout (an id, a path, a JSON summary), messages and the
-progress bar on stderr.  Errors print ``qshape: error: <message>`` -- for a refused request, the
-server's own message -- and exit 2 for a 4xx or a bad local input, 1 when the server stays
-unreachable after the retries (or answers 5xx), or when a job waited for is cancelled.  A failed
-job exits 2, like `qshape decompose` on the same input.
+Output: what a script wants on stdout (an id, a path, a JSON summary, a listing's one line per
+dataset or job, or with ``--json`` the JSON), messages and the progress bar on stderr.  Errors
+print ``qshape: error: <message>`` -- for a refused request, the server's own message -- and exit
+2 for a 4xx or a bad local input, 1 when the server stays unreachable after the retries (or
+answers 5xx), or when a job waited for is cancelled.  A failed job exits 2, like `qshape
+decompose` on the same input.
 """
 
 from __future__ import annotations
@@ -147,14 +149,7 @@ def status(args) -> int:
         if args.job is None:
             if args.wait:
                 raise ValueError("--wait needs a JOB")
-            jobs = qs.jobs()
-            if args.json:
-                _print_json(jobs)
-            else:
-                for job in jobs:
-                    p = job.get("progress") or {}
-                    print(f"{job['id']}  {job['method']:<16} {_size(job):<10} {job['state']:<10} "
-                          f"{100 * (p.get('fraction') or 0):3.0f}%  {job['dataset_id']}")
+            _print_rows(qs.jobs(limit=20), _job_row, args.json)
             return 0
         job = qs.status(args.job)
         if args.wait:  # like `submit --wait`: the job id (or JSON), and the exit code of its final state
@@ -164,6 +159,65 @@ def status(args) -> int:
         else:
             _show_job(job)
         return 0
+
+
+def _job_row(job: dict) -> str:
+    p = job.get("progress") or {}
+    return (f"{job['id']}  {job['method']:<16} {_size(job):<10} {job['state']:<10} "
+            f"{100 * (p.get('fraction') or 0):3.0f}%  {job['dataset_id']}")
+
+
+def _dataset_row(d: dict) -> str:
+    return (f"{d['id']}  {d['n_frames']:>6} frames {d['n_vertices']:>8} vertices {d['n_faces']:>8} triangles  "
+            f"{d['created_at']}  {d['filename']}")
+
+
+def _print_rows(items: list, row, as_json: bool) -> None:
+    """A listing on stdout: one ``row(item)`` line per item, or with --json the list as JSON."""
+    if as_json:
+        _print_json(items)
+    else:
+        for item in items:
+            print(row(item))
+
+
+def datasets(args) -> int:
+    with _client(args) as qs:
+        _print_rows(qs.datasets(page_size=args.page_size), _dataset_row, args.json)
+    return 0
+
+
+def jobs(args) -> int:
+    with _client(args) as qs:
+        found = qs.jobs(args.limit, args.state, dataset_id=args.dataset_id, method=args.method, offset=args.offset,
+                        page_size=args.page_size)
+    _print_rows(found, _job_row, args.json)
+    return 0
+
+
+def cancel(args) -> int:
+    with _client(args) as qs:
+        job = qs.cancel(args.job)
+    _say(args, f"job {job['id']} cancelled")
+    _print_json(job) if args.json else print(job["id"])
+    return 0
+
+
+_KINDS = {"job_": "job", "ds_": "dataset"}
+
+
+def delete(args) -> int:
+    """Delete jobs and datasets in the order given, each id on stdout once deleted; stop at the first refusal."""
+    kinds = [next((kind for prefix, kind in _KINDS.items() if i.startswith(prefix)), None) for i in args.ids]
+    for i, kind in zip(args.ids, kinds):
+        if kind is None:  # before anything is sent
+            raise ValueError(f"{i}: not a job id (job_...) or a dataset id (ds_...)")
+    with _client(args) as qs:
+        for i, kind in zip(args.ids, kinds):
+            qs.delete_job(i) if kind == "job" else qs.delete_dataset(i)
+            print(i, flush=True)
+            _say(args, f"deleted {kind} {i}")
+    return 0
 
 
 def download(args) -> int:
@@ -344,7 +398,8 @@ def decode(args) -> int:
     return 0
 
 
-COMMANDS = {"upload": upload, "submit": submit, "status": status, "download": download, "encode": encode, "decode": decode}
+COMMANDS = {"upload": upload, "submit": submit, "status": status, "download": download, "encode": encode, "decode": decode,
+            "datasets": datasets, "jobs": jobs, "cancel": cancel, "delete": delete}
 
 
 def run(args) -> int:

@@ -1,4 +1,5 @@
-"""An HTTP client for a qshape server: the library behind `qshape upload|submit|status|download|encode|decode`.
+"""An HTTP client for a qshape server: the library behind `qshape upload|submit|status|download|encode|decode`,
+`qshape datasets|jobs|cancel|delete`.
 
 ::
 
@@ -10,6 +11,8 @@
         qs.download_all(job["id"], "out/")
         enc = qs.encode(job["id"], "new-frames.npz")     # weights, centroids (numpy), e_rms, compression_ratio
         qs.decode(job["id"], enc["weights"], enc["centroids"], out="frames.glb")
+        for j in qs.jobs(state="failed"):                # every page; also dataset_id=, method=, limit=
+            qs.delete_job(j["id"])                       # and qs.datasets(), qs.cancel(id), qs.delete_dataset(id)
 
 ``server`` and ``api_key`` default to the environment variables ``QSHAPE_SERVER`` (else
 ``http://127.0.0.1:8000``) and ``QSHAPE_API_KEY``.
@@ -42,9 +45,10 @@ from typing import Callable, Optional
 import httpx
 import numpy as np
 
-__all__ = ["QShapeClient", "ClientError", "ProgressBar", "DEFAULT_SERVER", "FINAL_STATES"]
+__all__ = ["QShapeClient", "ClientError", "ProgressBar", "DEFAULT_SERVER", "STATES", "FINAL_STATES"]
 
 DEFAULT_SERVER = "http://127.0.0.1:8000"
+STATES = ("queued", "running", "succeeded", "failed", "cancelled")  # a job's states (service.db.JOB_STATES)
 FINAL_STATES = {"succeeded", "failed", "cancelled"}
 
 # failures where the request never reached the server: always safe to retry
@@ -242,6 +246,17 @@ class QShapeClient:
             raise ClientError(f"{self.server} answered {method} {url} with something that is not JSON "
                               f"(is it a qshape server?)", response.status_code) from None
 
+    def _listing(self, url: str, params: dict, limit: Optional[int], offset: int, page_size: int) -> list:
+        """The items of a paged listing (``{items, next_offset}``), page after page until ``next_offset``
+        is None or ``limit`` items are in."""
+        items: list = []
+        while offset is not None and (limit is None or len(items) < limit):
+            size = page_size if limit is None else min(page_size, limit - len(items))
+            body = self._json("GET", url, params={**params, "limit": size, "offset": offset})
+            items += body["items"]
+            offset = body.get("next_offset")
+        return items
+
     # ------------------------------------------------------------------ server
     def health(self) -> dict:
         return self._json("GET", "/healthz")
@@ -261,8 +276,9 @@ class QShapeClient:
     def dataset(self, dataset_id: str) -> dict:
         return self._json("GET", f"/v1/datasets/{dataset_id}")
 
-    def datasets(self, limit: int = 100) -> list:
-        return self._json("GET", "/v1/datasets", params={"limit": limit})["items"]
+    def datasets(self, limit: Optional[int] = None, *, offset: int = 0, page_size: int = 100) -> list:
+        """The caller's datasets, newest first: every page (at most ``limit``, after the first ``offset``)."""
+        return self._listing("/v1/datasets", {}, limit, offset, page_size)
 
     def delete_dataset(self, dataset_id: str) -> None:
         self._request("DELETE", f"/v1/datasets/{dataset_id}", idempotent=True)
@@ -284,9 +300,14 @@ class QShapeClient:
     def status(self, job_id: str) -> dict:
         return self._json("GET", f"/v1/jobs/{job_id}")
 
-    def jobs(self, limit: int = 20, state: Optional[str] = None) -> list:
-        params = {"limit": limit, **({"state": state} if state else {})}
-        return self._json("GET", "/v1/jobs", params=params)["items"]
+    def jobs(self, limit: Optional[int] = None, state=None, *, dataset_id: Optional[str] = None, method: Optional[str] = None,
+             offset: int = 0, page_size: int = 100) -> list:
+        """The caller's jobs, newest first: every page (at most ``limit``, after the first ``offset``).
+
+        Filters: ``state`` (one of :data:`STATES` or a list of them), ``dataset_id``, ``method``.
+        """
+        params = {"state": [state] if isinstance(state, str) else state, "dataset_id": dataset_id, "method": method}
+        return self._listing("/v1/jobs", {k: v for k, v in params.items() if v}, limit, offset, page_size)
 
     def cancel(self, job_id: str) -> dict:
         return self._json("POST", f"/v1/jobs/{job_id}/cancel")

@@ -11,6 +11,7 @@ are no migrations yet.
 from __future__ import annotations
 
 import os
+import re
 import secrets
 import threading
 from datetime import datetime, timezone
@@ -21,11 +22,16 @@ from sqlalchemy import JSON, DateTime, Float, ForeignKey, Index, Integer, String
 from sqlalchemy.engine import Engine, make_url
 from sqlalchemy.orm import DeclarativeBase, Mapped, Session, mapped_column, sessionmaker
 
-__all__ = ["Base", "Tenant", "ApiKey", "Dataset", "Job", "Database", "utcnow", "new_id", "JOB_STATES", "TERMINAL_STATES"]
+__all__ = ["Base", "Tenant", "ApiKey", "Dataset", "Job", "Database", "utcnow", "new_id", "redact_url", "JOB_STATES", "TERMINAL_STATES"]
 
 JOB_STATES = ("queued", "running", "succeeded", "failed", "cancelled")
 TERMINAL_STATES = frozenset({"succeeded", "failed", "cancelled"})
 ACTIVE_STATES = frozenset({"queued", "running"})
+
+
+def redact_url(url: str) -> str:
+    """``url`` with its password (``//user:password@``) replaced by ``***``, fit to print or log."""
+    return re.sub(r"//([^:/@]+):[^@]+@", r"//\1:***@", url)
 
 
 def utcnow() -> datetime:

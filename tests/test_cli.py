@@ -1,8 +1,11 @@
-"""`qshape decompose`: the local CLI of DESIGN.md writes result.json and weights.npy."""
+"""`qshape decompose`: the local CLI of DESIGN.md writes result.json and weights.npy; `qshape keys
+create` names the database it wrote to, refuses one it cannot use, and warns when the first key
+hides the datasets and jobs made without a key."""
 
 from __future__ import annotations
 
 import json
+import re
 import subprocess
 import sys
 
@@ -113,3 +116,89 @@ def test_sparse_rest_frame_with_folds_is_the_sequence_frame(tmp_path, capsys):
                  "--out", str(tmp_path / "outside")]) == 2
     assert "rest_shape frame index 16 is outside -16..15" in capsys.readouterr().err
     assert not (tmp_path / "outside").exists()
+
+
+# ------------------------------------------------------------------------------------------------
+# `qshape keys create`: which database, and the data made without a key
+# ------------------------------------------------------------------------------------------------
+
+
+@pytest.fixture
+def no_qshape_env(monkeypatch):
+    import os
+
+    for name in [k for k in os.environ if k.startswith("QSHAPE_")]:
+        monkeypatch.delenv(name)
+
+
+def _key(out: str) -> str:
+    assert re.fullmatch(r"qsk_[0-9a-f]{12}_\S+\n", out), out  # stdout is the key alone: scripts read it
+    return out.strip()
+
+
+def test_redact_url_hides_only_the_password():
+    from service.db import redact_url
+
+    assert redact_url("postgresql+psycopg2://qshape:s3cr:et@db:5432/qshape") == "postgresql+psycopg2://qshape:***@db:5432/qshape"
+    for plain in ("postgresql://db/qshape", "postgresql://user@db/qshape", "sqlite:////tmp/a:b/qshape.db"):
+        assert redact_url(plain) == plain
+
+
+def test_keys_create_names_the_database_and_warns_about_keyless_data(tmp_path, no_qshape_env, capsys):
+    from service.app import create_app
+    from service.settings import Settings
+    from service_helpers import local_client, npz_bytes, small_sequence, wait_for_job
+
+    fresh = tmp_path / "fresh"
+    assert main(["keys", "create", "--tenant", "me", "--data-dir", str(fresh)]) == 0
+    out, err = capsys.readouterr()
+    _key(out)
+    db = f"sqlite:///{(fresh / 'qshape.db').absolute()}"
+    assert f"qshape: note: {db} is a new database" in err and f"qshape: key created in {db}: id " in err
+    assert "warning" not in err  # no data made without a key
+
+    data = tmp_path / "data"  # a server without keys: its datasets and jobs belong to tenant 'local'
+    settings = Settings(data_dir=data, progress_interval=0.0, auth_cache_seconds=0.0)
+    with local_client(create_app(settings)) as c:
+        ds = c.post("/v1/datasets", files={"file": ("seq.npz", npz_bytes(*small_sequence(0)))}).json()
+        c.post("/v1/datasets", files={"file": ("two.npz", npz_bytes(*small_sequence(1)))})
+        job = c.post("/v1/jobs", json={"dataset_id": ds["id"], "method": "pca", "n_components": 2}).json()
+        wait_for_job(c.get, job["id"])
+    db = f"sqlite:///{(data / 'qshape.db').absolute()}"
+
+    assert main(["keys", "create", "--tenant", "me", "--data-dir", str(data)]) == 0
+    out, err = capsys.readouterr()
+    me = _key(out)
+    assert f"qshape: key created in {db}: id " in err and "new database" not in err
+    assert ("qshape: warning: this is the first API key, so from now on every request needs one. The 2 datasets and "
+            "1 job made without a key belong to the tenant 'local', which a key of tenant 'me' does not see") in err
+    assert f"`qshape keys create --tenant local --data-dir {data}`" in err
+    assert main(["keys", "create", "--tenant", "other", "--data-dir", str(data)]) == 0
+    assert "warning" not in capsys.readouterr().err  # only the first key hides them
+    assert main(["keys", "create", "--tenant", "local", "--data-dir", str(data)]) == 0
+    local = _key(capsys.readouterr().out)
+
+    with local_client(create_app(settings)) as c:  # the advice works: the key of tenant 'local' reaches the data
+        assert c.get("/v1/datasets").status_code == 401
+        seen = c.get("/v1/datasets", headers={"Authorization": f"Bearer {local}"}).json()["items"]
+        assert {d["filename"] for d in seen} == {"seq.npz", "two.npz"}
+        assert [j["id"] for j in c.get("/v1/jobs", headers={"Authorization": f"Bearer {local}"}).json()["items"]] == [job["id"]]
+        assert c.get("/v1/datasets", headers={"Authorization": f"Bearer {me}"}).json()["items"] == []
+
+
+def test_keys_refuse_a_database_they_cannot_use(tmp_path, no_qshape_env, monkeypatch, capsys):
+    from service_helpers import free_port
+
+    url = f"postgresql+psycopg2://qshape:hunter2@127.0.0.1:{free_port()}/qshape"  # nothing listens there
+    monkeypatch.setenv("QSHAPE_DATABASE_URL", url)
+    for command in (["create", "--tenant", "me"], ["list"], ["revoke", "0123456789ab"]):
+        assert main(["keys", *command]) == 1
+        out, err = capsys.readouterr()
+        assert out == "" and f"qshape: error: cannot use the database {url.replace(':hunter2@', ':***@')}: " in err
+        assert "hunter2" not in err and "Traceback" not in err
+    monkeypatch.delenv("QSHAPE_DATABASE_URL")
+    blocked = tmp_path / "a-file"
+    blocked.write_text("not a folder")
+    assert main(["keys", "create", "--tenant", "me", "--data-dir", str(blocked)]) == 1
+    out, err = capsys.readouterr()
+    assert out == "" and f"qshape: error: cannot use the database sqlite:///{blocked.absolute()}/qshape.db: " in err

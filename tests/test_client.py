@@ -6,7 +6,8 @@ submit with --wait (the progress bar), status, download of every artifact, encod
 frames give the job's own weights and last train_erms), decode (frames -> encode -> decode ->
 frames within the reported E_RMS, as .npz and .glb), the same locally on the downloaded
 model.npz, readable 4xx errors (exit 2) and retries with backoff against a port where nothing
-listens (exit 1, in bounded time).
+listens (exit 1, in bounded time); then the listings `qshape datasets` and `qshape jobs` (every
+page, the filters), `qshape cancel` and `qshape delete`, and their errors.
 """
 
 from __future__ import annotations
@@ -25,7 +26,7 @@ from qcore.gltf_write import read_basis_frames
 from qcore.metrics import e_rms
 from qcore.shape_space import ShapeSpace
 from service.client import ClientError, ProgressBar, QShapeClient
-from service_helpers import REPO, Server, clean_env, free_port, npz_bytes, qshape_command, small_sequence
+from service_helpers import REPO, Server, clean_env, free_port, heavy_sequence, npz_bytes, qshape_command, small_sequence
 
 PROGRESS_LINE = re.compile(r"^\[[#.]{30}\] +\d+\.\d% (queued|running|succeeded|failed|cancelled) +\S+")
 
@@ -289,3 +290,114 @@ def test_retry_policy_resends_only_what_is_safe():
         qs.submit("ds_1", "pca", n_components=0)
     assert str(err.value) == "n_components: must be positive" and err.value.status == 422 and err.value.exit_code == 2
     assert err.value.errors[0]["field"] == "n_components"
+
+
+# ------------------------------------------------------------------------------------------------
+# datasets, jobs, cancel, delete
+# ------------------------------------------------------------------------------------------------
+
+
+def ids(proc) -> list[str]:
+    return [line.split()[0] for line in ok(proc).stdout.splitlines()]
+
+
+def api_items(server, url, **params) -> list[dict]:
+    body = server.get(url, params={"limit": 1000, **params}).json()
+    assert body["next_offset"] is None
+    return body["items"]
+
+
+def test_job_states_are_the_services():
+    from service.client import STATES
+    from service.db import JOB_STATES
+
+    assert STATES == JOB_STATES
+
+
+def test_datasets_lists_every_page(server, job, files):
+    other = ok(qshape(server, "upload", files["other"])).stdout.strip()
+    ok(qshape(server, "upload", files["new"]))
+    listed = api_items(server, "/v1/datasets")
+    assert len(listed) >= 3 and {job["dataset"], other} <= {d["id"] for d in listed}
+    rows = ok(qshape(server, "datasets", "--page-size", "2")).stdout.splitlines()
+    assert [r.split()[0] for r in rows] == [d["id"] for d in listed]  # newest first, across pages
+    assert re.fullmatch(rf"{other} +4 frames +31 vertices +29 triangles  \S+Z  other\.npz", rows[1]), rows[1]  # before new.npz
+    assert json.loads(ok(qshape(server, "datasets", "--json", "--page-size", "1")).stdout) == listed
+
+
+def test_jobs_lists_every_page_with_the_filters(server, job, files):
+    other = next(d["id"] for d in api_items(server, "/v1/datasets") if d["filename"] == "other.npz")
+    pca = ok(qshape(server, "submit", other, "--method", "pca", "-k", "2", "--wait", "--quiet")).stdout.strip()
+    failed = qshape(server, "submit", other, "--method", "qpca", "--target-error", "1e-12", "--wait", "--quiet")
+    assert failed.returncode == 2, failed.stderr  # a target the data cannot meet fails the job
+    failed = failed.stdout.strip()
+
+    everything = [j["id"] for j in api_items(server, "/v1/jobs")]
+    assert len(everything) >= 3 and everything[:2] == [failed, pca]
+    rows = ok(qshape(server, "jobs", "--page-size", "1")).stdout.splitlines()
+    assert [r.split()[0] for r in rows] == everything
+    assert re.fullmatch(rf"{pca}  pca +K=2 +succeeded +100%  {other}", rows[1]), rows[1]
+    assert ids(qshape(server, "jobs", "--limit", "2", "--offset", "1", "--page-size", "1")) == everything[1:3]
+    assert ids(qshape(server, "jobs", "--state", "failed")) == [j["id"] for j in api_items(server, "/v1/jobs", state="failed")]
+    assert failed in ids(qshape(server, "jobs", "--state", "failed"))
+    assert ids(qshape(server, "jobs", "--dataset", other, "--state", "succeeded", "--state", "failed")) == [failed, pca]
+    assert ids(qshape(server, "jobs", "--dataset", other, "--method", "pca")) == [pca]
+    assert ids(qshape(server, "jobs", "--dataset", other, "--state", "running")) == []
+    as_json = json.loads(ok(qshape(server, "jobs", "--dataset", other, "--json")).stdout)
+    assert [(j["id"], j["state"], j["method"]) for j in as_json] == [(failed, "failed", "qpca"), (pca, "succeeded", "pca")]
+
+
+def test_cancel_and_delete(server, files):
+    v, f = heavy_sequence(5000, 50)
+    path = files["dir"] / "heavy.npz"
+    path.write_bytes(npz_bytes(v, f))
+    ds = ok(qshape(server, "upload", path)).stdout.strip()
+    long = ("--method", "splocs", "-k", "6", "--iterations", "1000")  # minutes: cancelled long before the end
+    running = ok(qshape(server, "submit", ds, *long)).stdout.strip()
+    queued = ok(qshape(server, "submit", ds, *long)).stdout.strip()  # one worker: waits behind the first
+
+    r = qshape(server, "delete", running)
+    assert r.returncode == 2 and r.stdout == "" and f"job {running} is " in r.stderr and "cancel it first" in r.stderr
+    r = qshape(server, "delete", ds)
+    assert r.returncode == 2 and f"dataset {ds} has queued or running jobs" in r.stderr
+
+    c = ok(qshape(server, "cancel", queued))
+    assert c.stdout.strip() == queued and f"job {queued} cancelled" in c.stderr
+    c = json.loads(ok(qshape(server, "cancel", running, "--json")).stdout)
+    assert (c["id"], c["state"]) == (running, "cancelled")
+    assert server.get(f"/v1/jobs/{queued}").json()["state"] == "cancelled"
+    r = qshape(server, "cancel", running)
+    assert r.returncode == 2 and r.stderr.strip() == f"qshape: error: job {running} is already cancelled"
+
+    d = ok(qshape(server, "delete", queued, running, ds))
+    assert d.stdout.split() == [queued, running, ds] and f"deleted dataset {ds}" in d.stderr
+    for job_id in (queued, running):
+        assert server.get(f"/v1/jobs/{job_id}").status_code == 404
+    assert ds not in ids(qshape(server, "datasets"))
+    r = qshape(server, "delete", ds)
+    assert r.returncode == 2 and r.stderr.strip() == f"qshape: error: dataset {ds} not found"
+
+
+def test_listing_cancel_and_delete_errors(server, job):
+    unknown_job, unknown_ds = "job_" + "0" * 24, "ds_" + "0" * 24
+    r = qshape(server, "cancel", unknown_job)
+    assert r.returncode == 2 and r.stdout == "" and r.stderr.strip() == f"qshape: error: job {unknown_job} not found"
+    r = qshape(server, "delete", unknown_job)
+    assert r.returncode == 2 and r.stderr.strip() == f"qshape: error: job {unknown_job} not found"
+    r = qshape(server, "delete", job["id"], "nope")  # every id is checked before anything is sent
+    assert r.returncode == 2 and "nope: not a job id (job_...) or a dataset id (ds_...)" in r.stderr
+    assert server.get(f"/v1/jobs/{job['id']}").status_code == 200
+    r = qshape(server, "delete", unknown_ds)
+    assert r.returncode == 2 and r.stderr.strip() == f"qshape: error: dataset {unknown_ds} not found"
+    r = qshape(server, "jobs", "--dataset", "ds_0")
+    assert r.returncode == 2 and "dataset_id: String should match pattern" in r.stderr, r.stderr
+    r = qshape(server, "jobs", "--state", "done")
+    assert r.returncode == 2 and "invalid choice: 'done'" in r.stderr
+    r = qshape(server, "datasets", env_extra={"QSHAPE_API_KEY": "qsk_not_a_key"})
+    assert r.returncode == 2 and "unknown or revoked API key" in r.stderr
+
+    down = f"http://127.0.0.1:{free_port()}"  # nothing listens there
+    for command in (["datasets"], ["jobs", "--state", "queued"], ["cancel", job["id"]], ["delete", job["id"]]):
+        r = qshape(None, *command, "--server", down, "--retries", "0")
+        assert r.returncode == 1 and r.stdout == "", (command, r.stderr)
+        assert r.stderr.strip() == f"qshape: error: cannot reach {down} after 1 attempt (cannot connect: Connection refused)"
