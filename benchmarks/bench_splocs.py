@@ -26,7 +26,18 @@ costs: the Laplacian steps (5.18) and the recorded Laplacian energy (most of it 
 that makes the next U-step's argument), inside each variant's fit and at their isolated minimum
 on the fit's own matrix.
 
-    .venv/bin/python benchmarks/bench_splocs.py [--repeats 3] [-k 50] [--solver | --budget | --precision]
+``--reference`` runs, side by side in one process, the re-implementation of the public SPLOCS
+reference in ``benchmarks/splocs_reference.py`` (λ = 2, ρ = 10, twice), qshape's ``SPLOCS`` at the
+equivalent settings (λ = 4, ρ = 20, ``nonnegative_weights=True``) and ``QSPLOCS`` at the same
+settings (issue 25), and scores every solution with one objective computed here from the returned
+components and weights: ||X - W C||² + λ Σ_k Σ_i Λ_ik ||c_k,i|| with the reference's λ = 2, in the
+normalized units, Λ from the reference's own heat geodesics around each returned component's
+vertex of largest displacement.  Cold: the first fit in a fresh process (a subprocess, numba's
+compilation or cache load included); warm: the best of three later fits in this process (the
+reference: its first and second run here, with its BLAS on one thread unless ``--reference-blas``
+says otherwise).
+
+    .venv/bin/python benchmarks/bench_splocs.py [--repeats 3] [-k 50] [--solver | --budget | --precision | --reference]
 """
 
 from __future__ import annotations
@@ -266,6 +277,114 @@ def bench_precision(vertices, faces, k: int, repeats: int):
         print(f"qsplocs / splocs in {np.dtype(precision).name}: {ratio:.2f}")
 
 
+# issue 25: the reference's published figures on horse-gallop (λ = 2, ρ = 10 in its convention)
+PUBLISHED = {"data": 2177.5, "norms": 891.5, "objective": 3960.6, "nonzero": 0.098, "rel": 0.041}
+REFERENCE_SETTINGS = {"sparsity": 2.0, "rho": 10.0, "d_min": 0.1, "d_max": 0.7, "n_iter": 10, "n_admm_iter": 10}
+REFERENCE_METHODS = {"splocs": {**CONFIG, "nonnegative_weights": True}, "qsplocs": dict(CONFIG)}
+
+
+def _cold_fit(name: str, k: int) -> float:
+    """Seconds of the first fit of ``name`` in a fresh process (numba's compilation or cache load included)."""
+    import subprocess
+
+    out = subprocess.run([sys.executable, __file__, "--cold", name, "-k", str(k)], check=True,
+                         capture_output=True, text=True).stdout
+    return float(out.strip().splitlines()[-1])
+
+
+def _score(vertices, X, box, sigma, geodesics, components, frames):
+    """The issue's figures of one solution: ``components`` (K, n, d) in normalized units and the
+    reconstructed ``frames`` (f, n, 3) in input units."""
+    from splocs_reference import support_map
+
+    lam = REFERENCE_SETTINGS["sparsity"]
+    recon = (frames - vertices[0].astype(float)) * box / sigma
+    data = float(((X - recon) ** 2).sum())
+    norms = np.sqrt((components**2).sum(axis=2))  # (K, n): the l1/l2 groups (the quaternion modulus)
+    Lam = support_map(geodesics(norms.argmax(axis=1)), REFERENCE_SETTINGS["d_min"], REFERENCE_SETTINGS["d_max"])
+    weighted = float((Lam * norms).sum())
+    v = vertices.astype(float)
+    rel = float(np.linalg.norm(v - frames) / np.linalg.norm(v - v[0]))
+    return {"data": data, "norms": weighted, "objective": data + lam * weighted,
+            "nonzero": float((norms > 0).mean()), "rel": rel}
+
+
+def bench_reference(vertices, faces, k: int, blas: int | None = 1):
+    """Issue 25's table: the re-implemented reference, SPLOCS and QSPLOCS side by side; the
+    reference's BLAS limited to ``blas`` threads (None: the library's default), as qshape's fits
+    limit theirs to one (on a busy machine, two BLAS threads made the reference 1.5-3 x slower)."""
+    from threadpoolctl import threadpool_limits
+
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from splocs_reference import normalize, splocs_reference
+
+    cold = {name: _cold_fit(name, k) for name in REFERENCE_METHODS}
+    X, _, box, sigma = normalize(vertices)
+    runs, times, models = [], {name: [] for name in REFERENCE_METHODS}, {}
+    for repeat in range(4):  # the reference twice, qshape's fits four times, interleaved
+        if repeat < 2:
+            with threadpool_limits(limits=blas, user_api="blas"):
+                runs.append(splocs_reference(vertices, faces, K=k, **REFERENCE_SETTINGS))
+        for name, params in REFERENCE_METHODS.items():
+            t0 = time.perf_counter()
+            models[name] = make_estimator(name, k, params).fit(vertices, faces)
+            times[name].append(time.perf_counter() - t0)
+    ref = runs[-1]
+    geodesics = ref["geodesics"]
+    rows = {}
+    ref_frames = vertices[0].astype(float) + np.tensordot(ref["weights"], ref["components"], (1, 0)) * sigma / box
+    rows["reference"] = {**_score(vertices, X, box, sigma, geodesics, ref["components"], ref_frames),
+                         "minw": float(ref["weights"].min()), "cold": runs[0]["seconds"], "warm": runs[1]["seconds"]}
+    for name, model in models.items():
+        frames = model.inverse_transform(model.weights_)
+        C = np.asarray(model.components_, dtype=float) * box / sigma
+        minw = float(model.weights_.min()) if name == "splocs" else float("nan")
+        rows[name] = {**_score(vertices, X, box, sigma, geodesics, C, frames), "minw": minw, "cold": cold[name],
+                      "warm": min(times[name][1:])}
+    print(f"horse-gallop, n = {vertices.shape[1]}, f = {vertices.shape[0]}, K = {k}, d_min 0.1, d_max 0.7, "
+          f"10 outer x 10 ADMM iterations; objective = data + 2 x weighted norms (normalized units, Λ from the "
+          f"reference's geodesics); reference BLAS threads: {blas or 'default'}")
+    labels = {"reference": "reference (λ=2, ρ=10)", "splocs": "SPLOCS (λ=4, ρ=20, w>=0)", "qsplocs": "QSPLOCS (λ=4, ρ=20)"}
+    print(f"{'':26s} {'data':>9s} {'Σ Λ‖c‖':>8s} {'objective':>9s} {'non-zero':>8s} {'‖V-R‖/‖V-V0‖':>13s} "
+          f"{'min w':>6s} {'cold s':>7s} {'warm s':>7s}")
+    p = PUBLISHED
+    print(f"{'published reference':26s} {p['data']:9.1f} {p['norms']:8.1f} {p['objective']:9.1f} "
+          f"{p['nonzero'] * 100:7.1f}% {p['rel']:13.4f} {'>= 0':>6s} {'':>7s} {'':>7s}")
+    for name, r in rows.items():
+        minw = "-" if np.isnan(r["minw"]) else f"{r['minw']:.3g}"
+        print(f"{labels[name]:26s} {r['data']:9.1f} {r['norms']:8.1f} {r['objective']:9.1f} {r['nonzero'] * 100:7.2f}% "
+              f"{r['rel']:13.4f} {minw:>6s} {r['cold']:7.2f} {r['warm']:7.2f}")
+    last = ref["history"][-1]
+    print("warm fits (s): " + "; ".join(f"{name} " + ", ".join(f"{t:.2f}" for t in times[name][1:]) for name in times))
+    print(f"the reference's own last printed objective (Λ of its last support-map update): {last['total']:.1f} "
+          f"= {last['data']:.1f} + {last['sparsity']:.1f}")
+
+    def check(label, value, ok):
+        print(f"  {'✓' if ok else '✗'} {label:62s} {value}")
+
+    r, s, q = rows["reference"], rows["splocs"], rows["qsplocs"]
+    print("re-implemented reference against the published figures (relative difference):")
+    for key in ("data", "norms", "objective", "nonzero", "rel"):
+        print(f"    {key:10s} {r[key]:10.4g} vs {p[key]:8.4g}  {r[key] / p[key] - 1:+.2%}")
+    print("targets (issue 25):")
+    check("SPLOCS non-zero within 2 points of 9.8 %", f"{s['nonzero'] * 100:.2f} %", abs(s["nonzero"] - p["nonzero"]) <= 0.02)
+    check("SPLOCS relative error within 10 % of 0.041 (either side)", f"{s['rel']:.4f} ({s['rel'] / p['rel']:.3f} x)",
+          abs(s["rel"] / p["rel"] - 1) <= 0.10)
+    check("SPLOCS relative error <= 1.1 x 0.041 (lower is better)", f"{s['rel'] / p['rel']:.3f} x",
+          s["rel"] <= 1.1 * p["rel"])
+    check("SPLOCS objective <= 1.02 x published 3960.6", f"{s['objective']:.1f} ({s['objective'] / p['objective']:.3f} x)",
+          s["objective"] <= 1.02 * p["objective"])
+    check("SPLOCS objective <= 1.02 x this reference's", f"{s['objective'] / r['objective']:.3f} x",
+          s["objective"] <= 1.02 * r["objective"])
+    check("SPLOCS weights all >= 0", f"min {s['minw']:.3g}", s["minw"] >= 0)
+    for mode in ("cold", "warm"):
+        check(f"SPLOCS >= 10 x faster than the reference, {mode}", f"{r[mode] / s[mode]:.1f} x", r[mode] >= 10 * s[mode])
+    check("QSPLOCS error <= SPLOCS error", f"{q['rel']:.4f} vs {s['rel']:.4f}", q["rel"] <= s["rel"])
+    check("QSPLOCS non-zero <= 1.1 x SPLOCS's", f"{q['nonzero'] / s['nonzero']:.3f} x", q["nonzero"] <= 1.1 * s["nonzero"])
+    for mode in ("cold", "warm"):
+        check(f"QSPLOCS time <= 1.5 x SPLOCS's, {mode}", f"{q[mode] / s[mode]:.2f} x", q[mode] <= 1.5 * s[mode])
+
+
 def warm_up(vertices, faces, k: int):
     """One short fit of each method on the same data (one outer, two ADMM iterations), untimed:
     the first call of a compiled kernel with new argument types compiles it (or loads it from
@@ -289,9 +408,22 @@ def main():
     parser.add_argument("--solver", action="store_true", help="time only the Laplacian step's solve")
     parser.add_argument("--budget", action="store_true", help="the Laplacian work against the 1.3x allowance")
     parser.add_argument("--precision", action="store_true", help="the fits in double against their single precision")
+    parser.add_argument("--reference", action="store_true",
+                        help="side by side with the re-implemented SPLOCS reference (issue 25)")
+    parser.add_argument("--reference-blas", type=int, default=1,
+                        help="BLAS threads of the reference's runs (0: the library's default)")
+    parser.add_argument("--cold", choices=sorted(REFERENCE_METHODS), help=argparse.SUPPRESS)  # one cold fit
     args = parser.parse_args()
     with np.load(DATASETS / "horse-gallop.npz") as d:
         vertices, faces = d["vertices"], d["faces"]
+    if args.cold:
+        t0 = time.perf_counter()
+        make_estimator(args.cold, args.k, REFERENCE_METHODS[args.cold]).fit(vertices, faces)
+        print(f"{time.perf_counter() - t0!r}")
+        return
+    if args.reference:
+        bench_reference(vertices, faces, args.k, args.reference_blas or None)
+        return
     if args.solver:
         from threadpoolctl import threadpool_limits
 
