@@ -22,7 +22,7 @@ from sqlalchemy import JSON, DateTime, Float, ForeignKey, Index, Integer, String
 from sqlalchemy.engine import Engine, make_url
 from sqlalchemy.orm import DeclarativeBase, Mapped, Session, mapped_column, sessionmaker
 
-__all__ = ["Base", "Tenant", "ApiKey", "Dataset", "Job", "Database", "utcnow", "new_id", "redact_url", "JOB_STATES", "TERMINAL_STATES"]
+__all__ = ["Base", "Tenant", "ApiKey", "Dataset", "Job", "IdempotencyKey", "Database", "utcnow", "new_id", "redact_url", "JOB_STATES", "TERMINAL_STATES"]
 
 JOB_STATES = ("queued", "running", "succeeded", "failed", "cancelled")
 TERMINAL_STATES = frozenset({"succeeded", "failed", "cancelled"})
@@ -117,6 +117,19 @@ class Job(Base):
     dispatched_at: Mapped[Optional[datetime]] = mapped_column(DateTime, nullable=True)
     artifacts_path: Mapped[Optional[str]] = mapped_column(String(500), nullable=True)
     n_components: Mapped[Optional[int]] = mapped_column(Integer, nullable=True)
+
+
+class IdempotencyKey(Base):
+    """An ``Idempotency-Key`` a tenant sent with ``POST /v1/jobs``: the job it created and the
+    digest of the request's body, so that a retry returns that job and another body is refused."""
+
+    __tablename__ = "idempotency_keys"
+
+    tenant_id: Mapped[str] = mapped_column(ForeignKey("tenants.id"), primary_key=True)
+    key: Mapped[str] = mapped_column(String(200), primary_key=True)
+    body_sha256: Mapped[str] = mapped_column(String(64))
+    job_id: Mapped[str] = mapped_column(String(40))
+    created_at: Mapped[datetime] = mapped_column(DateTime, default=utcnow)
 
 
 def _sqlite_pragmas(dbapi_connection, _record):

@@ -148,6 +148,8 @@ class JobCreateBase(Strict):
     mass: MassSample = Field(
         None, description="mass weighting (4.10): true or 'median' (frame of median area), 'first', a frame index; null/false: none")
     center: Literal["centroid", "mass", "none"] = Field("centroid", description="per-frame centring (4.21-4.23)")
+    reuse: bool = Field(False, description="answer with a succeeded job of this tenant that ran exactly this (same "
+                                           "dataset, method and parameters) instead of running it again (200)")
 
 
 def _job_model(method: str, params: type[BaseModel]) -> type[BaseModel]:

@@ -11,7 +11,6 @@ from __future__ import annotations
 import hashlib
 import io
 import json
-import zipfile
 
 import numpy as np
 import pytest
@@ -928,3 +927,35 @@ def test_a_file_under_another_field_name_says_the_file_field_is_missing(client):
     assert r.status_code == 422, r.text
     (error,) = r.json()["errors"]
     assert error["field"] == "file" and error["type"] == "missing" and "'upload'" in error["message"]
+
+
+def test_an_idempotency_key_makes_a_retry_return_the_same_job(client, svc, dataset):
+    body = {"dataset_id": dataset["id"], "method": "pca", "n_components": 2, "seed": 41}
+    key = {"Idempotency-Key": "retry-41"}
+    first = client.post("/v1/jobs", json=body, headers=key)
+    assert first.status_code == 202
+    again = client.post("/v1/jobs", json={**dict(reversed(body.items()))}, headers=key)  # the same body, other key order
+    assert again.status_code == 200 and again.json()["id"] == first.json()["id"]
+    assert again.headers["x-qshape-earlier-job"] == "idempotency-key"
+    with svc.db.session() as s:
+        assert s.execute(select(func.count()).select_from(Job).where(Job.spec["seed"].as_integer() == 41)).scalar_one() == 1
+    other = client.post("/v1/jobs", json={**body, "n_components": 3}, headers=key)
+    assert other.status_code == 409 and other.json()["errors"][0]["field"] == "idempotency-key"
+    assert first.json()["id"] in other.json()["detail"]
+    assert client.post("/v1/jobs", json=body, headers={"Idempotency-Key": "has space"}).status_code == 422
+    assert client.post("/v1/jobs", json=body, headers={"Idempotency-Key": "k" * 201}).status_code == 422
+    wait_for_job(client.get, first.json()["id"])
+
+
+def test_reuse_answers_with_a_succeeded_job_that_ran_exactly_this(client, dataset):
+    body = {"dataset_id": dataset["id"], "method": "qpca", "n_components": 2, "seed": 42}
+    done = wait_for_job(client.get, client.post("/v1/jobs", json=body).json()["id"])
+    assert done["state"] == "succeeded"
+    same = client.post("/v1/jobs", json={**body, "reuse": True})
+    assert same.status_code == 200 and same.json()["id"] == done["id"] and same.headers["x-qshape-earlier-job"] == "reuse"
+    changed = client.post("/v1/jobs", json={**body, "n_components": 3, "reuse": True})
+    assert changed.status_code == 202 and changed.json()["id"] != done["id"]
+    fresh = client.post("/v1/jobs", json=body)  # reuse is asked for, never assumed
+    assert fresh.status_code == 202 and fresh.json()["id"] != done["id"]
+    for job in (changed, fresh):
+        wait_for_job(client.get, job.json()["id"])

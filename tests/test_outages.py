@@ -23,7 +23,6 @@ import threading
 import time
 from datetime import datetime
 
-import pytest
 from sqlalchemy.engine import make_url
 
 from service.db import utcnow

@@ -1,7 +1,6 @@
 """No cold start: after the warm-up a sparse fit compiles nothing, and a server is not ready before it."""
 
 import numba
-import numpy as np
 import pytest
 
 from qcore import admm_kernels, cholesky, row_threads, sparse_kernels, warmup

@@ -2,13 +2,16 @@
 
 from __future__ import annotations
 
+import hashlib
+import json
 import logging
 from typing import Annotated, Literal, Optional
 
-from fastapi import APIRouter, Body, Depends, Query, Request, Response
+from fastapi import APIRouter, Body, Depends, Header, Query, Request, Response
 from fastapi import Path as FastAPIPath
 from fastapi.responses import FileResponse
 from sqlalchemy import func, select
+from sqlalchemy.exc import IntegrityError
 from starlette.concurrency import run_in_threadpool
 
 from qcore.methods import SPARSE_METHODS, method_parameters
@@ -17,7 +20,7 @@ from worker.pipeline import SIZE_FIELDS, DecompositionSpec, check_folds, check_j
 
 from .. import codec, lifecycle
 from ..auth import Principal
-from ..db import ACTIVE_STATES, Dataset, Job, new_id
+from ..db import ACTIVE_STATES, Dataset, IdempotencyKey, Job, new_id
 from ..deps import Services, principal, services
 from ..errors import ApiError, field
 from ..logs import bind, log_event
@@ -141,25 +144,94 @@ def _field_of(message: str, body: JobCreateBase) -> str:
     return "params"
 
 
-@router.post("", status_code=202, response_model=JobOut, responses=errors(401, 422, 429), summary="Start a decomposition")
+#: what an Idempotency-Key may be: printable, no spaces, at most 200 characters
+IDEMPOTENCY_KEY = r"^[A-Za-z0-9._:~+/=-]{1,200}$"
+
+
+def _body_digest(body: JobCreateBase) -> str:
+    """sha256 of the request as validated (defaults filled, key order fixed): the same job asked twice
+    has the same digest whatever its JSON spacing or key order."""
+    text = json.dumps(body.model_dump(mode="json"), sort_keys=True, separators=(",", ":"))
+    return hashlib.sha256(text.encode()).hexdigest()
+
+
+def _keyed_job(svc: Services, who: Principal, key: str, digest: str) -> Optional[Job]:
+    """The job an earlier request with this Idempotency-Key created (409 if its body differed)."""
+    with svc.db.session() as s:
+        row = s.get(IdempotencyKey, (who.tenant_id, key))
+        job = None if row is None else s.get(Job, row.job_id)
+    if row is None or job is None:
+        return None
+    if row.body_sha256 != digest:
+        raise ApiError(409, f"idempotency-key: {key!r} was sent with another body (job {row.job_id}); use a new key "
+                            "for another job", [field("idempotency-key", "used with another body", "conflict")])
+    return job
+
+
+def _same_succeeded_job(svc: Services, who: Principal, dataset: Dataset, spec: dict) -> Optional[Job]:
+    """A succeeded job of this tenant that ran exactly ``spec`` on ``dataset`` (the newest)."""
+    with svc.db.session() as s:
+        rows = s.execute(select(Job).where(Job.tenant_id == who.tenant_id, Job.dataset_id == dataset.id,
+                                           Job.method == spec["method"], Job.state == "succeeded")
+                         .order_by(Job.created_at.desc())).scalars().all()
+    return next((job for job in rows if job.spec == spec), None)
+
+
+@router.post("", status_code=202, response_model=JobOut, responses={
+    **errors(401, 409, 422, 429),
+    200: {"model": JobOut, "description": "an earlier job: the one this Idempotency-Key created, or (reuse) a "
+                                          "succeeded job that ran exactly this"}}, summary="Start a decomposition")
 def create_job(response: Response, body: Annotated[JobCreate, Body()], who: Principal = Depends(principal),
-               svc: Services = Depends(services)):
+               svc: Services = Depends(services),
+               idempotency_key: Annotated[Optional[str], Header(
+                   pattern=IDEMPOTENCY_KEY, description="a key of the client's choosing: a retry with the same key and "
+                                                        "body returns the same job (200), another body with it is 409")] = None):
     """Answers 202 with the job and its ``Location``; poll it until ``succeeded``, ``failed`` or ``cancelled``.
-    A tenant with ``QSHAPE_MAX_ACTIVE_JOBS`` jobs queued or running gets 429 until one ends."""
+    A tenant with ``QSHAPE_MAX_ACTIVE_JOBS`` jobs queued or running gets 429 until one ends.
+
+    Retries are safe with ``Idempotency-Key``: the same key and body answer 200 with the job the
+    first request created; with ``"reuse": true`` a succeeded job that ran exactly this request
+    (same dataset, method and parameters) answers 200 instead of a new run."""
+    digest = _body_digest(body)
+    if idempotency_key is not None:
+        earlier = _keyed_job(svc, who, idempotency_key, digest)
+        if earlier is not None:
+            return _earlier(response, earlier, svc, "idempotency-key")
     dataset = get_dataset(svc, who, body.dataset_id)
     if dataset is None:
         raise ApiError.fields([field("dataset_id", f"no dataset {body.dataset_id}")])
     spec = job_spec(body, dataset, svc)
+    if body.reuse:
+        same = _same_succeeded_job(svc, who, dataset, spec)
+        if same is not None:
+            return _earlier(response, same, svc, "reuse")
     _check_active_jobs(svc, who)
     job = Job(id=new_id("job"), tenant_id=who.tenant_id, dataset_id=dataset.id, method=body.method, spec=spec, state="queued",
               progress_fraction=0.0, progress_stage="queued", attempt=0)
     with svc.db.session() as s:
         s.add(job)
-        s.commit()
+        if idempotency_key is not None:  # in the job's own transaction: two racing retries make one job
+            s.add(IdempotencyKey(tenant_id=who.tenant_id, key=idempotency_key, body_sha256=digest, job_id=job.id))
+        try:
+            s.commit()
+        except IntegrityError:
+            s.rollback()
+            earlier = _keyed_job(svc, who, idempotency_key, digest) if idempotency_key is not None else None
+            if earlier is None:
+                raise
+            return _earlier(response, earlier, svc, "idempotency-key")
     with bind(job_id=job.id, tenant_id=who.tenant_id):
         log_event(log, "job_created", method=body.method, dataset_id=dataset.id)
         svc.runtime.dispatch(job.id)  # if the broker is down the job stays queued and the reaper publishes it later
     response.headers["Location"] = f"/v1/jobs/{job.id}"
+    return job_out(job, svc)
+
+
+def _earlier(response: Response, job: Job, svc: Services, why: str) -> JobOut:
+    """200 with an earlier job, and the header that says why (``X-QShape-Earlier-Job``)."""
+    response.status_code = 200
+    response.headers["Location"] = f"/v1/jobs/{job.id}"
+    response.headers["X-QShape-Earlier-Job"] = why
     return job_out(job, svc)
 
 
