@@ -6,8 +6,10 @@ Inputs (:func:`load_sequence` chooses by content first, then by the file name):
 - a ``.zip`` or a folder of OBJ, PLY or OFF frames, one file per frame, in natural sort order
   (``frame2`` before ``frame10``); directories, ``__MACOSX`` and dotfiles are ignored;
 - a single OBJ, PLY or OFF file (one frame);
-- a glTF 2.0 / GLB mesh with morph targets (frames = the base POSITION, then base + each
-  target's displacement; see :mod:`qcore.gltf_read`).
+- a glTF 2.0 / GLB mesh with morph targets: when an animation drives the mesh's morph weights,
+  frames = the mesh at each of its keyframe times (node transforms applied; names ``t=<seconds>``),
+  otherwise the base POSITION, then base + each target's displacement (names ``base``, then the
+  target names); :func:`qcore.gltf_read.frames_from` tells which; see :mod:`qcore.gltf_read`.
 
 Every reader is meant for untrusted uploads: sizes are bounded by :class:`ReadLimits` (checked
 before anything large is allocated, and again while decompressing), archives are never extracted
@@ -59,7 +61,7 @@ __all__ = [
 
 FRAME_FORMATS = ("obj", "ply", "off")
 _CHUNK = 1 << 20
-_SUPPORTED = "a .npz with 'vertices' and 'faces', a .zip or folder of OBJ/PLY/OFF frames, one OBJ/PLY/OFF file, or a glTF/GLB with morph targets"
+_SUPPORTED = "a .npz with 'vertices' and 'faces', a .zip or folder of OBJ/PLY/OFF frames, one OBJ/PLY/OFF file, or a glTF/GLB with morph targets (animated or not)"
 
 
 # --------------------------------------------------------------------------------------------
@@ -760,11 +762,16 @@ def load_mesh_file(path, limits: ReadLimits | None = None, fmt: str | None = Non
 
 
 def load_gltf(path, limits: ReadLimits | None = None) -> MeshSequence:
-    """Read a glTF/GLB morph-target mesh: frame 0 is the base POSITION, frame k base + target k-1.
+    """Read a glTF/GLB morph-target mesh.  Animated (an animation drives the mesh's morph
+    weights): one frame per keyframe time, base + Σ w_j(t) target_j mapped by the node transforms
+    at t, names ``t=<seconds>``.  Otherwise frame 0 is the base POSITION, frame k base + target
+    k-1, names ``base`` and the target names.  :func:`qcore.gltf_read.frames_from` (names ->
+    "animation" / "morph_targets") says which.
 
-    Limits: ``max_total_bytes`` (file size), ``max_frames`` (1 + targets), ``max_vertices``,
-    ``max_faces`` and ``max_total_vertices`` from the accessor counts, before decoding.  See
-    :mod:`qcore.gltf_read` for what is supported.
+    Limits: ``max_total_bytes`` (file size), ``max_frames`` (1 + targets; animated: every
+    channel's keyframe count and the frame count), ``max_vertices``, ``max_faces``,
+    ``max_total_vertices`` and ``max_archive_ratio`` from the accessor counts, before decoding.
+    See :mod:`qcore.gltf_read` for what is supported.
     """
     from .gltf_read import read_gltf
 

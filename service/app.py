@@ -26,7 +26,7 @@ from .errors import install_handlers
 from .guard import RequestGuard
 from .logs import bind, log_event
 from .metrics import Metrics
-from .routes import datasets, health, jobs, viewer
+from .routes import callbacks, datasets, health, jobs, viewer
 from .settings import Settings
 
 __all__ = ["create_app"]
@@ -123,6 +123,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     install_handlers(app)
     app.include_router(datasets.router)
     app.include_router(jobs.router)
+    app.include_router(callbacks.router)
     app.include_router(health.router)
     app.include_router(viewer.router)
     app.mount("/static", StaticFiles(directory=viewer.STATIC_DIR), name="static")

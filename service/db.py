@@ -22,7 +22,7 @@ from sqlalchemy import JSON, DateTime, Float, ForeignKey, Index, Integer, String
 from sqlalchemy.engine import Engine, make_url
 from sqlalchemy.orm import DeclarativeBase, Mapped, Session, mapped_column, sessionmaker
 
-__all__ = ["Base", "Tenant", "ApiKey", "Dataset", "Job", "IdempotencyKey", "Database", "utcnow", "new_id", "redact_url", "JOB_STATES", "TERMINAL_STATES"]
+__all__ = ["Base", "Tenant", "ApiKey", "Dataset", "Job", "IdempotencyKey", "CallbackSecret", "Callback", "CallbackAttempt", "Database", "utcnow", "new_id", "redact_url", "JOB_STATES", "TERMINAL_STATES"]
 
 JOB_STATES = ("queued", "running", "succeeded", "failed", "cancelled")
 TERMINAL_STATES = frozenset({"succeeded", "failed", "cancelled"})
@@ -130,6 +130,44 @@ class IdempotencyKey(Base):
     body_sha256: Mapped[str] = mapped_column(String(64))
     job_id: Mapped[str] = mapped_column(String(40))
     created_at: Mapped[datetime] = mapped_column(DateTime, default=utcnow)
+
+
+class CallbackSecret(Base):
+    """A tenant's secret for signing job callbacks (``service.callbacks``): shown once, when made."""
+
+    __tablename__ = "callback_secrets"
+
+    tenant_id: Mapped[str] = mapped_column(ForeignKey("tenants.id"), primary_key=True)
+    secret: Mapped[str] = mapped_column(String(100))
+    created_at: Mapped[datetime] = mapped_column(DateTime, default=utcnow)
+
+
+class Callback(Base):
+    """The delivery of one job's callback: ``pending`` until the job ends and a POST is answered 2xx
+    (``delivered``) or the attempts run out (``failed``); ``next_at`` is when it may be tried next
+    (also the lease of the worker trying it)."""
+
+    __tablename__ = "callbacks"
+
+    job_id: Mapped[str] = mapped_column(String(40), primary_key=True)
+    tenant_id: Mapped[str] = mapped_column(ForeignKey("tenants.id"), index=True)
+    url: Mapped[str] = mapped_column(String(2000))
+    state: Mapped[str] = mapped_column(String(16), default="pending", index=True)
+    attempts: Mapped[int] = mapped_column(Integer, default=0)
+    next_at: Mapped[Optional[datetime]] = mapped_column(DateTime, nullable=True)
+
+
+class CallbackAttempt(Base):
+    """One POST of a callback: when, the answer's status (or the error), how long it took."""
+
+    __tablename__ = "callback_attempts"
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=True)
+    job_id: Mapped[str] = mapped_column(String(40), index=True)
+    at: Mapped[datetime] = mapped_column(DateTime, default=utcnow)
+    status: Mapped[Optional[int]] = mapped_column(Integer, nullable=True)
+    error: Mapped[Optional[str]] = mapped_column(String(500), nullable=True)
+    seconds: Mapped[float] = mapped_column(Float, default=0.0)
 
 
 def _sqlite_pragmas(dbapi_connection, _record):

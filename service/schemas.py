@@ -150,6 +150,9 @@ class JobCreateBase(Strict):
     center: Literal["centroid", "mass", "none"] = Field("centroid", description="per-frame centring (4.21-4.23)")
     reuse: bool = Field(False, description="answer with a succeeded job of this tenant that ran exactly this (same "
                                            "dataset, method and parameters) instead of running it again (200)")
+    callback_url: Optional[str] = Field(None, min_length=8, max_length=2000,
+                                        description="http(s) URL to POST the job's JSON to when it ends, signed with the "
+                                                    "tenant's callback secret (POST /v1/callbacks/secret)")
 
 
 def _job_model(method: str, params: type[BaseModel]) -> type[BaseModel]:
@@ -179,6 +182,20 @@ class Timings(BaseModel):
     run_seconds: Optional[float] = Field(None, description="from the start of the final attempt to its end")
 
 
+class CallbackAttemptOut(BaseModel):
+    at: datetime
+    status: Optional[int] = Field(None, description="the answer's HTTP status; none when no answer came")
+    error: Optional[str] = None
+    seconds: float
+
+
+class CallbackOut(BaseModel):
+    url: str
+    state: Literal["pending", "delivered", "failed"] = Field(..., description="pending until the job ends and a POST is "
+                                                                            "answered 2xx, or the attempts run out")
+    attempts: list[CallbackAttemptOut] = Field(default_factory=list)
+
+
 class JobOut(BaseModel):
     id: str
     dataset_id: str
@@ -192,6 +209,7 @@ class JobOut(BaseModel):
                                                   "seed, params")
     n_components: Optional[int] = Field(None, description="components kept (known once succeeded)")
     artifacts: list[str] = Field(default_factory=list, description="artifact names, once succeeded")
+    callback: Optional[CallbackOut] = Field(None, description="the delivery of callback_url, when the job has one")
 
 
 class JobList(BaseModel):
@@ -281,6 +299,10 @@ class DatasetOut(BaseModel):
     n_frames: int
     n_vertices: int
     n_faces: int
+    frames_from: Optional[Literal["animation", "morph_targets"]] = Field(
+        None, description="glTF/GLB only: 'animation' (one frame per keyframe time of the animation driving the mesh's "
+                          "morph weights, node transforms applied) or 'morph_targets' (the base, then base + each "
+                          "target); null for other formats")
     created_at: datetime
 
 

@@ -90,6 +90,11 @@ class Settings(BaseModel):
                                                              "taken body_timeout seconds (408 below; 0: no floor)")
     header_timeout: float = Field(10.0, gt=0, description="seconds a connection has to send a request's line and headers")
     max_connections: int = Field(200, ge=1, description="connections served at once (503 beyond)")
+    callback_allow_hosts: tuple[str, ...] = Field((), description="hosts (names or addresses) a job's callback_url may "
+                                                                   "name although they are loopback or private")
+    callback_timeout: float = Field(10.0, gt=0, le=120, description="seconds one callback POST may take")
+    callback_attempts: int = Field(8, ge=1, le=30, description="POSTs of a callback before it is given up "
+                                                               "(backoff 2 s, 4 s, ... at most 10 min apart)")
     metrics_token: Optional[str] = Field(None, min_length=16, max_length=200, repr=False,
                                          description="bearer token that opens /metrics to other than loopback clients")
 
@@ -160,7 +165,7 @@ class Settings(BaseModel):
                 messages.append(f"{names.get(field, field)}: {err['msg']}")
             raise SettingsError("invalid configuration: " + "; ".join(messages)) from None
 
-    @field_validator("allowed_hosts", mode="before")
+    @field_validator("allowed_hosts", "callback_allow_hosts", mode="before")
     @classmethod
     def _host_list(cls, value):
         """``QSHAPE_ALLOWED_HOSTS=a.example,b.example``: names, compared without case or port."""
@@ -192,6 +197,9 @@ ENV_VARS: dict[str, str] = {
     "QSHAPE_UPLOAD_CONCURRENCY": "upload_concurrency",
     "QSHAPE_MAX_JSON_BYTES": "max_json_bytes",
     "QSHAPE_ALLOWED_HOSTS": "allowed_hosts",
+    "QSHAPE_CALLBACK_ALLOW_HOSTS": "callback_allow_hosts",
+    "QSHAPE_CALLBACK_TIMEOUT": "callback_timeout",
+    "QSHAPE_CALLBACK_ATTEMPTS": "callback_attempts",
     "QSHAPE_METRICS_TOKEN": "metrics_token",
     "QSHAPE_MAX_HEADER_BYTES": "max_header_bytes",
     "QSHAPE_MAX_DECODE_BYTES": "max_decode_bytes",

@@ -153,6 +153,13 @@ class Store:
         with np.load(self.path(relative), allow_pickle=False) as data:
             return data["faces"]
 
+    def dataset_names(self, relative: str) -> list[str]:
+        """The frame names of a stored dataset (what its reader called each frame), read alone."""
+        import numpy as np
+
+        with np.load(self.path(relative), allow_pickle=False) as data:
+            return [str(x) for x in data["names"]] if "names" in data.files else []
+
     def delete_dataset(self, dataset_id: str) -> None:
         _remove(self.root / "datasets" / dataset_id)
 

@@ -173,6 +173,7 @@ def test_upload_formats_zip_obj_ply_off_and_glb(client, seq):
     r = upload(client, "anim.glb", glb_bytes(v, f))
     assert r.status_code == 201, r.text
     assert (r.json()["n_frames"], r.json()["n_vertices"], r.json()["format"]) == (16, 30, "glb")
+    assert r.json()["frames_from"] == "morph_targets"  # no animation: the base, then one frame per target
     # a file without a name is recognised by its content
     r = upload(client, "", npz_bytes(*small_sequence(8)))
     assert r.status_code == 201 and r.json()["filename"] == "upload"
@@ -959,3 +960,15 @@ def test_reuse_answers_with_a_succeeded_job_that_ran_exactly_this(client, datase
     assert fresh.status_code == 202 and fresh.json()["id"] != done["id"]
     for job in (changed, fresh):
         wait_for_job(client.get, job.json()["id"])
+
+
+def test_an_animated_glb_becomes_its_keyframes(client, dataset):
+    """A job's own basis.glb, uploaded: its training frames (one per keyframe), not K + 1 frames."""
+    job = wait_for_job(client.get, client.post("/v1/jobs", json={"dataset_id": dataset["id"], "method": "pca",
+                                                                 "n_components": 3, "seed": 43}).json()["id"])
+    glb = client.get(f"/v1/jobs/{job['id']}/artifacts/basis.glb").content
+    r = upload(client, "basis.glb", glb)
+    assert r.status_code == 201, r.text
+    assert (r.json()["n_frames"], r.json()["frames_from"]) == (dataset["n_frames"], "animation")
+    assert client.get(f"/v1/datasets/{r.json()['id']}").json()["frames_from"] == "animation"
+    assert dataset["frames_from"] is None  # an .npz

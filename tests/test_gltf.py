@@ -274,3 +274,41 @@ def test_writer_refuses_bad_input_and_writes_atomically(tmp_path):
     assert list(tmp_path.iterdir()) == []  # nothing half-written
     write_basis_glb(target, space, weights, centroids)
     assert [p.name for p in tmp_path.iterdir()] == ["basis.glb"]  # no temporary left behind
+
+
+# ------------------------------------------------------------------------------ read back as an upload
+
+
+@pytest.mark.parametrize("method", ["pca", "qpca"])
+def test_uploaded_basis_glb_is_its_animation_not_its_targets(method, tmp_path):
+    """qcore.io.load_sequence of a written basis.glb gives the training frames (decode of the
+    weights + centroids, the centroids being the root node's animated translation), one per
+    keyframe -- not base + one frame per morph target."""
+    from qcore.gltf_read import frames_from
+    from qcore.io import MeshSequenceError, load_sequence
+    from qcore.methods import make_estimator
+    from qcore.synthetic import articulated_tube
+
+    v, faces = articulated_tube(9, n_around=6, n_along=7, seed=3)
+    model = make_estimator(method, 3).fit(v, faces)
+    space = ShapeSpace.from_model(method, model, faces=faces)
+    expected = space.decode(model.weights_, model.centroids_)
+    path = tmp_path / "basis.glb"
+    info = write_basis_glb(path, space, model.weights_, model.centroids_)
+    assert info.n_targets + 1 != len(v)  # the two meanings give different frame counts
+    seq = load_sequence(path)
+    assert seq.n_frames == len(v) and frames_from(seq.names) == "animation"
+    assert seq.names[:2] == ("t=0", "t=0.041666668")  # the keyframe times at 24 fps
+    np.testing.assert_array_equal(seq.faces, faces)
+    assert np.abs(seq.vertices - expected).max() <= 16 * EPS32 * scale_of(expected)
+    # the quantized file (its mesh node dequantizes, its parent carries the centroid): the file's own frames
+    info = write_basis_glb(tmp_path / "q.glb", space, model.weights_, model.centroids_, compact="quantized")
+    seq = load_sequence(tmp_path / "q.glb")
+    own = read_basis_frames(tmp_path / "q.glb")
+    assert seq.n_frames == len(v)
+    assert np.abs(seq.vertices - own).max() <= 16 * EPS32 * scale_of(own)
+    assert np.abs(seq.vertices - expected).max() <= info.max_error * (1 + 1e-6) + 16 * EPS32 * scale_of(expected)
+    if HAVE_MESHOPT:  # not decoded: refused, and the message says what to upload instead
+        write_basis_glb(tmp_path / "m.glb", space, model.weights_, model.centroids_, compact="meshopt")
+        with pytest.raises(MeshSequenceError, match="EXT_meshopt_compression.*basis.glb"):
+            load_sequence(tmp_path / "m.glb")

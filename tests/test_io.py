@@ -287,6 +287,216 @@ def test_gltf_frame_limit_checked_from_the_document(tmp_path):
 
 
 # ------------------------------------------------------------------------------------------
+# glTF animations: the frames are the mesh at the keyframe times
+
+
+def animated_gltf(path: Path, base, displacements, faces, channels, nodes=None, extra_accessors=(), required=None) -> None:
+    """A .gltf (embedded buffer) of one mesh with morph targets and one animation.
+
+    ``channels``: (node, path, times, values, interpolation) with values (keys, width) or, for
+    CUBICSPLINE, (keys, 3, width); ``values`` may be ``(array, componentType, normalized)``, and
+    ``times`` an int: an accessor of that many keyframes without a buffer view.  ``nodes``: the
+    node list (default one node holding the mesh)."""
+    blob = bytearray()
+    views, accessors = [], []
+
+    def add(array, kind, ctype=5126, normalized=False, count=None):
+        accessor = {"componentType": ctype, "count": count if count is not None else len(array), "type": kind}
+        if array is not None:
+            while len(blob) % 4:
+                blob.append(0)
+            views.append({"buffer": 0, "byteOffset": len(blob), "byteLength": array.nbytes})
+            blob.extend(array.tobytes())
+            accessor["bufferView"] = len(views) - 1
+        if normalized:
+            accessor["normalized"] = True
+        accessors.append(accessor)
+        return len(accessors) - 1
+
+    position = add(np.asarray(base, "<f4"), "VEC3")
+    targets = [{"POSITION": add(np.asarray(d, "<f4"), "VEC3")} for d in displacements]
+    indices = add(np.asarray(faces, "<u4").ravel(), "SCALAR", 5125)
+    samplers, chans = [], []
+    for node, prop, times, values, interpolation in channels:
+        if isinstance(times, int):
+            t_acc = add(None, "SCALAR", count=times)
+        else:
+            t_acc = add(np.asarray(times, "<f4"), "SCALAR")
+        array, ctype, normalized = values if isinstance(values, tuple) else (np.asarray(values, "<f4"), 5126, False)
+        kind = "SCALAR" if prop == "weights" else {"translation": "VEC3", "scale": "VEC3", "rotation": "VEC4"}[prop]
+        if array is None:  # no buffer view: as many (zero) outputs as the keyframes need
+            output = add(None, kind, ctype, normalized, count=accessors[t_acc]["count"])
+        else:
+            output = add(array.reshape(-1) if kind == "SCALAR" else array.reshape(-1, int(kind[-1])), kind, ctype, normalized)
+        samplers.append({"input": t_acc, "output": output, "interpolation": interpolation})
+        chans.append({"sampler": len(samplers) - 1, "target": {"node": node, "path": prop}})
+    for item in extra_accessors:
+        add(*item)
+    doc = {"asset": {"version": "2.0"}, "scene": 0, "scenes": [{"nodes": [0]}],
+           "nodes": nodes if nodes is not None else [{"mesh": 0}],
+           "meshes": [{"primitives": [{"attributes": {"POSITION": position}, "indices": indices, "targets": targets}],
+                       "weights": [0.0] * len(displacements)}],
+           "accessors": accessors, "bufferViews": views,
+           "buffers": [{"byteLength": len(blob), "uri": "data:application/octet-stream;base64," + base64.b64encode(bytes(blob)).decode()}],
+           "animations": [{"samplers": samplers, "channels": chans}] if chans else []}
+    if required:
+        doc["extensionsUsed"] = doc["extensionsRequired"] = required
+    import json
+
+    path.write_text(json.dumps(doc))
+
+
+def test_gltf_morph_targets_without_animation_keep_their_meaning(tmp_path):
+    from qcore.gltf_read import frames_from
+
+    base, faces = grid()
+    disp = [np.full_like(base, 0.5), np.full_like(base, -1.0)]
+    # an animation that only moves the node (no weights channel) does not make it an animation of the mesh
+    animated_gltf(tmp_path / "m.gltf", base, disp, faces, [(0, "translation", [0.0, 1.0], [[0, 0, 0], [5, 0, 0]], "LINEAR")])
+    back = load_sequence(tmp_path / "m.gltf")
+    assert back.names == ("base", "target0", "target1") and frames_from(back.names) == "morph_targets"
+    np.testing.assert_array_equal(back.vertices, np.stack([base, base + disp[0], base + disp[1]]).astype(np.float32))
+    assert frames_from(("f0", "f1")) is None and frames_from(()) is None
+
+
+def test_gltf_animation_step_linear_and_cubic_samplers_at_uneven_times(tmp_path):
+    """Frames at the union of the channels' times; each channel interpolated by its own rule."""
+    from qcore.gltf_read import frames_from
+
+    base, faces = grid()
+    rng = np.random.default_rng(4)
+    disp = [rng.normal(size=base.shape), rng.normal(size=base.shape)]
+    w_times, w = [0.0, 0.3, 1.0], np.array([[0.0, 1.0], [1.0, 0.5], [0.25, -1.0]])  # LINEAR
+    s_times, s = [0.1, 0.5], np.array([[1.0, 1.0, 1.0], [2.0, 3.0, 4.0]])  # STEP, starting after 0
+    r_times = [0.0, 1.0]  # LINEAR rotation about z, 0 -> 90 degrees: slerp
+    half = np.sqrt(0.5)
+    r = np.array([[0, 0, 0, 1.0], [0, 0, half, half]])
+    c_times = [0.3, 0.7]  # CUBICSPLINE translation of the parent: (in-tangent, value, out-tangent)
+    c = np.array([[[0, 0, 0], [1.0, 2.0, 3.0], [0.5, 0, 0]], [[0.5, 0, 0], [2.0, 2.0, 3.0], [0, 0, 0]]])
+    nodes = [{"children": [1], "scale": [2.0, 2.0, 2.0]}, {"mesh": 0, "translation": [0.0, 0.0, 1.0]},
+             {"name": "not in the chain"}]
+    channels = [(1, "weights", w_times, w, "LINEAR"), (1, "scale", s_times, s, "STEP"),
+                (1, "rotation", r_times, r, "LINEAR"), (0, "translation", c_times, c, "CUBICSPLINE"),
+                (2, "translation", [0.05, 0.9], np.zeros((2, 3)), "LINEAR")]  # another node: ignored
+    animated_gltf(tmp_path / "a.gltf", base, disp, faces, channels, nodes=nodes)
+    back = load_sequence(tmp_path / "a.gltf")
+    times = [0.0, 0.1, 0.3, 0.5, 0.7, 1.0]  # not 0.05 or 0.9 (node 2 does not move the mesh)
+    assert frames_from(back.names) == "animation"
+    assert back.names == tuple(f"t={np.format_float_positional(np.float32(t), trim='-')}" for t in times)
+
+    def weight(t):
+        return np.array([np.interp(t, w_times, w[:, j]) for j in range(2)])
+
+    def scale(t):
+        return s[0] if t < 0.5 else s[1]  # STEP; before its first keyframe the first value
+
+    def angle(t):
+        return np.pi / 2 * t
+
+    def parent_translation(t):
+        if t <= 0.3:
+            return c[0, 1]
+        if t >= 0.7:
+            return c[1, 1]
+        u, d = (t - 0.3) / 0.4, 0.4  # Hermite between the two keyframes
+        return ((2 * u**3 - 3 * u**2 + 1) * c[0, 1] + (u**3 - 2 * u**2 + u) * d * c[0, 2]
+                + (-2 * u**3 + 3 * u**2) * c[1, 1] + (u**3 - u**2) * d * c[1, 0])
+
+    for k, t in enumerate(times):
+        local = base + weight(t)[0] * disp[0] + weight(t)[1] * disp[1]
+        a = angle(t)
+        R = np.array([[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1]])
+        in_parent = (R @ (local * scale(t)).T).T + [0.0, 0.0, 1.0]
+        world = 2.0 * in_parent + parent_translation(t)
+        np.testing.assert_allclose(back.vertices[k], world, rtol=0, atol=1e-5, err_msg=f"t={t}")
+
+
+def test_gltf_animation_normalized_integer_weights(tmp_path):
+    base, faces = grid()
+    disp = [np.full_like(base, 1.0)]
+    weights = (np.array([[0], [255], [51]], dtype=np.uint8), 5121, True)  # KHR_mesh_quantization: 0, 1, 0.2
+    animated_gltf(tmp_path / "q.gltf", base, disp, faces, [(0, "weights", [0.0, 0.5, 2.0], weights, "STEP")],
+                  required=["KHR_mesh_quantization"])
+    back = load_sequence(tmp_path / "q.gltf")
+    assert back.n_frames == 3
+    np.testing.assert_allclose(back.vertices, np.stack([base, base + 1.0, base + 0.2]), rtol=0, atol=1e-6)
+
+
+def test_gltf_animation_keyframe_bomb_is_refused_before_decoding(tmp_path):
+    base, faces = grid()
+    disp = [np.ones_like(base)]
+    path = tmp_path / "bomb.gltf"
+    # 10^7 keyframes declared by accessors without a buffer view: a file of about 2 kB
+    animated_gltf(path, base, disp, faces, [(0, "weights", 10**7, (None, 5126, False), "LINEAR")])
+    assert path.stat().st_size < 4096
+    with pytest.raises(LimitExceeded, match="keyframe count of animation 0 sampler 0") as info:
+        load_sequence(path)
+    assert info.value.limit == "max_frames" and info.value.value == 10**7
+    # within max_frames, but frames x vertices far beyond what the file holds: the size ratio
+    times = np.arange(5000, dtype=np.float32)
+    animated_gltf(path, base, disp, faces, [(0, "weights", times, np.zeros((5000, 1)), "STEP")])
+    with pytest.raises(LimitExceeded) as info:
+        load_sequence(path, ReadLimits(max_archive_ratio=5))
+    assert info.value.limit == "max_archive_ratio" and "frames" in str(info.value)
+    with pytest.raises(LimitExceeded) as info:
+        load_sequence(path, ReadLimits(max_total_vertices=9 * 4999))
+    assert info.value.limit == "max_total_vertices"
+    with pytest.raises(LimitExceeded) as info:
+        load_sequence(path, ReadLimits(max_frames=4999))
+    assert info.value.limit == "max_frames"
+    assert load_sequence(path).n_frames == 5000
+
+
+def test_gltf_animation_of_another_node_or_mesh(tmp_path):
+    from qcore.gltf_read import frames_from
+
+    base, faces = grid()
+    disp = [np.ones_like(base)]
+    # the weights channel animates node 1, which holds no mesh: the mesh is not animated
+    nodes = [{"mesh": 0}, {"name": "empty"}]
+    animated_gltf(tmp_path / "o.gltf", base, disp, faces, [(1, "weights", [0.0, 1.0], [[0.0], [1.0]], "LINEAR")], nodes=nodes)
+    back = load_sequence(tmp_path / "o.gltf")
+    assert frames_from(back.names) == "morph_targets" and back.n_frames == 2
+    # the mesh node's weights animated, another node's translation too: only the mesh's times count
+    channels = [(0, "weights", [0.0, 1.0], [[0.0], [1.0]], "LINEAR"), (1, "translation", [0.5, 3.0], np.ones((2, 3)), "STEP")]
+    animated_gltf(tmp_path / "p.gltf", base, disp, faces, channels, nodes=nodes)
+    back = load_sequence(tmp_path / "p.gltf")
+    assert back.names == ("t=0", "t=1")
+    np.testing.assert_allclose(back.vertices, np.stack([base, base + 1.0]), rtol=0, atol=1e-6)
+
+
+@pytest.mark.parametrize("edit, message", [
+    (lambda d: d["animations"][0]["channels"].append(dict(d["animations"][0]["channels"][0])), "two channels animate the weights"),
+    (lambda d: d["nodes"][0].update(matrix=[1.0, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1]), "which has a matrix"),
+    (lambda d: d["nodes"][0].update(children=[0]), "cycle|child"),
+    (lambda d: d["animations"][0]["samplers"][0].update(interpolation="SMOOTH"), "unknown interpolation"),
+    (lambda d: d["accessors"][d["animations"][0]["samplers"][0]["output"]].update(count=5), "expected 2"),
+    (lambda d: d["animations"][0]["channels"][0].update(sampler=7), "sampler 7 does not exist"),
+    (lambda d: d["animations"][0]["channels"][0].update(sampler="0"), "must be an integer"),
+])
+def test_gltf_animation_rejections(tmp_path, edit, message):
+    import json
+
+    base, faces = grid()
+    channels = [(0, "weights", [0.0, 1.0], [[0.0], [1.0]], "LINEAR"), (0, "translation", [0.0, 1.0], np.ones((2, 3)), "LINEAR")]
+    path = tmp_path / "r.gltf"
+    animated_gltf(path, base, [np.ones_like(base)], faces, channels)
+    doc = json.loads(path.read_text())
+    edit(doc)
+    path.write_text(json.dumps(doc))
+    with pytest.raises(MeshSequenceError, match=message):
+        load_sequence(path)
+
+
+def test_gltf_animation_times_must_increase(tmp_path):
+    base, faces = grid()
+    animated_gltf(tmp_path / "t.gltf", base, [np.ones_like(base)], faces,
+                  [(0, "weights", [0.0, 1.0, 1.0], [[0.0], [1.0], [2.0]], "LINEAR")])
+    with pytest.raises(MeshSequenceError, match="increase strictly"):
+        load_sequence(tmp_path / "t.gltf")
+
+
+# ------------------------------------------------------------------------------------------
 # archive safety
 
 

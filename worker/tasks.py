@@ -22,6 +22,7 @@ from sqlalchemy.exc import InterfaceError, OperationalError
 
 from qcore.io import load_sequence
 from service import lifecycle
+from service.callbacks import Deliverer
 from service.db import Database, Dataset
 from service.logs import bind, log_event
 from service.settings import Settings
@@ -135,6 +136,13 @@ class Runtime:
         self.db = Database(settings.resolved_database_url)
         self.store = Store(settings.resolved_store_dir)
         self.shutdown = threading.Event()  # set by the embedded worker before it stops
+        self.callbacks = Deliverer(self.db, settings, self._job_json)
+
+    def _job_json(self, job) -> dict:
+        """A job as GET /v1/jobs/{id} answers it: the body of its callback."""
+        from service.routes.jobs import job_out
+
+        return job_out(job, self).model_dump(mode="json")
 
     # ------------------------------------------------------------------ publishing
     def dispatch(self, job_id: str) -> bool:
@@ -181,6 +189,7 @@ class Runtime:
                 self.dispatch(job_id)
         except Exception:
             log.warning("reaper pass failed", exc_info=True)
+        self.callbacks.kick()  # POST the callbacks of jobs that ended (a thread of its own)
 
     # ------------------------------------------------------------------ the task body
     def execute(self, message_job_id: str, worker: str) -> str:
@@ -230,10 +239,12 @@ class Runtime:
                 log.log(level, "job_failed", exc_info=not isinstance(exc, ValueError), extra={"fields": {"error": message}})
                 if lifecycle.finish(self.db, claim, "failed", error=message):
                     log_event(log, "job_finished", state="failed")
+                    self.callbacks.kick()
                     return "failed"
                 return "superseded"
             if lifecycle.finish(self.db, claim, "succeeded", artifacts_path=published, n_components=int(result["n_components"])):
                 log_event(log, "job_finished", state="succeeded", fit_seconds=result["timings"].get("fit_seconds"))
+                self.callbacks.kick()
                 return "succeeded"
             self.store.discard(published)
             log_event(log, "job_superseded")

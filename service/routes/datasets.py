@@ -8,6 +8,7 @@ from fastapi import APIRouter, Depends, Request, Response
 from sqlalchemy import select
 from starlette.concurrency import run_in_threadpool
 
+from qcore.gltf_read import frames_from as gltf_frames_from
 from qcore.io import input_format
 from worker.pipeline import sequence_digest
 
@@ -25,10 +26,13 @@ router = APIRouter(prefix="/v1/datasets", tags=["datasets"], responses=errors(40
 log = logging.getLogger("qshape.api")
 
 
-def dataset_out(d: Dataset) -> DatasetOut:
+def dataset_out(d: Dataset, store) -> DatasetOut:
+    """The answer for a dataset; for glTF, whether its frames are an animation's keyframes or the
+    base and one frame per morph target (:func:`qcore.gltf_read.frames_from`, from the stored names)."""
+    frames_from = gltf_frames_from(store.dataset_names(d.path)) if d.format in ("glb", "gltf") else None
     return DatasetOut(
         id=d.id, filename=d.filename, format=d.format, size_bytes=d.size_bytes, sha256=d.sha256, sequence_sha256=d.sequence_sha256,
-        n_frames=d.n_frames, n_vertices=d.n_vertices, n_faces=d.n_faces, created_at=aware(d.created_at),
+        n_frames=d.n_frames, n_vertices=d.n_vertices, n_faces=d.n_faces, created_at=aware(d.created_at), frames_from=frames_from,
     )
 
 
@@ -66,7 +70,7 @@ async def create_dataset(request: Request, response: Response, who: Principal = 
         upload.remove()
         response.status_code = 200
         response.headers["Location"] = f"/v1/datasets/{earlier.id}"
-        return dataset_out(earlier)
+        return dataset_out(earlier, svc.store)
     dataset_id = new_id("ds")
 
     def ingest() -> Dataset:
@@ -104,7 +108,7 @@ async def create_dataset(request: Request, response: Response, who: Principal = 
     log_event(log, "dataset_created", dataset_id=dataset_id, tenant_id=who.tenant_id, size_bytes=upload.size,
               n_frames=row.n_frames, n_vertices=row.n_vertices)
     response.headers["Location"] = f"/v1/datasets/{dataset_id}"
-    return dataset_out(row)
+    return dataset_out(row, svc.store)
 
 
 @router.get("", response_model=DatasetList, responses=errors(401, 422), summary="List datasets")
@@ -116,7 +120,7 @@ def list_datasets(limit: Limit = 100, offset: Offset = 0,
             .limit(limit + 1).offset(offset)
         ).scalars().all()
     items, nxt = page(list(rows), limit, offset)
-    return DatasetList(items=[dataset_out(d) for d in items], next_offset=nxt)
+    return DatasetList(items=[dataset_out(d, svc.store) for d in items], next_offset=nxt)
 
 
 @router.get("/{dataset_id}", response_model=DatasetOut, responses=errors(401, 404), summary="Get a dataset")
@@ -124,7 +128,7 @@ def read_dataset(dataset_id: DatasetId, who: Principal = Depends(principal), svc
     d = get_dataset(svc, who, dataset_id)
     if d is None:
         raise _not_found(dataset_id)
-    return dataset_out(d)
+    return dataset_out(d, svc.store)
 
 
 @router.delete("/{dataset_id}", status_code=204, responses=errors(401, 404, 409), summary="Delete a dataset")

@@ -18,14 +18,15 @@ from qcore.methods import SPARSE_METHODS, method_parameters
 from qcore.shape_space import ShapeSpace
 from worker.pipeline import SIZE_FIELDS, DecompositionSpec, check_folds, check_job_memory, check_max_bytes
 
-from .. import codec, lifecycle
+from .. import callbacks, codec, lifecycle
 from ..auth import Principal
-from ..db import ACTIVE_STATES, Dataset, IdempotencyKey, Job, new_id
+from ..db import ACTIVE_STATES, Callback, Dataset, IdempotencyKey, Job, new_id
 from ..deps import Services, principal, services
 from ..errors import ApiError, field
 from ..logs import bind, log_event
 from ..schemas import (
-    ID_PATTERN, MAX_TOTAL_ITERATIONS, TOP_LEVEL_PARAMS, ArtifactList, ArtifactOut, EncodeOut, JobCreate, JobCreateBase, JobList, JobOut,
+    ID_PATTERN, MAX_TOTAL_ITERATIONS, TOP_LEVEL_PARAMS, ArtifactList, ArtifactOut, CallbackAttemptOut, CallbackOut, EncodeOut,
+    JobCreate, JobCreateBase, JobList, JobOut,
     Progress, Timings,
 )
 from ..codec import CodecError
@@ -51,7 +52,16 @@ def job_out(job: Job, svc: Services) -> JobOut:
         timings=Timings(created_at=aware(job.created_at), started_at=aware(job.started_at), finished_at=aware(job.finished_at),
                         queue_seconds=job.queue_seconds, run_seconds=job.run_seconds),
         attempts=job.attempt, spec=job.spec, n_components=job.n_components, artifacts=artifacts,
+        callback=_callback_out(svc, job.id),
     )
+
+
+def _callback_out(svc, job_id: str) -> Optional[CallbackOut]:
+    callback, attempts = callbacks.attempts_of(svc.db, job_id)
+    if callback is None:
+        return None
+    return CallbackOut(url=callback.url, state=callback.state, attempts=[
+        CallbackAttemptOut(at=aware(a.at), status=a.status, error=a.error, seconds=a.seconds) for a in attempts])
 
 
 def _get_job(svc: Services, who: Principal, job_id: str) -> Job:
@@ -201,6 +211,8 @@ def create_job(response: Response, body: Annotated[JobCreate, Body()], who: Prin
     if dataset is None:
         raise ApiError.fields([field("dataset_id", f"no dataset {body.dataset_id}")])
     spec = job_spec(body, dataset, svc)
+    if body.callback_url is not None:
+        _check_callback(svc, who, body.callback_url)
     if body.reuse:
         same = _same_succeeded_job(svc, who, dataset, spec)
         if same is not None:
@@ -210,6 +222,8 @@ def create_job(response: Response, body: Annotated[JobCreate, Body()], who: Prin
               progress_fraction=0.0, progress_stage="queued", attempt=0)
     with svc.db.session() as s:
         s.add(job)
+        if body.callback_url is not None:
+            s.add(Callback(job_id=job.id, tenant_id=who.tenant_id, url=body.callback_url, state="pending", attempts=0))
         if idempotency_key is not None:  # in the job's own transaction: two racing retries make one job
             s.add(IdempotencyKey(tenant_id=who.tenant_id, key=idempotency_key, body_sha256=digest, job_id=job.id))
         try:
@@ -225,6 +239,17 @@ def create_job(response: Response, body: Annotated[JobCreate, Body()], who: Prin
         svc.runtime.dispatch(job.id)  # if the broker is down the job stays queued and the reaper publishes it later
     response.headers["Location"] = f"/v1/jobs/{job.id}"
     return job_out(job, svc)
+
+
+def _check_callback(svc: Services, who: Principal, url: str) -> None:
+    """422 naming callback_url when it may not be called, or the tenant has no secret to sign with."""
+    try:
+        callbacks.check_url(url, svc.settings)
+    except callbacks.CallbackRefused as exc:
+        raise ApiError.fields([field("callback_url", str(exc))]) from None
+    if callbacks.secret_of(svc.db, who.tenant_id) is None:
+        raise ApiError.fields([field("callback_url", "this tenant has no callback secret to sign with: make one with "
+                                                     "POST /v1/callbacks/secret")])
 
 
 def _earlier(response: Response, job: Job, svc: Services, why: str) -> JobOut:
