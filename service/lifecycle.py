@@ -34,7 +34,7 @@ from sqlalchemy.orm import aliased
 
 from .db import ACTIVE_STATES, Database, Job, utcnow
 
-__all__ = ["Claim", "claim", "next_queued", "heartbeat", "report_progress", "finish", "release", "cancel", "mark_dispatched", "reap", "state_of"]
+__all__ = ["Claim", "claim", "next_queued", "queued_of", "heartbeat", "report_progress", "finish", "release", "cancel", "mark_dispatched", "reap", "state_of"]
 
 
 @dataclass(frozen=True)
@@ -59,12 +59,14 @@ def state_of(db: Database, job_id: str) -> Optional[str]:
         return s.execute(select(Job.state).where(Job.id == job_id)).scalar_one_or_none()
 
 
-def claim(db: Database, job_id: str, worker: str, lease_seconds: float, max_attempts: int) -> tuple[Optional[Claim], str]:
+def claim(db: Database, job_id: str, worker: str, lease_seconds: float, max_attempts: int,
+          max_running: int = 0) -> tuple[Optional[Claim], str]:
     """Start an attempt for a delivery of ``job_id``'s message: (Claim, "claimed") or (None, why not).
 
     ``job_id`` itself when its worker died (running, lease expired); otherwise the queued job that
     is due by fairness (:func:`next_queued`), which may be ``job_id``.  Two deliveries racing for
-    one job: the compare-and-set lets one win, the other takes the next due job."""
+    one job: the compare-and-set lets one win, the other takes the next due job.  ``max_running``
+    (> 0): a tenant with that many running jobs has none due until one ends."""
     with db.session() as s:
         job = s.get(Job, job_id)
         named = None if job is None else (job.state, job.attempt, job.heartbeat_at)
@@ -77,7 +79,7 @@ def claim(db: Database, job_id: str, worker: str, lease_seconds: float, max_atte
             if taken is not None:
                 return taken, "claimed"
     for _ in range(8):  # each round loses only to a delivery that started a job
-        due = next_queued(db)
+        due = next_queued(db, max_running)
         if due is None:
             return None, "no job is queued"
         taken = _start(db, due[0], "queued", due[1], worker)
@@ -86,18 +88,26 @@ def claim(db: Database, job_id: str, worker: str, lease_seconds: float, max_atte
     return None, "claimed by other deliveries"
 
 
-def next_queued(db: Database) -> Optional[tuple[str, int]]:
+def next_queued(db: Database, max_running: int = 0) -> Optional[tuple[str, int]]:
     """(id, attempt) of the queued job due next: the tenant with the fewest running jobs first,
-    then the tenant whose last start is the oldest (never started first), then the oldest job."""
+    then the tenant whose last start is the oldest (never started first), then the oldest job;
+    none of a tenant already running ``max_running`` jobs (when > 0)."""
     other = aliased(Job)
     running = select(func.count()).where(other.tenant_id == Job.tenant_id, other.state == "running").scalar_subquery()
     last_start = select(func.max(other.started_at)).where(other.tenant_id == Job.tenant_id).scalar_subquery()
+    due = select(Job.id, Job.attempt).where(Job.state == "queued")
+    if max_running > 0:
+        due = due.where(running < max_running)
     with db.session() as s:
-        row = s.execute(
-            select(Job.id, Job.attempt).where(Job.state == "queued")
-            .order_by(running, last_start.asc().nulls_first(), Job.created_at, Job.id).limit(1)
-        ).first()
+        row = s.execute(due.order_by(running, last_start.asc().nulls_first(), Job.created_at, Job.id).limit(1)).first()
     return None if row is None else (row[0], row[1])
+
+
+def queued_of(db: Database, tenant_id: str) -> Optional[str]:
+    """The oldest queued job of a tenant, if any."""
+    with db.session() as s:
+        return s.execute(select(Job.id).where(Job.tenant_id == tenant_id, Job.state == "queued")
+                         .order_by(Job.created_at, Job.id).limit(1)).scalar_one_or_none()
 
 
 def _start(db: Database, job_id: str, state: str, attempt: int, worker: str) -> Optional[Claim]:

@@ -82,6 +82,12 @@ class Settings(BaseModel):
     max_json_bytes: int = Field(256 * 1024, ge=1024, description="largest request body other than a multipart upload (413 beyond)")
     allowed_hosts: tuple[str, ...] = Field((), description="Host names a loopback-bound server answers besides loopback ones")
     max_active_jobs: int = Field(50, ge=1, description="jobs one tenant may have queued or running at once (429 beyond)")
+    tenant_running_jobs: int = Field(0, ge=0, description="jobs of one tenant the workers run at once; its others wait "
+                                                          "(0: no limit beyond fairness)")
+    tenant_datasets: int = Field(0, ge=0, description="datasets one tenant may store (413 beyond; 0: no limit)")
+    tenant_stored_bytes: int = Field(0, ge=0, description="bytes of uploads one tenant may store (413 beyond; 0: no limit)")
+    tenant_uploads_per_minute: int = Field(0, ge=0, description="datasets one tenant may create in a minute (429 beyond; "
+                                                                "0: no limit)")
     auth_failures_per_minute: int = Field(30, ge=1, description="failed authentications per client address and minute (429 beyond)")
     max_decode_bytes: int = Field(256 * MiB, ge=1, description="float32 frames one decode request may produce (413 beyond)")
     max_header_bytes: int = Field(64 * 1024, ge=4096, description="request line and headers of one request (400 beyond)")
@@ -205,6 +211,10 @@ ENV_VARS: dict[str, str] = {
     "QSHAPE_MAX_DECODE_BYTES": "max_decode_bytes",
     "QSHAPE_AUTH_FAILURES_PER_MINUTE": "auth_failures_per_minute",
     "QSHAPE_MAX_ACTIVE_JOBS": "max_active_jobs",
+    "QSHAPE_TENANT_RUNNING_JOBS": "tenant_running_jobs",
+    "QSHAPE_TENANT_DATASETS": "tenant_datasets",
+    "QSHAPE_TENANT_STORED_BYTES": "tenant_stored_bytes",
+    "QSHAPE_TENANT_UPLOADS_PER_MINUTE": "tenant_uploads_per_minute",
     "QSHAPE_HEADER_TIMEOUT": "header_timeout",
     "QSHAPE_BODY_TIMEOUT": "body_timeout",
     "QSHAPE_MIN_BODY_RATE": "min_body_rate",

@@ -551,6 +551,7 @@ def test_the_due_job_goes_by_running_jobs_then_last_start_then_age(tmp_path):
     # a runs one job; of b and c (none running) c started last the longest ago
     assert due() == "c" and start_due() == "c"
     assert start_due() == "b"  # now c runs one too, and b none
+    assert lifecycle.next_queued(db, max_running=1) is None  # QSHAPE_TENANT_RUNNING_JOBS=1: a runs one already
     assert start_due() == "a"  # every tenant runs one: a's last start is the oldest
     assert lifecycle.next_queued(db) is None
     claim, why = lifecycle.claim(db, "job_nope", "w", lease_seconds=60, max_attempts=3)
@@ -771,3 +772,27 @@ def test_the_servers_peak_memory_stays_bounded(tmp_path):
         _healthy(http)
     finally:
         server.stop()
+
+
+def test_tenant_quotas_on_datasets_bytes_and_upload_rate(tmp_path):
+    """QSHAPE_TENANT_DATASETS and QSHAPE_TENANT_STORED_BYTES answer 413 naming the setting (nothing
+    kept), QSHAPE_TENANT_UPLOADS_PER_MINUTE 429 with Retry-After; another tenant is not counted."""
+    def files(seed):
+        return {"file": ("s.npz", npz_bytes(*small_sequence(seed)))}
+
+    one = len(npz_bytes(*small_sequence(0)))
+    for settings, status, setting in (({"tenant_datasets": 2}, 413, "QSHAPE_TENANT_DATASETS"),
+                                      ({"tenant_stored_bytes": 2 * one + one // 2}, 413, "QSHAPE_TENANT_STORED_BYTES"),
+                                      ({"tenant_uploads_per_minute": 2}, 429, "QSHAPE_TENANT_UPLOADS_PER_MINUTE")):
+        app = create_app(Settings(data_dir=tmp_path / setting, auth_cache_seconds=0.0, **settings))
+        with local_client(app) as client:
+            a, b = ({"Authorization": f"Bearer {create_key(app.state.services.db, n)[1]}"} for n in ("a", "b"))
+            assert [client.post("/v1/datasets", files=files(i), headers=a).status_code for i in range(2)] == [201, 201]
+            before = _counts(app)
+            r = client.post("/v1/datasets", files=files(2), headers=a)
+            assert r.status_code == status and setting in r.json()["detail"], (setting, r.text)
+            assert r.json()["errors"][0]["field"] == "file"
+            if status == 429:
+                assert 1 <= int(r.headers["retry-after"]) <= 61
+            assert _counts(app) == before and not list((app.state.services.store.root / "tmp").iterdir())
+            assert client.post("/v1/datasets", files=files(3), headers=b).status_code == 201

@@ -196,7 +196,7 @@ class Runtime:
         """Run the job a delivery of ``message_job_id``'s message claims (:func:`service.lifecycle.claim`:
         that job if its worker died, else the queued job due by fairness between tenants)."""
         s = self.settings
-        claim, why = lifecycle.claim(self.db, message_job_id, worker, s.lease_seconds, s.max_attempts)
+        claim, why = lifecycle.claim(self.db, message_job_id, worker, s.lease_seconds, s.max_attempts, s.tenant_running_jobs)
         if claim is None:
             with bind(job_id=message_job_id):
                 log_event(log, "job_skipped", reason=why, worker=worker)
@@ -239,16 +239,25 @@ class Runtime:
                 log.log(level, "job_failed", exc_info=not isinstance(exc, ValueError), extra={"fields": {"error": message}})
                 if lifecycle.finish(self.db, claim, "failed", error=message):
                     log_event(log, "job_finished", state="failed")
-                    self.callbacks.kick()
+                    self._after_finish(claim)
                     return "failed"
                 return "superseded"
             if lifecycle.finish(self.db, claim, "succeeded", artifacts_path=published, n_components=int(result["n_components"])):
                 log_event(log, "job_finished", state="succeeded", fit_seconds=result["timings"].get("fit_seconds"))
-                self.callbacks.kick()
+                self._after_finish(claim)
                 return "succeeded"
             self.store.discard(published)
             log_event(log, "job_superseded")
             return "superseded"
+
+    def _after_finish(self, claim: lifecycle.Claim) -> None:
+        """A job ended: POST its callback, and with QSHAPE_TENANT_RUNNING_JOBS set publish a message for
+        a queued job of its tenant (a delivery that found only capped tenants' jobs dropped its message)."""
+        self.callbacks.kick()
+        if self.settings.tenant_running_jobs:
+            waiting = lifecycle.queued_of(self.db, claim.tenant_id)
+            if waiting is not None:
+                self.dispatch(waiting)
 
     def _load(self, claim: lifecycle.Claim):
         """The job's mesh sequence and its dataset's uploaded file name."""

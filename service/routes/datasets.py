@@ -12,6 +12,7 @@ from qcore.gltf_read import frames_from as gltf_frames_from
 from qcore.io import input_format
 from worker.pipeline import sequence_digest
 
+from .. import quotas
 from ..auth import Principal
 from ..db import ACTIVE_STATES, Dataset, Job, new_id
 from ..deps import Services, principal, services
@@ -64,6 +65,8 @@ async def create_dataset(request: Request, response: Response, who: Principal = 
     nothing is kept in either case.  Bytes this tenant uploaded before answer 200 with that
     dataset (the same id, one stored copy): a pipeline may retry an upload safely.
     """
+    await run_in_threadpool(quotas.check_upload_rate, svc.db, svc.settings, who.tenant_id)  # before the body
+    await run_in_threadpool(quotas.check_storage, svc.db, svc.settings, who.tenant_id)
     upload = await receive_upload(request, svc.store, svc.settings.max_upload_bytes)
     earlier = await run_in_threadpool(_same_upload, svc, who, upload.sha256)
     if earlier is not None:
@@ -71,6 +74,11 @@ async def create_dataset(request: Request, response: Response, who: Principal = 
         response.status_code = 200
         response.headers["Location"] = f"/v1/datasets/{earlier.id}"
         return dataset_out(earlier, svc.store)
+    try:
+        await run_in_threadpool(quotas.check_storage, svc.db, svc.settings, who.tenant_id, upload.size)
+    except ApiError:
+        upload.remove()
+        raise
     dataset_id = new_id("ds")
 
     def ingest() -> Dataset:

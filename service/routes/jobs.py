@@ -18,7 +18,7 @@ from qcore.methods import SPARSE_METHODS, method_parameters
 from qcore.shape_space import ShapeSpace
 from worker.pipeline import SIZE_FIELDS, DecompositionSpec, check_folds, check_job_memory, check_max_bytes
 
-from .. import callbacks, codec, lifecycle
+from .. import callbacks, codec, lifecycle, quotas
 from ..auth import Principal
 from ..db import ACTIVE_STATES, Callback, Dataset, IdempotencyKey, Job, new_id
 from ..deps import Services, principal, services
@@ -130,19 +130,6 @@ def _iteration_problems(params: dict, folds) -> list:
                                         f"a job runs at most {MAX_TOTAL_ITERATIONS} ADMM iterations")]
 
 
-def _check_active_jobs(svc: Services, who: Principal) -> None:
-    """429 when the tenant already has ``max_active_jobs`` jobs queued or running: one tenant's
-    burst cannot fill the queue ahead of everyone else's jobs without bound."""
-    cap = svc.settings.max_active_jobs
-    with svc.db.session() as s:
-        active = s.execute(select(func.count()).select_from(Job).where(
-            Job.tenant_id == who.tenant_id, Job.state.in_(ACTIVE_STATES))).scalar_one()
-    if active >= cap:
-        raise ApiError(429, f"jobs: this tenant has {active} jobs queued or running, the most it may have "
-                            f"(QSHAPE_MAX_ACTIVE_JOBS={cap}); retry when one has ended",
-                       [field("jobs", "too many active jobs", "rate_limited")], headers={"Retry-After": "10"})
-
-
 def _field_of(message: str, body: JobCreateBase) -> str:
     """The request field a qcore parameter error is about (its messages start with or name it)."""
     for name in ("energy", "n_components", "target_error", "max_bytes", *TOP_LEVEL_PARAMS):
@@ -217,7 +204,7 @@ def create_job(response: Response, body: Annotated[JobCreate, Body()], who: Prin
         same = _same_succeeded_job(svc, who, dataset, spec)
         if same is not None:
             return _earlier(response, same, svc, "reuse")
-    _check_active_jobs(svc, who)
+    quotas.check_active_jobs(svc.db, svc.settings, who.tenant_id)
     job = Job(id=new_id("job"), tenant_id=who.tenant_id, dataset_id=dataset.id, method=body.method, spec=spec, state="queued",
               progress_fraction=0.0, progress_stage="queued", attempt=0)
     with svc.db.session() as s:
