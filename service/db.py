@@ -22,7 +22,7 @@ from sqlalchemy import JSON, DateTime, Float, ForeignKey, Index, Integer, String
 from sqlalchemy.engine import Engine, make_url
 from sqlalchemy.orm import DeclarativeBase, Mapped, Session, mapped_column, sessionmaker
 
-__all__ = ["Base", "Tenant", "ApiKey", "Dataset", "Job", "IdempotencyKey", "CallbackSecret", "Callback", "CallbackAttempt", "Database", "utcnow", "new_id", "redact_url", "JOB_STATES", "TERMINAL_STATES"]
+__all__ = ["Base", "Tenant", "ApiKey", "Dataset", "Job", "IdempotencyKey", "CallbackSecret", "Callback", "CallbackAttempt", "Expiry", "Database", "utcnow", "new_id", "redact_url", "JOB_STATES", "TERMINAL_STATES"]
 
 JOB_STATES = ("queued", "running", "succeeded", "failed", "cancelled")
 TERMINAL_STATES = frozenset({"succeeded", "failed", "cancelled"})
@@ -168,6 +168,17 @@ class CallbackAttempt(Base):
     status: Mapped[Optional[int]] = mapped_column(Integer, nullable=True)
     error: Mapped[Optional[str]] = mapped_column(String(500), nullable=True)
     seconds: Mapped[float] = mapped_column(Float, default=0.0)
+
+
+class Expiry(Base):
+    """When a dataset or a job may be deleted by the retention sweep (:mod:`service.retention`)."""
+
+    __tablename__ = "expiries"
+
+    kind: Mapped[str] = mapped_column(String(8), primary_key=True)  # "dataset" or "job"
+    id: Mapped[str] = mapped_column(String(40), primary_key=True)
+    tenant_id: Mapped[str] = mapped_column(ForeignKey("tenants.id"), index=True)
+    expires_at: Mapped[datetime] = mapped_column(DateTime, index=True)
 
 
 def _sqlite_pragmas(dbapi_connection, _record):

@@ -150,6 +150,9 @@ class JobCreateBase(Strict):
     center: Literal["centroid", "mass", "none"] = Field("centroid", description="per-frame centring (4.21-4.23)")
     reuse: bool = Field(False, description="answer with a succeeded job of this tenant that ran exactly this (same "
                                            "dataset, method and parameters) instead of running it again (200)")
+    expires_in: Optional[int] = Field(None, ge=60, le=10 * 365 * 24 * 3600,
+                                      description="delete the job and its artifacts this many seconds from now (once it "
+                                                  "has ended)")
     callback_url: Optional[str] = Field(None, min_length=8, max_length=2000,
                                         description="http(s) URL to POST the job's JSON to when it ends, signed with the "
                                                     "tenant's callback secret (POST /v1/callbacks/secret)")
@@ -210,6 +213,7 @@ class JobOut(BaseModel):
     n_components: Optional[int] = Field(None, description="components kept (known once succeeded)")
     artifacts: list[str] = Field(default_factory=list, description="artifact names, once succeeded")
     callback: Optional[CallbackOut] = Field(None, description="the delivery of callback_url, when the job has one")
+    expires_at: Optional[datetime] = Field(None, description="when the retention sweep deletes the job (expires_in)")
 
 
 class JobList(BaseModel):
@@ -304,6 +308,7 @@ class DatasetOut(BaseModel):
                           "morph weights, node transforms applied) or 'morph_targets' (the base, then base + each "
                           "target); null for other formats")
     created_at: datetime
+    expires_at: Optional[datetime] = Field(None, description="when the retention sweep deletes the dataset (expires_in)")
 
 
 class DatasetList(BaseModel):

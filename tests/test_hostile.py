@@ -796,3 +796,43 @@ def test_tenant_quotas_on_datasets_bytes_and_upload_rate(tmp_path):
                 assert 1 <= int(r.headers["retry-after"]) <= 61
             assert _counts(app) == before and not list((app.state.services.store.root / "tmp").iterdir())
             assert client.post("/v1/datasets", files=files(3), headers=b).status_code == 201
+
+
+def test_what_expired_is_swept_with_its_files_but_not_while_a_job_reads_it(tmp_path):
+    """expires_in on a dataset and a job: the sweep deletes the finished job with its artifacts and
+    the dataset with its file, not before they expire, and not a dataset an active job still reads."""
+    from datetime import timedelta
+
+    from service import retention
+    from service.db import Expiry, utcnow
+    from service_helpers import wait_for_job
+
+    app = create_app(Settings(data_dir=tmp_path))
+    svc = app.state.services
+    with local_client(app) as client:
+        ds = client.post("/v1/datasets?expires_in=3600", files={"file": ("s.npz", npz_bytes(*small_sequence(31)))}).json()
+        assert ds["expires_at"] is not None
+        job = client.post("/v1/jobs", json={"dataset_id": ds["id"], "method": "pca", "n_components": 2,
+                                            "expires_in": 60}).json()
+        assert job["expires_at"] is not None
+        done = wait_for_job(client.get, job["id"])
+        assert retention.sweep(svc.db, svc.store) == []  # nothing is due yet
+        files = svc.store.root / "jobs" / job["id"]
+        assert files.exists()
+        queued = Job(id="job_" + "e" * 24, tenant_id=svc.local_tenant_id(), dataset_id=ds["id"], method="pca",
+                     spec=done["spec"], state="running", attempt=1)  # a job still reading the dataset
+        with svc.db.session() as s:
+            s.add(queued)
+            for row in s.query(Expiry).all():
+                row.expires_at = utcnow() - timedelta(seconds=1)
+            s.commit()
+        assert retention.sweep(svc.db, svc.store) == [("job", job["id"])]
+        assert client.get(f"/v1/jobs/{job['id']}").status_code == 404 and not files.exists()
+        assert client.get(f"/v1/datasets/{ds['id']}").status_code == 200  # the running job still reads it
+        with svc.db.session() as s:
+            s.get(Job, queued.id).state = "failed"
+            s.commit()
+        assert retention.sweep(svc.db, svc.store) == [("dataset", ds["id"])]
+        assert client.get(f"/v1/datasets/{ds['id']}").status_code == 404
+        assert not (svc.store.root / "datasets" / ds["id"]).exists()
+        assert client.post("/v1/datasets?expires_in=10", files={"file": ("s.npz", b"x")}).status_code == 422

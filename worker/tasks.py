@@ -21,7 +21,7 @@ from typing import Optional
 from sqlalchemy.exc import InterfaceError, OperationalError
 
 from qcore.io import load_sequence
-from service import lifecycle
+from service import lifecycle, retention
 from service.callbacks import Deliverer
 from service.db import Database, Dataset
 from service.logs import bind, log_event
@@ -189,6 +189,10 @@ class Runtime:
                 self.dispatch(job_id)
         except Exception:
             log.warning("reaper pass failed", exc_info=True)
+        try:
+            retention.sweep(self.db, self.store)  # what expired: records and files together
+        except Exception:
+            log.warning("retention sweep failed", exc_info=True)
         self.callbacks.kick()  # POST the callbacks of jobs that ended (a thread of its own)
 
     # ------------------------------------------------------------------ the task body

@@ -3,8 +3,9 @@
 from __future__ import annotations
 
 import logging
+from typing import Optional
 
-from fastapi import APIRouter, Depends, Request, Response
+from fastapi import APIRouter, Depends, Query, Request, Response
 from sqlalchemy import select
 from starlette.concurrency import run_in_threadpool
 
@@ -12,9 +13,9 @@ from qcore.gltf_read import frames_from as gltf_frames_from
 from qcore.io import input_format
 from worker.pipeline import sequence_digest
 
-from .. import quotas
+from .. import quotas, retention
 from ..auth import Principal
-from ..db import ACTIVE_STATES, Dataset, Job, new_id
+from ..db import Dataset, new_id
 from ..deps import Services, principal, services
 from ..errors import ApiError
 from ..logs import log_event
@@ -27,13 +28,14 @@ router = APIRouter(prefix="/v1/datasets", tags=["datasets"], responses=errors(40
 log = logging.getLogger("qshape.api")
 
 
-def dataset_out(d: Dataset, store) -> DatasetOut:
+def dataset_out(d: Dataset, svc: Services) -> DatasetOut:
     """The answer for a dataset; for glTF, whether its frames are an animation's keyframes or the
     base and one frame per morph target (:func:`qcore.gltf_read.frames_from`, from the stored names)."""
-    frames_from = gltf_frames_from(store.dataset_names(d.path)) if d.format in ("glb", "gltf") else None
+    frames_from = gltf_frames_from(svc.store.dataset_names(d.path)) if d.format in ("glb", "gltf") else None
     return DatasetOut(
         id=d.id, filename=d.filename, format=d.format, size_bytes=d.size_bytes, sha256=d.sha256, sequence_sha256=d.sequence_sha256,
         n_frames=d.n_frames, n_vertices=d.n_vertices, n_faces=d.n_faces, created_at=aware(d.created_at), frames_from=frames_from,
+        expires_at=aware(retention.expiry_of(svc.db, "dataset", d.id)),
     )
 
 
@@ -58,7 +60,10 @@ def _same_upload(svc: Services, who: Principal, sha256: str) -> Dataset | None:
     200: {"model": DatasetOut, "description": "these bytes were uploaded before: that dataset, stored once"}},
     openapi_extra=UPLOAD_OPENAPI, summary="Upload a mesh sequence")
 async def create_dataset(request: Request, response: Response, who: Principal = Depends(principal),
-                         svc: Services = Depends(services)):
+                         svc: Services = Depends(services),
+                         expires_in: Optional[int] = Query(None, ge=60, le=retention.MAX_EXPIRY_SECONDS,
+                                                           description="delete the dataset this many seconds from now "
+                                                                       "(once no active job reads it)")):
     """Multipart field ``file``: ``.npz``, a ``.zip`` of OBJ/PLY/OFF frames, or glTF/GLB with morph targets.
 
     The body is streamed to disk; limits answer 413, unreadable or inconsistent input 422, and
@@ -73,7 +78,7 @@ async def create_dataset(request: Request, response: Response, who: Principal = 
         upload.remove()
         response.status_code = 200
         response.headers["Location"] = f"/v1/datasets/{earlier.id}"
-        return dataset_out(earlier, svc.store)
+        return dataset_out(earlier, svc)
     try:
         await run_in_threadpool(quotas.check_storage, svc.db, svc.settings, who.tenant_id, upload.size)
     except ApiError:
@@ -103,6 +108,7 @@ async def create_dataset(request: Request, response: Response, who: Principal = 
         def insert():
             with svc.db.session() as s:
                 s.add(row)
+                retention.set_expiry(s, "dataset", row.id, who.tenant_id, expires_in)
                 s.commit()
 
         try:
@@ -116,7 +122,7 @@ async def create_dataset(request: Request, response: Response, who: Principal = 
     log_event(log, "dataset_created", dataset_id=dataset_id, tenant_id=who.tenant_id, size_bytes=upload.size,
               n_frames=row.n_frames, n_vertices=row.n_vertices)
     response.headers["Location"] = f"/v1/datasets/{dataset_id}"
-    return dataset_out(row, svc.store)
+    return dataset_out(row, svc)
 
 
 @router.get("", response_model=DatasetList, responses=errors(401, 422), summary="List datasets")
@@ -128,7 +134,7 @@ def list_datasets(limit: Limit = 100, offset: Offset = 0,
             .limit(limit + 1).offset(offset)
         ).scalars().all()
     items, nxt = page(list(rows), limit, offset)
-    return DatasetList(items=[dataset_out(d, svc.store) for d in items], next_offset=nxt)
+    return DatasetList(items=[dataset_out(d, svc) for d in items], next_offset=nxt)
 
 
 @router.get("/{dataset_id}", response_model=DatasetOut, responses=errors(401, 404), summary="Get a dataset")
@@ -136,7 +142,7 @@ def read_dataset(dataset_id: DatasetId, who: Principal = Depends(principal), svc
     d = get_dataset(svc, who, dataset_id)
     if d is None:
         raise _not_found(dataset_id)
-    return dataset_out(d, svc.store)
+    return dataset_out(d, svc)
 
 
 @router.delete("/{dataset_id}", status_code=204, responses=errors(401, 404, 409), summary="Delete a dataset")
@@ -146,12 +152,10 @@ def delete_dataset(dataset_id: DatasetId, who: Principal = Depends(principal), s
         d = s.execute(select(Dataset).where(Dataset.id == dataset_id, Dataset.tenant_id == who.tenant_id)).scalar_one_or_none()
         if d is None:
             raise _not_found(dataset_id)
-        active = s.execute(select(Job.id).where(Job.dataset_id == dataset_id, Job.state.in_(tuple(ACTIVE_STATES))).limit(5)).scalars().all()
-        if active:
-            raise ApiError(409, f"dataset {dataset_id} has queued or running jobs ({', '.join(active)}); cancel them first")
-        s.delete(d)
-        s.commit()
-    svc.store.delete_dataset(dataset_id)
+    active = retention.active_jobs_of(svc.db, dataset_id)
+    if active:
+        raise ApiError(409, f"dataset {dataset_id} has queued or running jobs ({', '.join(active)}); cancel them first")
+    retention.delete_dataset(svc.db, svc.store, dataset_id)
     log_event(log, "dataset_deleted", dataset_id=dataset_id, tenant_id=who.tenant_id)
     return Response(status_code=204)
 

@@ -10,7 +10,7 @@ from typing import Annotated, Literal, Optional
 from fastapi import APIRouter, Body, Depends, Header, Query, Request, Response
 from fastapi import Path as FastAPIPath
 from fastapi.responses import FileResponse
-from sqlalchemy import func, select
+from sqlalchemy import select
 from sqlalchemy.exc import IntegrityError
 from starlette.concurrency import run_in_threadpool
 
@@ -18,7 +18,7 @@ from qcore.methods import SPARSE_METHODS, method_parameters
 from qcore.shape_space import ShapeSpace
 from worker.pipeline import SIZE_FIELDS, DecompositionSpec, check_folds, check_job_memory, check_max_bytes
 
-from .. import callbacks, codec, lifecycle, quotas
+from .. import callbacks, codec, lifecycle, quotas, retention
 from ..auth import Principal
 from ..db import ACTIVE_STATES, Callback, Dataset, IdempotencyKey, Job, new_id
 from ..deps import Services, principal, services
@@ -52,7 +52,7 @@ def job_out(job: Job, svc: Services) -> JobOut:
         timings=Timings(created_at=aware(job.created_at), started_at=aware(job.started_at), finished_at=aware(job.finished_at),
                         queue_seconds=job.queue_seconds, run_seconds=job.run_seconds),
         attempts=job.attempt, spec=job.spec, n_components=job.n_components, artifacts=artifacts,
-        callback=_callback_out(svc, job.id),
+        callback=_callback_out(svc, job.id), expires_at=aware(retention.expiry_of(svc.db, "job", job.id)),
     )
 
 
@@ -209,6 +209,7 @@ def create_job(response: Response, body: Annotated[JobCreate, Body()], who: Prin
               progress_fraction=0.0, progress_stage="queued", attempt=0)
     with svc.db.session() as s:
         s.add(job)
+        retention.set_expiry(s, "job", job.id, who.tenant_id, body.expires_in)
         if body.callback_url is not None:
             s.add(Callback(job_id=job.id, tenant_id=who.tenant_id, url=body.callback_url, state="pending", attempts=0))
         if idempotency_key is not None:  # in the job's own transaction: two racing retries make one job
@@ -289,10 +290,7 @@ def delete_job(job_id: JobId, who: Principal = Depends(principal), svc: Services
     job = _get_job(svc, who, job_id)
     if job.state in ACTIVE_STATES:
         raise ApiError(409, f"job {job_id} is {job.state}; cancel it first")
-    with svc.db.session() as s:
-        s.execute(Job.__table__.delete().where(Job.id == job_id, Job.tenant_id == who.tenant_id))
-        s.commit()
-    svc.store.delete_job(job_id)
+    retention.delete_job(svc.db, svc.store, job_id)
     svc.spaces.discard(lambda key: key[0] == job_id)
     return Response(status_code=204)
 
