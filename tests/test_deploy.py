@@ -6,19 +6,45 @@ environment and volumes are checked against the `qshape` CLI and :mod:`service.s
 
 from __future__ import annotations
 
+import inspect
 import json
 import re
+import shlex
 from urllib.parse import urlsplit
 
 import pytest
 import yaml
 
+from qcore.threads import ENV_VAR as FIT_THREADS
 from service.cli import build_parser, openapi_document
 from service.settings import ENV_VARS, Settings, read_limit_env_vars
 from service_helpers import REPO
 
 COMPOSE = REPO / "docker-compose.yml"
 DOCKERFILE = REPO / "Dockerfile"
+#: the thread pools a worker process may start besides qshape's own setting (qcore.threads)
+THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUMBA_NUM_THREADS")
+
+
+def known_env_vars() -> set:
+    """Every variable a qshape container may be given: the service's settings and limits, qcore's
+    process settings (fit threads, memory budget) and the thread pools' own variables."""
+    from qcore import memory
+
+    return set(ENV_VARS) | set(read_limit_env_vars()) | {FIT_THREADS, memory.ENV_VAR} | set(THREAD_VARS)
+
+
+def duration(text: str) -> float:
+    """Compose's durations: 1m30s, 10s, 5m."""
+    parts = re.fullmatch(r"(?:(\d+)h)?(?:(\d+)m)?(?:(\d+(?:\.\d+)?)s)?", str(text))
+    assert parts and any(parts.groups()), text
+    h, m, sec = (float(g or 0) for g in parts.groups())
+    return 3600 * h + 60 * m + sec
+
+
+def worker_services(compose) -> dict:
+    return {name: svc for name, svc in compose["services"].items()
+            if isinstance(svc.get("command"), list) and svc["command"][:2] == ["qshape", "worker"]}
 
 
 def interpolate(value: str) -> str:
@@ -78,7 +104,7 @@ def test_compose_commands_are_valid_cli_invocations(compose):
 
 def test_compose_environment_matches_settings(compose):
     services = compose["services"]
-    known = set(ENV_VARS) | set(read_limit_env_vars())
+    known = known_env_vars()
     for name in ("api", "worker"):
         env = env_of(services[name])
         assert set(env) <= known, set(env) - known
@@ -90,7 +116,66 @@ def test_compose_environment_matches_settings(compose):
         assert db.scheme.startswith("postgresql") and db.hostname == "postgres"
         pg = env_of(services["postgres"])
         assert (db.username, db.password, db.path.lstrip("/")) == (pg["POSTGRES_USER"], pg["POSTGRES_PASSWORD"], pg["POSTGRES_DB"])
-    assert env_of(services["api"]) == env_of(services["worker"])
+    # the same service settings; the worker adds its thread limits
+    threads_env = {FIT_THREADS, *THREAD_VARS}
+    assert env_of(services["api"]) == {k: v for k, v in env_of(services["worker"]).items() if k not in threads_env}
+
+
+def test_compose_worker_healthcheck_pings_its_own_worker(compose, tmp_path):
+    """Each worker service is healthy only while its own Celery worker answers a remote-control
+    ping over the broker: `celery -A worker.celery_app inspect ping` with the node name that
+    `qshape worker` gives itself (qshape-<pid>@<host>; the command, exec form without an init
+    process, is the container's pid 1)."""
+    from celery.bin.celery import celery
+    from celery.worker.control import Panel
+
+    import service.cli
+    import worker.celery_app
+
+    workers = worker_services(compose)
+    assert workers, "no service runs `qshape worker`"
+    assert re.search(r"\"--hostname\", f\"qshape-\{os\.getpid\(\)\}@%h\"", inspect.getsource(service.cli._worker))
+    for name, svc in workers.items():
+        assert not svc.get("init") and isinstance(svc["command"], list), f"{name}: qshape worker must be pid 1"
+        check = svc["healthcheck"]
+        kind, command = check["test"]
+        assert kind == "CMD-SHELL", "the shell expands $HOSTNAME"
+        argv = shlex.split(command)
+        assert argv[0] == "celery" and argv[argv.index("-A") + 1] == "worker.celery_app"
+        sub = argv[argv.index("-A") + 2:]
+        assert sub[:2] == ["inspect", "ping"] and sub[0] in celery.commands and Panel.meta["ping"].type == "inspect"
+        options = {o for p in celery.commands["inspect"].params for o in p.opts}
+        flags = [a for a in sub[2:] if a.startswith("-")]
+        assert set(flags) <= options, set(flags) - options
+        destination = sub[sub.index("--destination") + 1]
+        # compose turns $$ into $, the shell expands $HOSTNAME: the container's host name, celery's %h
+        assert destination == "qshape-1@$$HOSTNAME", destination
+        ping_timeout = float(sub[sub.index("--timeout") + 1])
+        seconds = {k: duration(check[k]) for k in ("interval", "timeout", "start_period")}
+        assert ping_timeout < seconds["timeout"] <= seconds["interval"] and check["retries"] >= 1
+        assert seconds["start_period"] >= 120  # a host the image's kernels do not fit compiles them first (~2 min)
+        # the worker answers pings: remote control is on in distributed mode
+        settings = Settings.from_env({**env_of(svc), "QSHAPE_DATA_DIR": str(tmp_path)})
+        assert worker.celery_app.make_celery(settings).conf.worker_enable_remote_control is True
+
+
+def test_compose_worker_thread_limits(compose, monkeypatch):
+    """Every worker pins its thread pools (BLAS, OpenMP, numba, qshape's fits) to one value, sized
+    by a comment as cores / workers, which qcore.threads reads back."""
+    from qcore.threads import thread_count
+
+    text = COMPOSE.read_text()
+    assert re.search(r"cores\s*/\s*\(?workers", text), "say how to size the thread variables"
+    for name, svc in worker_services(compose).items():
+        env = env_of(svc)
+        names = {FIT_THREADS, *THREAD_VARS}
+        assert names <= set(env), f"{name}: missing {names - set(env)}"
+        values = {env[v] for v in names}
+        assert len(values) == 1, f"{name}: thread variables differ: {values}"
+        count = values.pop()
+        assert count.isdigit() and int(count) >= 1
+        monkeypatch.setenv(FIT_THREADS, count)
+        assert thread_count() == int(count)
 
 
 def test_compose_shares_one_artifact_volume(compose):
