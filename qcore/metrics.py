@@ -1,10 +1,13 @@
-"""Error and variance measures of the evaluation chapters (thesis 6.1, Figures 6.3 and 6.4)."""
+"""Error measures of the evaluation chapter (thesis 6.1).
+
+The variance a component explains is the estimators' ``explained_variance_ratio_``.
+"""
 
 from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["e_rms", "squared_errors", "explained_variance", "cumulative_explained_variance"]
+__all__ = ["e_rms", "squared_errors"]
 
 
 def squared_errors(vertices, reconstructed, masses=None) -> np.ndarray:
@@ -28,15 +31,3 @@ def e_rms(vertices, reconstructed, masses=None) -> float:
         raise ValueError(f"masses must have shape ({v.shape[1]},), one per vertex, got {np.shape(masses)}")
     total_mass = v.shape[1] if masses is None else float(np.sum(masses))
     return float(np.sqrt(squared_errors(v, reconstructed, masses).sum() / (v.shape[0] * total_mass)))
-
-
-def explained_variance(eigenvalues, total=None) -> np.ndarray:
-    """Fraction of the variance per component, λ_i / Σ λ (the summand of 4.6)."""
-    lam = np.clip(np.asarray(eigenvalues, dtype=float), 0.0, None)
-    total = lam.sum() if total is None else float(total)
-    return lam / total if total > 0 else np.zeros_like(lam)
-
-
-def cumulative_explained_variance(eigenvalues, total=None) -> np.ndarray:
-    """The approximation goal (4.6) for d = 1, 2, ...: Σ_{i<=d} λ_i / Σ λ."""
-    return np.cumsum(explained_variance(eigenvalues, total))

@@ -312,12 +312,6 @@ class ShapeSpace:
             self._cache["pinv"] = A.pinvh(A.gram(self._sparse_matrix()))
         return self._cache["pinv"]
 
-    def centroids_of(self, vertices) -> np.ndarray:
-        """pca/qpca: centroids (frames, 3) of frames by the space's centring rule (4.22, 4.23)."""
-        if self.sparse:
-            raise ValueError(f"{self.method} has no centring rule (it subtracts its rest shape)")
-        return pre.centroids(self.check_frames(vertices), self.center, self.masses)
-
     def encode(self, vertices) -> Encoding:
         """Weights (and centroids) of frames (frames, n, 3) of this mesh, and their E_RMS (6.1).
 

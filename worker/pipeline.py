@@ -22,7 +22,7 @@ import numpy as np
 
 import qcore
 from qcore.evaluation import error_curve, error_curves, kfold_splits, memory_floats, supports_gram_curves
-from qcore.atomic import write_bytes_atomic
+from qcore.atomic import write_bytes_atomic, write_json_atomic, write_npy_atomic
 from qcore.io import MeshSequence
 from qcore.methods import QUATERNION_METHODS, SPARSE_METHODS, make_estimator
 from qcore.plots import write_plots
@@ -31,7 +31,6 @@ from qcore.memory import check_memory
 from qcore.shape_space import ShapeSpace
 from qcore.threads import fit_threads
 
-from .artifacts import write_json_atomic, write_npy_atomic
 
 __all__ = ["DecompositionSpec", "decompose", "dataset_name", "job_memory_bytes", "check_job_memory"]
 

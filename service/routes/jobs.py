@@ -348,10 +348,7 @@ def download_artifact(job_id: JobId, name: Annotated[str, FastAPIPath(pattern=r"
 
 def _space(svc: Services, job: Job) -> ShapeSpace:
     """The job's ``model.npz``, loaded once and kept in the services' LRU cache."""
-    path = svc.store.artifact_file(job.artifacts_path, "model.npz")
-    if path is None:
-        raise ApiError(409, f"job {job.id} has no model.npz (it ran before jobs stored their shape space); "
-                            f"run the job again to encode or decode with it")
+    path = svc.store.path(job.artifacts_path) / "model.npz"  # every succeeded job has one (worker.pipeline)
 
     def load():
         try:
