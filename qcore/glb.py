@@ -402,20 +402,24 @@ class Reader:
         return chain[::-1]
 
 
-def node_matrix(node, translation=None) -> np.ndarray:
-    """The node's local matrix, with ``translation`` (frames, 3) overriding its own: (frames, 4, 4)."""
+def node_matrix(node, translation=None, rotation=None) -> np.ndarray:
+    """The node's local matrix, with ``translation`` (frames, 3) and ``rotation`` (frames, 4, glTF's
+    (x, y, z, w), normalized here) overriding its own: (frames, 4, 4)."""
     matrix = get(node, "matrix")
-    if matrix is not None and translation is None:
+    if matrix is not None and translation is None and rotation is None:
         return np.asarray(matrix, dtype=float).reshape(4, 4).T[None]
     t = np.asarray(get(node, "translation") or [0.0, 0.0, 0.0], dtype=float)
-    x, y, z, w = np.asarray(get(node, "rotation") or [0.0, 0.0, 0.0, 1.0], dtype=float)
+    q = np.asarray(get(node, "rotation") or [0.0, 0.0, 0.0, 1.0], dtype=float)[None] if rotation is None \
+        else np.asarray(rotation, dtype=float).reshape(-1, 4)
+    q = q / np.linalg.norm(q, axis=1, keepdims=True)
+    x, y, z, w = q.T
     s = np.asarray(get(node, "scale") or [1.0, 1.0, 1.0], dtype=float)
-    R = np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-                  [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-                  [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
-    trans = t[None] if translation is None else translation
-    out = np.zeros((len(trans), 4, 4))
-    out[:, :3, :3] = R * s[None, :]
+    R = np.stack([np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)], -1),
+                  np.stack([2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)], -1),
+                  np.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], -1)], -2)
+    trans = t[None] if translation is None else np.asarray(translation, dtype=float)
+    out = np.zeros((max(len(trans), len(R)), 4, 4))
+    out[:, :3, :3] = R * s[None, None, :]
     out[:, :3, 3] = trans
     out[:, 3, 3] = 1.0
     return out

@@ -11,8 +11,14 @@ product: the layout is the contract of DESIGN.md ("glTF output")::
       "weights":      a_w,                  VEC4, count f*K, frame-major: element t*K + k is w_{t,k}
       "times":        a_t,                  SCALAR, count f, seconds
       "translations": a_c                   optional VEC3, count f: the frame's centroid, added last
+      "rotations":    a_r                   optional VEC4, count f, (x, y, z, w): align="rigid" only
     }
-    frame t = node(POSITION + Σ_k Im(u_k ⊗ w_{t,k})) + c_t
+    frame t = node(POSITION + Σ_k Im(u_k ⊗ w_{t,k})) + c_t            (R_t node(...) + c_t with rotations)
+
+With ``align="rigid"`` the frames were fitted rigidly aligned to a reference: ``rotations`` holds
+each frame's rotation R_t (also the root node's animated rotation in basis.glb) and
+``translations`` ``R_t c + t`` (the centroid c, if any, carried by the motion), so the file
+replays the original global motion.
 
 with the Hamilton product of section 3.1 and the basis on the left as in (4.17); ``node`` is the
 mesh node's dequantization (translation and uniform scale, as in the compact file), applied to
@@ -45,6 +51,7 @@ from .atomic import write_bytes_atomic
 from .gltf_write import (GlbInfo, _extras, _version, base_and_animation, budget_of, check_file_args,
                          frame_errors, quantize_frames, write_indices)
 from .metrics import e_rms
+from .rigid import node_motion, unmove
 from .shape_space import ShapeSpace
 
 __all__ = ["EXTENSION", "encode_quaternion_glb", "write_quaternion_glb", "read_quaternion_basis",
@@ -69,15 +76,19 @@ def im_products(u: np.ndarray, w: np.ndarray) -> np.ndarray:
 
 
 def encode_quaternion_glb(space: ShapeSpace, weights, centroids=None, *, error_budget=None, extras=None,
-                          fps: float = 24.0, reference=None, exact=None) -> tuple[bytes, GlbInfo]:
+                          fps: float = 24.0, reference=None, exact=None, motions=None) -> tuple[bytes, GlbInfo]:
     """The ``basis.quaternion.glb`` of a quaternion ``space`` and its training ``weights``, in memory.
 
     ``error_budget``: the E_RMS (6.1) the file may add to ``space.decode(weights, centroids)``
     (None: 16-bit integers).  ``extras``: more JSON values for ``mesh.extras.qshape``;
     ``reference``: the input frames, to measure the file against them (``GlbInfo.input_e_rms``);
-    ``exact``: ``space.decode(weights, centroids)`` when the caller already has it.
+    ``exact``: ``space.decode(weights, centroids)`` when the caller already has it; ``motions``:
+    align="rigid", the frames' (rotations, translations), written as ``rotations``/``translations``.
     """
     w, c = check_file_args(space, weights, centroids, fps, extras)
+    motions = space.check_motions(motions, len(w))
+    if motions is not None and reference is not None:
+        reference = unmove(reference, *motions)
     if not space.quaternion:
         raise ValueError(f"{space.method} is a real method: basis.quaternion.glb holds quaternion components")
     budget = budget_of(error_budget)
@@ -107,7 +118,14 @@ def encode_quaternion_glb(space: ShapeSpace, weights, centroids=None, *, error_b
     ext = {"components": components, "scales": [float(d / Q["step"]) for d in Q["steps"]],
            "weights": w_acc, "times": t_acc}
     root = {"name": "qshape", "children": [1]}
-    if trans32 is not None:
+    if motions is not None:
+        rotation, translation = node_motion(motions, c)
+        rot32, tr32 = G.to_float32(rotation), G.to_float32(translation)
+        ext["translations"], _ = b.filtered_floats(tr32, 23, "Separate", False)
+        ext["rotations"], _ = b.filtered_floats(rot32, 23, "Separate", False)
+        root["translation"] = [float(x) for x in tr32[0]]
+        root["rotation"] = [float(x) for x in rot32[0]]
+    elif trans32 is not None:
         ext["translations"], _ = b.filtered_floats(trans32, 23, "Separate", False)
         root["translation"] = [float(x) for x in trans32[0]]
     primitive["extensions"] = {EXTENSION: ext}
@@ -148,10 +166,10 @@ def encode_quaternion_glb(space: ShapeSpace, weights, centroids=None, *, error_b
 
 
 def write_quaternion_glb(path, space: ShapeSpace, weights, centroids=None, *, error_budget=None, extras=None,
-                         fps: float = 24.0, reference=None) -> GlbInfo:
+                         fps: float = 24.0, reference=None, motions=None) -> GlbInfo:
     """Write :func:`encode_quaternion_glb`'s file to ``path``, atomically."""
     data, info = encode_quaternion_glb(space, weights, centroids, error_budget=error_budget, extras=extras, fps=fps,
-                                       reference=reference)
+                                       reference=reference, motions=motions)
     path = write_bytes_atomic(path, data)
     return GlbInfo(**{**info.__dict__, "path": Path(path)})
 
@@ -191,6 +209,7 @@ class QuaternionBasisFile:
     chain: list
     extras: dict
     faces: np.ndarray | None
+    rotations: np.ndarray | None = None
 
 
 def read_quaternion_basis(path) -> QuaternionBasisFile:
@@ -237,6 +256,12 @@ def read_quaternion_basis(path) -> QuaternionBasisFile:
         if translations.shape != (f, 3):
             raise ValueError(f"{path}: {EXTENSION}.translations must be VEC3 with count {f} (one per frame), "
                              f"got {translations.shape[1]} values per element and count {translations.shape[0]}")
+    rotations = None
+    if "rotations" in ext:
+        rotations = r.accessor(ext["rotations"])
+        if rotations.shape != (f, 4) or not np.isfinite(rotations).all() or (np.linalg.norm(rotations, axis=1) == 0).any():
+            raise ValueError(f"{path}: {EXTENSION}.rotations must be VEC4 with count {f} (one non-zero quaternion "
+                             f"per frame), got {rotations.shape[1]} values per element and count {rotations.shape[0]}")
     faces = None
     if G.get(prim, "indices") is not None:
         faces = r.accessor(G.get(prim, "indices")).astype(np.int64).reshape(-1, 3)
@@ -246,7 +271,7 @@ def read_quaternion_basis(path) -> QuaternionBasisFile:
     chain = [g.nodes[i] for i in r.node_chain(mesh_node)]
     return QuaternionBasisFile(base=base, components=np.stack(u), weights=w.reshape(f, K, 4), times=times[:, 0],
                                translations=translations, chain=chain, extras=dict(G.get(mesh, "extras") or {}),
-                               faces=faces)
+                               faces=faces, rotations=rotations)
 
 
 def decode_quaternion_frames(path_or_file, weights=None, centroids=None) -> np.ndarray:
@@ -254,12 +279,14 @@ def decode_quaternion_frames(path_or_file, weights=None, centroids=None) -> np.n
 
     Without ``weights`` the file's own frames.  ``weights`` (f, K, 4) are the model's absolute
     weights (as in ``weights.npy``): the file's ``base.weights`` are subtracted first, and
-    ``centroids`` (f, 3) (default: none, the frames stay centred) take the place of c_t.
+    ``centroids`` (f, 3) (default: none, the frames stay centred) take the place of c_t (and the
+    file's rotations, of align="rigid", are not applied: they belong to the file's own frames).
     """
     qf = path_or_file if isinstance(path_or_file, QuaternionBasisFile) else read_quaternion_basis(path_or_file)
     K, n = qf.components.shape[:2]
+    rot = None
     if weights is None:
-        w, c = qf.weights, qf.translations
+        w, c, rot = qf.weights, qf.translations, qf.rotations
     else:
         w = np.asarray(weights, dtype=float)
         if w.ndim != 3 or w.shape[1:] != (K, 4):
@@ -273,10 +300,12 @@ def decode_quaternion_frames(path_or_file, weights=None, centroids=None) -> np.n
             raise ValueError(f"centroids must have shape ({len(w)}, 3), one per frame of the weights, got {c.shape}")
         if c is None:
             c = np.zeros((len(w), 3))
+        if qf.rotations is not None:  # the root's static rotation is frame 0's: not these frames'
+            rot = np.tile([0.0, 0.0, 0.0, 1.0], (len(w), 1))
     local = qf.base[None] + im_products(qf.components, w)
     f = len(w)
     world = np.broadcast_to(np.eye(4), (f, 4, 4))
     for i, node in enumerate(qf.chain):
         move = c if (i == 0 and c is not None and len(qf.chain) > 1) else None
-        world = world @ G.node_matrix(node, move)
+        world = world @ G.node_matrix(node, move, rot if i == 0 else None)
     return np.einsum("fij,fnj->fni", world[:, :3, :3], local) + world[:, None, :3, 3]

@@ -64,6 +64,7 @@ import numpy as np
 from . import glb as G
 from .atomic import write_bytes_atomic
 from .metrics import e_rms
+from .rigid import node_motion, unmove
 from .shape_space import ShapeSpace
 
 __all__ = ["write_basis_glb", "encode_basis_glb", "read_basis_frames", "read_basis_extras", "basis_targets",
@@ -241,7 +242,8 @@ def quantize_frames(base, vectors, anim, exact, translations, masses, budget, re
 
 
 def encode_basis_glb(space: ShapeSpace, weights, centroids=None, *, compact=None, error_budget=None, extras=None,
-                     fps: float = 24.0, reference=None, exact=None, measure: bool = True) -> tuple[bytes, GlbInfo]:
+                     fps: float = 24.0, reference=None, exact=None, measure: bool = True,
+                     motions=None) -> tuple[bytes, GlbInfo]:
     """The GLB of ``space`` with the training ``weights`` (and pca/qpca ``centroids``), in memory.
 
     See the module docstring for the layout.  ``compact``: None (float32), ``"quantized"``
@@ -254,8 +256,14 @@ def encode_basis_glb(space: ShapeSpace, weights, centroids=None, *, compact=None
     ``space.decode(weights, centroids)`` when the caller already has it.  ``measure=False`` skips
     measuring a float32 file's rounding error (``e_rms`` and ``max_error`` are then NaN) when only
     its bytes are wanted; quantized files are always measured (their steps depend on it).
+    ``motions``: align="rigid" spaces, the frames' (rotations, translations) (``space.motions`` for
+    the training weights); the root node's animated rotation and translation then put every frame
+    back in its pose (``reference`` is the input in its own pose; ``exact`` stays the aligned decode).
     """
     w, c = check_file_args(space, weights, centroids, fps, extras)
+    motions = space.check_motions(motions, len(w))
+    if motions is not None and reference is not None:
+        reference = unmove(reference, *motions)  # measured where the mesh node's frames are: a rigid motion keeps E_RMS
     if compact not in COMPACT:
         raise ValueError(f"compact must be one of {COMPACT}, got {compact!r}")
     budget = budget_of(error_budget)
@@ -311,11 +319,7 @@ def encode_basis_glb(space: ShapeSpace, weights, centroids=None, *, compact=None
     samplers = [{"input": t_acc, "output": w_acc, "interpolation": "LINEAR"}]
     channels = [{"sampler": 0, "target": {"node": mesh_node, "path": "weights"}}]
     root = {"name": "qshape"}
-    if trans32 is not None:
-        tr_acc, _ = b.filtered_floats(trans32, 23, "Separate", False)
-        samplers.append({"input": t_acc, "output": tr_acc, "interpolation": "LINEAR"})
-        channels.append({"sampler": 1, "target": {"node": 0, "path": "translation"}})
-        root["translation"] = [float(x) for x in trans32[0]]
+    root_channels(b, root, samplers, channels, t_acc, c, motions)
     nodes = [root]
     if quantized:
         root["children"] = [1]
@@ -334,6 +338,13 @@ def encode_basis_glb(space: ShapeSpace, weights, centroids=None, *, compact=None
         root["mesh"] = 0
 
     qshape = _extras(space, f, fps, names, base_kind, base_weights, c, quant_info, n_sparse, compact)
+    if motions is not None:
+        qshape["alignment"] = {
+            "align": "rigid",
+            "note": "the fit saw every frame rigidly aligned to the reference (Kabsch); the root node's animated "
+                    "rotation R_i and translation put frame i back in its pose: frame i = R_i (mesh frame i) + "
+                    "translation_i",
+        }
     if extras:
         clash = sorted(set(extras) & set(qshape))
         if clash:
@@ -356,11 +367,34 @@ def encode_basis_glb(space: ShapeSpace, weights, centroids=None, *, compact=None
                          e_rms=file_erms, max_error=max_error, bits=bits, input_e_rms=input_erms)
 
 
+def root_channels(b: G.Builder, root: dict, samplers: list, channels: list, t_acc: int, c, motions) -> None:
+    """The root node's animated translation -- the centroid (pca/qpca), or with ``motions`` (align=
+    "rigid") ``R c + t`` -- and rotation ``R`` (glTF (x, y, z, w)), as samplers and channels; the
+    node's static translation and rotation are frame 0's."""
+    if motions is None:
+        if c is None:
+            return
+        rotation, translation = None, c
+    else:
+        rotation, translation = node_motion(motions, c)
+    tr32 = G.to_float32(translation)
+    tr_acc, _ = b.filtered_floats(tr32, 23, "Separate", False)
+    samplers.append({"input": t_acc, "output": tr_acc, "interpolation": "LINEAR"})
+    channels.append({"sampler": len(samplers) - 1, "target": {"node": 0, "path": "translation"}})
+    root["translation"] = [float(x) for x in tr32[0]]
+    if rotation is not None:
+        rot32 = G.to_float32(rotation)
+        rot_acc, _ = b.filtered_floats(rot32, 23, "Separate", False)
+        samplers.append({"input": t_acc, "output": rot_acc, "interpolation": "LINEAR"})
+        channels.append({"sampler": len(samplers) - 1, "target": {"node": 0, "path": "rotation"}})
+        root["rotation"] = [float(x) for x in rot32[0]]
+
+
 def write_basis_glb(path, space: ShapeSpace, weights, centroids=None, *, compact=None, error_budget=None,
-                    extras=None, fps: float = 24.0, reference=None) -> GlbInfo:
+                    extras=None, fps: float = 24.0, reference=None, motions=None) -> GlbInfo:
     """Write :func:`encode_basis_glb`'s file to ``path``, atomically; returns its :class:`GlbInfo`."""
     data, info = encode_basis_glb(space, weights, centroids, compact=compact, error_budget=error_budget,
-                                  extras=extras, fps=fps, reference=reference)
+                                  extras=extras, fps=fps, reference=reference, motions=motions)
     path = write_bytes_atomic(path, data)
     return GlbInfo(**{**info.__dict__, "path": Path(path)})
 
@@ -518,8 +552,8 @@ def read_basis_frames(path) -> np.ndarray:
             out = r.accessor(G.get(sampler, "output"))
             if prop == "weights" and node == mesh_node:
                 weights = out.reshape(len(times), M)
-            elif prop == "translation" and node in chain:
-                moves[node] = out
+            elif prop in ("translation", "rotation") and node in chain:
+                moves.setdefault(node, {})[prop] = out
             elif node in chain:
                 raise ValueError(f"{path}: animated {prop} of node {node} is not supported")
     f = 1 if times is None else len(times)
@@ -529,7 +563,7 @@ def read_basis_frames(path) -> np.ndarray:
     local = base[None] + (weights @ np.asarray(targets).reshape(M, -1)).reshape(f, n, 3) if M else np.repeat(base[None], f, 0)
     world = np.broadcast_to(np.eye(4), (f, 4, 4))
     for i in chain:
-        world = world @ G.node_matrix(nodes[i], moves.get(i))
+        world = world @ G.node_matrix(nodes[i], **moves.get(i, {}))
     return np.einsum("fij,fnj->fni", world[:, :3, :3], local) + world[:, None, :3, 3]
 
 

@@ -27,9 +27,9 @@ METHODS = {
 QUATERNION_METHODS = frozenset(m for m in METHODS if m.startswith("q"))
 SPARSE_METHODS = frozenset(m for m in METHODS if "splocs" in m)
 
-_PCA_PARAMS = ("solver", "mass", "center", "subtract_mean")
+_PCA_PARAMS = ("solver", "mass", "center", "subtract_mean", "align")
 _SPARSE_PARAMS = ("sparsity", "d_min", "d_max", "rho", "n_iter", "n_admm_iter", "rest_shape", "init",
-                  "random_state", "scale_to_box", "normalize", "nonnegative_weights")
+                  "random_state", "scale_to_box", "normalize", "nonnegative_weights", "align")
 
 
 def method_parameters(method: str) -> tuple:

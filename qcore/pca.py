@@ -30,6 +30,7 @@ from . import preprocessing as pre
 from .qfactor import qcholesky, qsolve_triangular
 from .qlinalg import qeigh, qeigvalsh
 from .quaternion import QArray
+from .rigid import RigidAlignment
 from .memory import check_memory, human_bytes, memory_budget
 from .threads import fit_threads
 
@@ -51,7 +52,7 @@ class _Blocks:
         return ((sl, self._make(sl)) for sl in self._slices)
 
 
-class _ShapePCA:
+class _ShapePCA(RigidAlignment):
     """Shared machinery of :class:`PCA` and :class:`QPCA`; see their docstrings."""
 
     #: memory in floats of one component per vertex (3 for PCA, 4 for QPCA)
@@ -59,16 +60,18 @@ class _ShapePCA:
     #: eigenvalues below rtol * f * eps * λ_1 are at the Gram matrix's rounding level: numerically zero
     _rank_rtol = 100.0
 
-    def __init__(self, n_components=None, solver="auto", mass=None, center="centroid", subtract_mean=False):
+    def __init__(self, n_components=None, solver="auto", mass=None, center="centroid", subtract_mean=False,
+                 align="none"):
         self.n_components = n_components
         self.solver = solver
         self.mass = mass
         self.center = center
         self.subtract_mean = subtract_mean
+        self.align = align
 
     # ---------------------------------------------------------------- parameters and data
     def get_params(self) -> dict:
-        return {k: getattr(self, k) for k in ("n_components", "solver", "mass", "center", "subtract_mean")}
+        return {k: getattr(self, k) for k in ("n_components", "solver", "mass", "center", "subtract_mean", "align")}
 
     def _check_params(self):
         if not isinstance(self.subtract_mean, (bool, np.bool_)):
@@ -77,12 +80,15 @@ class _ShapePCA:
             raise ValueError(f"solver must be one of {SOLVERS}, got {self.solver!r}")
         if self.center not in pre.CENTERS:
             raise ValueError(f"center must be one of {pre.CENTERS}, got {self.center!r}")
+        self._check_align()
 
-    def _prepare(self, vertices, faces):
-        """Validate, compute masses, centroids and (optionally) the mean frame of the training data."""
+    def _prepare(self, vertices, faces, store=True):
+        """Validate, compute masses, align (``align="rigid"``: to the first frame, mass-weighted when
+        the fit is), centroids and (optionally) the mean frame of the training data."""
         self._check_params()
         v = self._check_data(vertices)
         masses = pre.vertex_masses(self.mass, v, faces)
+        v = self._align_fit(v, v[0], masses, store=store)
         c = pre.centroids(v, self.center, masses)
         mean = None
         if self.subtract_mean:
@@ -127,6 +133,7 @@ class _ShapePCA:
         self._check_params()
         v = self._check_data(vertices)
         masses = pre.vertex_masses(self.mass, v, faces)
+        v = self._align_fit(v, v[0], masses, store=False)
         c = pre.centroids(v, self.center, masses)
         sqrt_m = None if masses is None else np.sqrt(masses)
         return self._gram(self._blocks(v, c, None), v.shape[0], sqrt_m), masses
@@ -256,9 +263,10 @@ class _ShapePCA:
 
     # ---------------------------------------------------------------- projection
     def frame_centroids(self, vertices) -> np.ndarray:
-        """Centroids of new frames by the fitted centering rule (4.22 or 4.23)."""
+        """Centroids of new frames by the fitted centering rule (4.22 or 4.23); with align="rigid",
+        of the frames aligned to the reference (what :meth:`inverse_transform` adds before the motions)."""
         self._check_fitted()
-        v = self._check_frames(vertices)
+        v, _ = self._align_new(self._check_frames(vertices))
         return pre.centroids(v, self.center, self.masses_)
 
     def _check_frames(self, vertices) -> np.ndarray:
@@ -268,16 +276,21 @@ class _ShapePCA:
         return v
 
     def transform(self, vertices) -> np.ndarray:
-        """Weights of frames in the subspace, ``W = U* M Y`` (4.17, 4.19), each frame centred first."""
+        """Weights of frames in the subspace, ``W = U* M Y`` (4.17, 4.19), each frame centred first
+        (and with align="rigid" first aligned to the reference; :meth:`frame_motions` gives the
+        motions that :meth:`inverse_transform` puts back)."""
         self._check_fitted()
-        v = self._check_frames(vertices)
+        v, _ = self._align_new(self._check_frames(vertices))
         return self._project(self._blocks(v, pre.centroids(v, self.center, self.masses_), self.mean_), v.shape[0])
 
-    def inverse_transform(self, weights, centroids=None) -> np.ndarray:
+    def inverse_transform(self, weights, centroids=None, motions=None) -> np.ndarray:
         """Frames (frames, n, 3) from weights, ``Y = U W`` (4.18); real parts dropped for QPCA.
 
         The result is centred (the fitted mean frame is added back if it was subtracted); pass
-        ``centroids`` (frames, 3), e.g. from :meth:`frame_centroids`, to translate the frames back.
+        ``centroids`` (frames, 3), e.g. from :meth:`frame_centroids`, to translate the frames back,
+        and with align="rigid" ``motions`` = (rotations (frames, 3, 3), translations (frames, 3)),
+        :attr:`motions_` for the training frames or :meth:`frame_motions` of new ones, to put each
+        frame back in its pose: ``(U W + mean + c) @ R.T + t``.
         """
         self._check_fitted()
         frames = self._reconstruct(self._check_weights(weights))
@@ -288,12 +301,12 @@ class _ShapePCA:
             if c.ndim != 2 or c.shape[0] != len(frames) or c.shape[1] not in (3, 4):
                 raise ValueError(f"centroids must have shape ({len(frames)}, 3), got {c.shape}")
             frames = frames + c[:, None, -3:]
-        return frames
+        return self._restore(frames, motions)
 
     def reconstruct(self, vertices, n_components: int | None = None) -> np.ndarray:
         """Project frames on the first ``n_components`` components and map back, in place (with centroids)."""
         self._check_fitted()
-        v = self._check_frames(vertices)
+        v, motions = self._align_new(self._check_frames(vertices))
         c = pre.centroids(v, self.center, self.masses_)
         w = self._project(self._blocks(v, c, self.mean_), v.shape[0])
         k = self.n_components_ if n_components is None else int(n_components)
@@ -301,7 +314,7 @@ class _ShapePCA:
             raise ValueError(f"n_components must be in 1..{self.n_components_}, got {k}")
         w = w.copy()
         w[:, k:] = 0
-        return self.inverse_transform(w, c)
+        return self.inverse_transform(w, c, motions)
 
     def partial_reconstructions(self, weights):
         """Yield the centred reconstructions with the first 1, 2, ..., K components (4.18).
@@ -321,11 +334,11 @@ class _ShapePCA:
     def reconstructions_by_rank(self, vertices):
         """Yield frames (frames, n, 3) projected on the first 1, 2, ..., K components, with their centroids."""
         self._check_fitted()
-        v = self._check_frames(vertices)
+        v, motions = self._align_new(self._check_frames(vertices))
         c = pre.centroids(v, self.center, self.masses_)
         weights = self._project(self._blocks(v, c, self.mean_), v.shape[0])
         for rec in self.partial_reconstructions(weights):
-            yield rec + c[:, None, -3:]
+            yield self._restore(rec + c[:, None, -3:], motions)
 
     def spectrum(self, vertices=None, faces=None) -> np.ndarray:
         """All eigenvalues (descending) of the Gram or covariance matrix these parameters fit.
@@ -341,7 +354,7 @@ class _ShapePCA:
                 raise ValueError("this model was fitted with the covariance solver and kept no Gram matrix; "
                                  "pass the vertices it was fitted on")
             return np.clip(self._eigvals(self._solve_form(self.gram_)), 0.0, None)
-        v, masses, c, mean = self._prepare(vertices, faces)
+        v, masses, c, mean = self._prepare(vertices, faces, store=False)
         f, n = v.shape[:2]
         sqrt_m = None if masses is None else np.sqrt(masses)
         blocks = self._blocks(v, c, mean)
@@ -370,6 +383,11 @@ class PCA(_ShapePCA):
         Per-frame centring by the mean (4.22) or the centre of mass (4.23).
     subtract_mean : bool
         Also subtract the mean (centred) frame; by default the first component carries it.
+    align : {"none", "rigid"}
+        "rigid": align every frame to the first one (Kabsch, a proper rotation and a translation,
+        mass-weighted with mass weighting) before fitting; the motions are kept in
+        ``rotations_``/``translations_`` and put back by ``inverse_transform(..., motions=...)``
+        (see :class:`qcore.rigid.RigidAlignment`).
 
     Attributes
     ----------

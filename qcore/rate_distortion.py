@@ -39,12 +39,13 @@ def error_budget(model_erms: float) -> float:
 
 
 def encode_forms(space: ShapeSpace, weights, centroids, model_erms: float, vertices=None, extras=None,
-                 measure_plain: bool = True) -> dict:
+                 measure_plain: bool = True, motions=None) -> dict:
     """Every shippable file of ``space``: name -> (bytes, GlbInfo, seconds to encode); ``vertices``
     (the input frames) to measure the files against; ``measure_plain=False`` leaves the float32
-    file's rounding error unmeasured (the table needs only its bytes)."""
+    file's rounding error unmeasured (the table needs only its bytes); ``motions``: align="rigid",
+    the frames' (rotations, translations), animated on the files' root node."""
     budget = error_budget(model_erms)
-    shared = {"extras": extras, "reference": vertices, "exact": space.decode(weights, centroids)}
+    shared = {"extras": extras, "reference": vertices, "exact": space.decode(weights, centroids), "motions": motions}
     encoders = {"basis.glb": lambda: encode_basis_glb(space, weights, centroids, measure=measure_plain, **shared),
                 "basis.compact.glb": lambda: encode_basis_glb(space, weights, centroids, compact="meshopt",
                                                               error_budget=budget, **shared)}
@@ -73,7 +74,7 @@ def _entry(space, weights, train, test, files) -> dict:
 
 
 def rate_distortion(space: ShapeSpace, vertices, weights, centroids, train_erms, test_erms=None, *, keep=None,
-                    extras=None) -> tuple[list, dict]:
+                    extras=None, motions=None) -> tuple[list, dict]:
     """The rate-distortion table of ``space`` and the encoded files at K = ``keep``.
 
     ``train_erms[K-1]`` is the model's training E_RMS at K (and ``test_erms`` the held-out one, or
@@ -88,7 +89,8 @@ def rate_distortion(space: ShapeSpace, vertices, weights, centroids, train_erms,
     for K in ks:
         sub = space if K == K_max else space.truncated(K)
         w = weights[:, :K]
-        files = encode_forms(sub, w, centroids, train_erms[K - 1], vertices=v, extras=extras, measure_plain=K == keep)
+        files = encode_forms(sub, w, centroids, train_erms[K - 1], vertices=v, extras=extras, measure_plain=K == keep,
+                             motions=motions)
         entries.append(_entry(sub, w, train_erms[K - 1], None if test_erms is None else test_erms[K - 1], files))
         if K == keep:
             kept = files

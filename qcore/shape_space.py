@@ -12,6 +12,12 @@ frames of the same mesh, for all eight methods of DESIGN.md, and nothing of the 
   the least-squares projection ``W = (U* U)^+ U* (Y - rest)`` of (5.24-5.26); decoding is
   ``rest + U W`` (5.27, 5.28), real parts dropped for quaternions (5.5).
 
+With ``align="rigid"`` (every method) the space also holds the reference pose new frames are
+aligned to (Kabsch, :func:`qcore.rigid.kabsch`, mass-weighted when the space is) and the training
+frames' motions: ``encode`` aligns the frames first and returns their motions
+(:attr:`Encoding.motions`), and ``decode(weights, ..., motions=(R, t))`` puts them back,
+``frame @ R.T + t``.
+
 ``encode`` and ``decode`` repeat the estimators' own arithmetic (``transform`` and
 ``inverse_transform``), so they agree with them to rounding.  :meth:`ShapeSpace.save` writes an
 ``.npz`` of float64/int64/bool/unicode arrays that :meth:`ShapeSpace.load` reads back with
@@ -33,6 +39,7 @@ from .atomic import write_bytes_atomic
 from .methods import METHODS, QUATERNION_METHODS, SPARSE_METHODS
 from .metrics import e_rms
 from .quaternion import QArray
+from .rigid import check_align, check_motions, kabsch, move, unmove
 from .sparse_algebra import QuaternionAlgebra, RealAlgebra
 
 __all__ = ["ShapeSpace", "Encoding", "FORMAT", "FORMAT_VERSION"]
@@ -44,7 +51,7 @@ _FLOAT32_BYTES = 4
 # keys of the .npz: always present / optional (absent means None)
 _REQUIRED = ("format", "version", "method", "quaternion", "components", "n_vertices", "params_json")
 _OPTIONAL = ("faces", "center", "masses", "mean", "rest_shape", "scale", "offset", "std",
-             "eigenvalues", "explained_variance_ratio", "e_sparsity")
+             "eigenvalues", "explained_variance_ratio", "e_sparsity", "reference", "rotations", "translations")
 
 
 @dataclass(frozen=True)
@@ -54,12 +61,15 @@ class Encoding:
     ``weights``: real ``(frames, K)`` or quaternion ``(frames, K, 4)`` as (w, x, y, z);
     ``centroids``: ``(frames, 3)`` for pca/qpca (the centring rule applied to the input), else None;
     ``e_rms``: E_RMS of (6.1) of the input against ``decode(weights, centroids)``, mass-weighted
-    when the space is (as the error curves of ``result.json`` are).
+    when the space is (as the error curves of ``result.json`` are); ``motions``: with
+    ``align="rigid"``, (rotations (frames, 3, 3), translations (frames, 3)) that carry the aligned
+    frames back to the input (``decode(weights, centroids, motions)`` gives the input's pose), else None.
     """
 
     weights: np.ndarray
     centroids: np.ndarray | None
     e_rms: float
+    motions: tuple | None = None
 
 
 def _jsonable(value):
@@ -119,12 +129,17 @@ class ShapeSpace:
     e_sparsity : float, optional
         Sparse methods: E_sparsity of (7.1)/(7.2).
     params : dict, optional
-        The estimator's parameters (JSON values).
+        The estimator's parameters (JSON values); ``params["align"]`` ("none" when absent) says
+        whether frames are rigidly aligned before they are encoded.
+    reference : array (n, 3), optional
+        align="rigid" (needed then): the pose frames are aligned to (Kabsch).
+    rotations, translations : arrays (f, 3, 3) and (f, 3), optional
+        align="rigid": the training frames' motions (``frame = aligned @ R.T + t``).
     """
 
     def __init__(self, method, components, *, faces=None, center=None, masses=None, mean=None, rest_shape=None,
                  scale=None, offset=None, std=None, eigenvalues=None, explained_variance_ratio=None,
-                 e_sparsity=None, params=None):
+                 e_sparsity=None, params=None, reference=None, rotations=None, translations=None):
         if method not in METHODS:
             raise ValueError(f"unknown method {method!r}; choose one of {', '.join(METHODS)}")
         self.method = str(method)
@@ -142,6 +157,19 @@ class ShapeSpace:
             json.dumps(self.params, allow_nan=False)
         except (TypeError, ValueError) as exc:
             raise ValueError(f"params must be JSON values: {exc}") from None
+        self.align = check_align(self.params.get("align", "none"))
+        self.reference = self.rotations = self.translations = None
+        if self.align == "rigid":
+            if reference is None:
+                raise ValueError("align='rigid' needs the reference pose (n, 3) that frames are aligned to")
+            self.reference = _float_array(reference, "reference", (n, 3))
+            if (rotations is None) != (translations is None):
+                raise ValueError("rotations and translations go together (the training frames' motions)")
+            if rotations is not None:
+                R = _float_array(rotations, "rotations", (None, 3, 3))
+                self.rotations, self.translations = check_motions((R, _float_array(translations, "translations", (len(R), 3))), len(R))
+        elif reference is not None or rotations is not None or translations is not None:
+            raise ValueError("reference, rotations and translations belong to align='rigid'")
 
         self.center = self.masses = self.mean = None
         self.rest_shape = self.scale = self.offset = self.std = None
@@ -205,14 +233,26 @@ class ShapeSpace:
                                  f"are not those of {method}")
             return cls(method, model.components_, faces=model.faces_ if faces is None else faces,
                        rest_shape=model.rest_shape_, scale=model.scale_, offset=model.offset_, std=model.std_,
-                       e_sparsity=model.e_sparsity(), params=params)
+                       e_sparsity=model.e_sparsity(), params=params, **cls._alignment_of(model))
         mean = model.mean_
         if mean is not None and np.shape(mean)[-1] != 3:
             raise ValueError("the model was fitted on general quaternion frames (a mean of 4 parts); "
                              "a shape space holds positions")
         return cls(method, model.components_, faces=faces, center=model.center, masses=model.masses_, mean=mean,
                    eigenvalues=model.eigenvalues_, explained_variance_ratio=model.explained_variance_ratio_,
-                   params=params)
+                   params=params, **cls._alignment_of(model))
+
+    @staticmethod
+    def _alignment_of(model) -> dict:
+        """The reference and training motions of a fitted model with align="rigid" (else nothing)."""
+        if getattr(model, "align", "none") == "none":
+            return {}
+        return {"reference": model.reference_, "rotations": model.rotations_, "translations": model.translations_}
+
+    @property
+    def motions(self):
+        """align="rigid": the training frames' (rotations, translations); else None."""
+        return None if self.rotations is None else (self.rotations, self.translations)
 
     # ------------------------------------------------------------------ sizes
     @property
@@ -245,7 +285,8 @@ class ShapeSpace:
                           eigenvalues=None if self.eigenvalues is None else self.eigenvalues[:k],
                           explained_variance_ratio=(None if self.explained_variance_ratio is None
                                                     else self.explained_variance_ratio[:k]),
-                          params=self.params)
+                          params=self.params, reference=self.reference, rotations=self.rotations,
+                          translations=self.translations)
 
     # ------------------------------------------------------------------ validation
     def check_frames(self, vertices) -> np.ndarray:
@@ -285,6 +326,22 @@ class ShapeSpace:
             raise ValueError(f"centroids must have shape ({n_frames}, 3), one per frame of the weights, got {c.shape}")
         return _float_array(c, "centroids", (n_frames, 3))
 
+    def check_motions(self, motions, n_frames: int):
+        """Validate per-frame motions (rotations (frames, 3, 3), translations (frames, 3)) or None."""
+        if motions is None:
+            return None
+        if self.align == "none":
+            raise ValueError(f"this {self.method} space was fitted with align='none' and takes no motions")
+        return check_motions(motions, n_frames)
+
+    def align_frames(self, vertices):
+        """Frames aligned to the reference pose and their motions (align="rigid"), or as they are and None."""
+        v = self.check_frames(vertices)
+        if self.align == "none":
+            return v, None
+        R, t = kabsch(v, self.reference, self.masses)
+        return unmove(v, R, t), (R, t)
+
     # ------------------------------------------------------------------ the projection
     def _basis(self) -> QArray:
         """qpca: the components as the (n, K) quaternion matrix U of the estimator."""
@@ -317,8 +374,10 @@ class ShapeSpace:
 
         pca: ``W = U^T M (Y - c)`` (4.19); qpca: ``W = U* M (Y - c)`` (4.17) with pure quaternion
         frames; sparse methods: least squares (5.24-5.26).  Equal to the estimator's ``transform``.
+        With align="rigid" the frames are aligned to the reference first (the centroids are those
+        of the aligned frames) and ``motions`` holds what puts them back; ``e_rms`` is against the input.
         """
-        v = self.check_frames(vertices)
+        v, motions = self.align_frames(vertices)
         f, n = v.shape[:2]
         K = self.n_components
         c = None
@@ -339,17 +398,24 @@ class ShapeSpace:
                 W = (self._basis().H @ QArray(1j * Yt[0], Yt[1] + 1j * Yt[2])).T.to_array()
             else:
                 W = Y.reshape(f, -1) @ self.components.reshape(K, -1).T
-        rec = self.decode(W, c)
-        return Encoding(weights=W, centroids=c, e_rms=e_rms(v, rec, self.masses))
+        rec = self.decode(W, c)  # in the aligned pose, where ``v`` is too: a rigid motion keeps the error
+        return Encoding(weights=W, centroids=c, e_rms=e_rms(v, rec, self.masses), motions=motions)
 
-    def decode(self, weights, centroids=None) -> np.ndarray:
+    def decode(self, weights, centroids=None, motions=None) -> np.ndarray:
         """Frames (frames, n, 3) from weights: ``U W`` (+ mean) (+ centroids) for pca/qpca (4.18),
-        ``rest + U W`` for the sparse methods (5.27, 5.28); real parts dropped for quaternions.
+        ``rest + U W`` for the sparse methods (5.27, 5.28); real parts dropped for quaternions;
+        with align="rigid" and ``motions`` = (rotations, translations), each frame then moved back
+        to its pose, ``frame @ R.T + t`` (:attr:`motions` for the training weights).
 
         Equal to the estimator's ``inverse_transform``.
         """
         w = self.check_weights(weights)
         c = self.check_centroids(centroids, len(w))
+        m = self.check_motions(motions, len(w))
+        frames = self._decode(w, c)
+        return frames if m is None else move(frames, *m)
+
+    def _decode(self, w, c) -> np.ndarray:
         n, K = self.n_vertices, self.n_components
         if self.sparse:
             A = self._algebra()
@@ -433,7 +499,8 @@ class ShapeSpace:
         optional = {"faces": self.faces, "center": self.center, "masses": self.masses, "mean": self.mean,
                     "rest_shape": self.rest_shape, "scale": self.scale, "offset": self.offset, "std": self.std,
                     "eigenvalues": self.eigenvalues, "explained_variance_ratio": self.explained_variance_ratio,
-                    "e_sparsity": self.e_sparsity}
+                    "e_sparsity": self.e_sparsity, "reference": self.reference, "rotations": self.rotations,
+                    "translations": self.translations}
         for key, value in optional.items():
             if value is None:
                 continue

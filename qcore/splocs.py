@@ -38,6 +38,7 @@ from .cholesky import NotPositiveDefiniteError
 from .laplacian_solver import LaplacianSolver
 from .row_threads import row_product
 from .operators import HeatGeodesics, vertex_masses
+from .rigid import RigidAlignment
 from .sparse_algebra import QuaternionAlgebra, RealAlgebra
 from .memory import check_memory
 from .threads import fit_threads
@@ -107,7 +108,7 @@ class _DistanceFields:
         return np.stack([self._rows[c] for c in centres])
 
 
-class _SparseComponents:
+class _SparseComponents(RigidAlignment):
     """The alternating optimization shared by :class:`SPLOCS` and :class:`QSPLOCS`."""
 
     _algebra = RealAlgebra()
@@ -130,6 +131,7 @@ class _SparseComponents:
         scale_to_box=True,
         normalize=True,
         nonnegative_weights=False,
+        align="none",
     ):
         self.n_components = n_components
         self.sparsity = sparsity
@@ -146,9 +148,10 @@ class _SparseComponents:
         self.scale_to_box = scale_to_box
         self.normalize = normalize
         self.nonnegative_weights = nonnegative_weights
+        self.align = align
 
     _PARAMS = ("n_components", "sparsity", "laplacian", "support_maps", "d_min", "d_max", "rho", "n_iter",
-               "n_admm_iter", "rest_shape", "init", "random_state", "scale_to_box", "normalize", "nonnegative_weights")
+               "n_admm_iter", "rest_shape", "init", "random_state", "scale_to_box", "normalize", "nonnegative_weights", "align")
 
     def get_params(self) -> dict:
         return {k: getattr(self, k) for k in self._PARAMS}
@@ -193,6 +196,7 @@ class _SparseComponents:
         if self.nonnegative_weights and self.floats_per_vertex == 4:
             raise ValueError("nonnegative_weights applies to real weights (splocs and its variants); a quaternion "
                              "weight has no sign")
+        self._check_align()
         rs = self.random_state
         if not (rs is None or isinstance(rs, np.random.Generator) or (isinstance(rs, numbers.Integral) and not isinstance(rs, bool) and rs >= 0)):
             raise ValueError(f"random_state must be None, a non-negative integer or a numpy Generator, got {rs!r}")
@@ -485,7 +489,19 @@ class _SparseComponents:
         spin-waiting between calls takes the core the parallel sparse solves (5.18) need; the
         large products are split over the kernels' threads (:mod:`qcore.row_threads`)."""
         with fit_threads(blas=1):
-            return self._fit(vertices, faces, progress)
+            return self._fit(self._aligned_training(vertices), faces, progress)
+
+    def _aligned_training(self, vertices):
+        """align="rigid": the frames aligned (Kabsch) to the rest shape -- to the first frame when
+        the rest shape is "mean", which is then the mean of the aligned frames; align="none": the
+        frames as given."""
+        self._check_params()
+        if self.align == "none":
+            return self._align_fit(vertices, None)
+        v = pre.check_vertices(vertices)
+        self.check_sizes(*v.shape[:2])
+        mean = isinstance(self.rest_shape, str) and self.rest_shape == "mean"
+        return self._align_fit(v, v[0] if mean else self._rest(v))
 
     def _fit(self, vertices, faces, progress):
         self._check_params()
@@ -658,26 +674,30 @@ class _SparseComponents:
         return A.pinvh(A.gram(U)) @ A.gram(U, Y), U
 
     def transform(self, vertices) -> np.ndarray:
-        """Least-squares weights of frames (5.24-5.26): (frames, K) or (frames, K, 4)."""
+        """Least-squares weights of frames (5.24-5.26): (frames, K) or (frames, K, 4); with
+        align="rigid" of the frames aligned to the reference (their motions: :meth:`frame_motions`)."""
         self._check_fitted()
-        W, _ = self._least_squares(self._check_frames(vertices))
+        W, _ = self._least_squares(self._align_new(self._check_frames(vertices))[0])
         return self._algebra.weights_array(W)
 
-    def inverse_transform(self, weights) -> np.ndarray:
-        """Frames ``rest + U W`` (5.27, 5.28), real parts dropped for quaternions: (frames, n, 3)."""
+    def inverse_transform(self, weights, motions=None) -> np.ndarray:
+        """Frames ``rest + U W`` (5.27, 5.28), real parts dropped for quaternions: (frames, n, 3);
+        with align="rigid", ``motions`` = (rotations (frames, 3, 3), translations (frames, 3)) --
+        :attr:`motions_` of the training frames, :meth:`frame_motions` of new ones -- puts each
+        frame back in its pose, ``(rest + U W) @ R.T + t``."""
         self._check_fitted()
         A = self._algebra
         W = A.from_weights_array(weights, self.n_components_)
-        return A.frames(A.rmul(self._U, W)) + self.rest_shape_[None]
+        return self._restore(A.frames(A.rmul(self._U, W)) + self.rest_shape_[None], motions)
 
     def reconstructions_by_rank(self, vertices):
         """Yield the least-squares reconstructions of frames with the first 1, 2, ..., K components."""
         self._check_fitted()
-        v = self._check_frames(vertices)
+        v, motions = self._align_new(self._check_frames(vertices))
         A = self._algebra
         for k in range(1, self.n_components_ + 1):
             W, U = self._least_squares(v, k)
-            yield A.frames(A.rmul(U, W)) + self.rest_shape_[None]
+            yield self._restore(A.frames(A.rmul(U, W)) + self.rest_shape_[None], motions)
 
     def squared_errors_by_rank(self, vertices) -> np.ndarray:
         """Σ_i ||y_i - y_i^proj||^2 for the first 1..K components, from K x K matrices only.
@@ -688,7 +708,7 @@ class _SparseComponents:
         parts and S = diag(1, -1, -1, -1).  O(K^2 f) per k instead of a reconstruction each.
         """
         self._check_fitted()
-        v = self._check_frames(vertices)
+        v, _ = self._align_new(self._check_frames(vertices))  # a rigid motion leaves the errors as they are
         A = self._algebra
         Y = A.data(v - self.rest_shape_[None])
         G, P = A.gram(self._U), A.gram(self._U, Y)
@@ -768,6 +788,11 @@ class SPLOCS(_SparseComponents):
         expect of blend shapes): each weight update projects onto w >= 0 and the final weights
         are non-negative least squares (or bounded to [0, 1], as ``weights_`` says).  The
         thesis's (5.2) allows signed weights (the default).  Real methods only.
+    align : {"none", "rigid"}
+        "rigid": align every frame to the rest shape (Kabsch: a proper rotation and a
+        translation; to the first frame when the rest shape is "mean") before fitting, so the
+        components do not carry the global motion; ``rotations_``/``translations_`` keep it and
+        ``inverse_transform(..., motions=...)`` puts it back (:class:`qcore.rigid.RigidAlignment`).
 
     Attributes
     ----------
