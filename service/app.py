@@ -83,7 +83,7 @@ class _RequestContext:
 
 
 def _start(svc: Services) -> None:
-    svc.db.create_all()
+    svc.db.upgrade()
     svc.store.ensure()
     svc.store.clean_tmp(everything=svc.settings.embedded)  # embedded: this process is the store's only writer
     if svc.settings.embedded:

@@ -246,6 +246,14 @@ def build_parser() -> argparse.ArgumentParser:
     kr.add_argument("key_id", help="the key id (the part after 'qsk_', as in `qshape keys list`)")
     _data_dir_option(kr)
 
+    dbp = sub.add_parser("db", help="migrate the records' database to this release (every start does it too)")
+    dbsub = dbp.add_subparsers(dest="db_command", required=True)
+    du = dbsub.add_parser("upgrade", help="upgrade the database to the newest revision and print it",
+                          description="Upgrade the database (QSHAPE_DATABASE_URL, else DATA_DIR/qshape.db) to this "
+                                      "release's newest revision, under a lock; a database made before migrations "
+                                      "is checked and stamped. serve, worker and keys do the same at start.")
+    _data_dir_option(du)
+
     sub.add_parser("warmup", help="compile the sparse methods' kernels into the disk cache (NUMBA_CACHE_DIR) now, "
                                   "as an image build does; serve and worker do it before taking jobs")
     sch = sub.add_parser("schema", help="write the OpenAPI document of the HTTP API")
@@ -314,7 +322,7 @@ def _serve(args) -> int:
     settings = _settings(args, host=args.host, port=args.port)
     logs.configure(settings.log_level, settings.log_format)
     db = Database(settings.resolved_database_url)
-    db.create_all()
+    db.upgrade()
     has_keys = any_active_keys(db)
     db.dispose()
     where = f"http://{settings.host}:{settings.port}"
@@ -344,7 +352,7 @@ def _worker(args) -> int:
               "without it `qshape serve` runs its own worker", file=sys.stderr)
         return 2
     logs.configure(settings.log_level, settings.log_format)
-    Database(settings.resolved_database_url).create_all()
+    Database(settings.resolved_database_url).upgrade()
     app = make_celery(settings)
     _warm_worker_kernels(args.pool)
     app.worker_main([
@@ -372,16 +380,35 @@ def _warm_worker_kernels(pool: str) -> None:
 
 
 def _keys(args) -> int:
-    """`qshape keys create|list|revoke` on the database of the settings; exit 1, naming it, when it cannot be used."""
+    """`qshape keys create|list|revoke`."""
+    return _on_database(args, _keys_on)
+
+
+def _db(args) -> int:
+    """`qshape db upgrade`: prints the revision the database is at."""
+    def upgrade(db, _args) -> int:
+        from service.db import redact_url
+
+        revision = db.upgrade()
+        print(f"qshape: {redact_url(db.url)} is at revision {revision}, this release's newest", file=sys.stderr)
+        print(revision)
+        return 0
+
+    return _on_database(args, upgrade)
+
+
+def _on_database(args, run) -> int:
+    """``run(db, args)`` on the database of the settings; exit 1, naming it, when it cannot be used."""
     from sqlalchemy.exc import SQLAlchemyError
 
     from service.db import Database, redact_url
+    from service.migrations import SchemaMismatch
 
     url = _settings(args).resolved_database_url
     db = Database(url)
     try:
-        return _keys_on(db, args)
-    except (SQLAlchemyError, OSError, ImportError) as exc:  # unreachable, refused, unwritable, no driver
+        return run(db, args)
+    except (SQLAlchemyError, OSError, ImportError, SchemaMismatch) as exc:  # unreachable, refused, unwritable, no driver, not ours
         reason = redact_url(str(exc).splitlines()[0] if str(exc) else type(exc).__name__)
         print(f"qshape: error: cannot use the database {redact_url(url)}: {reason}", file=sys.stderr)
         return 1
@@ -398,7 +425,7 @@ def _keys_on(db, args) -> int:
     from service.db import redact_url
 
     new = db.is_sqlite and not Path(make_url(db.url).database or "").exists()
-    db.create_all()
+    db.upgrade()
     if args.keys_command == "create":
         first = not any_active_keys(db)
         key_id, key = create_key(db, args.tenant, args.name)
@@ -512,6 +539,8 @@ def main(argv=None) -> int:
             return _worker(args)
         if args.command == "keys":
             return _keys(args)
+        if args.command == "db":
+            return _db(args)
         if args.command == "schema":
             return _schema(args)
         if args.command == "warmup":

@@ -4,8 +4,9 @@ The database holds the truth about datasets and jobs (DESIGN.md, "Service").  Ev
 naive UTC.  The job state machine (who may move a job from which state to which) is in
 :mod:`service.lifecycle`; this module only declares the tables and opens the database.
 
-Tables are created by :meth:`Database.create_all` at start (``CREATE TABLE IF NOT EXISTS``); there
-are no migrations yet.
+The tables are made and changed by migrations (:mod:`service.migrations`, Alembic): every start
+upgrades the database to the newest revision (:meth:`Database.upgrade`).  A change to a table here
+needs a revision (``python -m service.migrations revision "what changed"``).
 """
 
 from __future__ import annotations
@@ -231,14 +232,12 @@ class Database:
         self.engine  # noqa: B018 (creates the factory in this process)
         return self._sessions()
 
-    def create_all(self) -> None:
-        """Create missing tables; on PostgreSQL under a lock, as the API and workers may start together."""
-        if self.is_sqlite:
-            Base.metadata.create_all(self.engine)
-            return
-        with self.engine.begin() as conn:
-            conn.execute(text("SELECT pg_advisory_xact_lock(7274273)"))
-            Base.metadata.create_all(conn)
+    def upgrade(self) -> str:
+        """Migrate the database to the newest revision, under a lock (:func:`service.migrations.upgrade`);
+        returns that revision."""
+        from .migrations import upgrade
+
+        return upgrade(self.engine)
 
     def check(self) -> None:
         with self.engine.connect() as conn:

@@ -521,7 +521,7 @@ def test_the_due_job_goes_by_running_jobs_then_last_start_then_age(tmp_path):
     from service.db import Database, Tenant, new_id, utcnow
 
     db = Database(f"sqlite:///{tmp_path / 'q.db'}")
-    db.create_all()
+    db.upgrade()
     t0 = utcnow() - timedelta(hours=1)
     with db.session() as s:
         for name in "abc":
