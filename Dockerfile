@@ -7,7 +7,7 @@ COPY qcore ./qcore
 COPY worker ./worker
 COPY service ./service
 RUN pip install --no-cache-dir --upgrade pip \
- && pip wheel --no-cache-dir --wheel-dir /wheels .
+ && pip wheel --no-cache-dir --wheel-dir /wheels ".[service]"
 
 # Runtime stage: the wheels only, run as an unprivileged user.
 FROM python:3.11-slim

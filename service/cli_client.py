@@ -20,10 +20,15 @@ import io
 import json
 import sys
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
-from .client import ClientError, ProgressBar, QShapeClient
+if TYPE_CHECKING:
+    from .client import QShapeClient
+
+#: the client's HTTP stack is the service extra (``qshape[service]``); ``encode``/``decode`` with
+#: ``--model`` run locally without it, so :mod:`service.client` is imported when a server is used
 
 __all__ = ["COMMANDS", "run"]
 
@@ -33,7 +38,9 @@ def _say(args, message: str) -> None:
         print(f"qshape: {message}", file=sys.stderr)
 
 
-def _client(args) -> QShapeClient:
+def _client(args) -> "QShapeClient":
+    from .client import QShapeClient
+
     def on_retry(message, delay):
         print(f"qshape: {message}", file=sys.stderr)
 
@@ -79,7 +86,9 @@ def _size(job: dict) -> str:
     return "K=?"
 
 
-def _follow(qs: QShapeClient, job: dict, args) -> int:
+def _follow(qs: "QShapeClient", job: dict, args) -> int:
+    from .client import ProgressBar
+
     """--wait: poll with a progress bar; the exit code of the job's final state."""
     bar = None if args.quiet else ProgressBar(sys.stderr)
     try:
@@ -406,7 +415,10 @@ def run(args) -> int:
     """Run a client command; ClientError becomes ``qshape: error: ...`` and its exit code."""
     try:
         return COMMANDS[args.command](args)
-    except ClientError as exc:
+    except Exception as exc:
+        client = sys.modules.get("service.client")  # a ClientError comes only from an imported client
+        if client is None or not isinstance(exc, client.ClientError):
+            raise
         message = exc.message
         if exc.status == 401:
             message += " (give an API key with --api-key or QSHAPE_API_KEY)"

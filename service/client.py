@@ -45,11 +45,13 @@ from typing import Callable, Optional
 import httpx
 import numpy as np
 
+from .states import JOB_STATES, TERMINAL_STATES
+
 __all__ = ["QShapeClient", "ClientError", "ProgressBar", "DEFAULT_SERVER", "STATES", "FINAL_STATES"]
 
 DEFAULT_SERVER = "http://127.0.0.1:8000"
-STATES = ("queued", "running", "succeeded", "failed", "cancelled")  # a job's states (service.db.JOB_STATES)
-FINAL_STATES = {"succeeded", "failed", "cancelled"}
+STATES = JOB_STATES
+FINAL_STATES = TERMINAL_STATES
 
 # failures where the request never reached the server: always safe to retry
 _NOT_SENT = (httpx.ConnectError, httpx.ConnectTimeout, httpx.PoolTimeout)
