@@ -98,6 +98,9 @@ def _method_options(p) -> None:
     p.add_argument("--center", choices=["centroid", "mass", "none"], default="centroid", help="per-frame centring (4.21-4.23)")
     p.add_argument("--solver", choices=["auto", "snapshots", "covariance"], default="auto", help="pca/qpca eigen solver")
     p.add_argument("--subtract-mean", action="store_true", help="also subtract the mean frame (default: the first component carries it)")
+    p.add_argument("--align", choices=["none", "rigid"], default=None,
+                   help="every method: 'rigid' aligns every frame to the rest frame (Kabsch rotation and translation) "
+                        "before fitting and puts the motions back in reconstructions and the glTF animation; default 'none'")
     sp = p.add_argument_group("sparse methods (splocs, qsplocs and their _lap/_combined variants); unset: qcore's defaults")
     sp.add_argument("--sparsity", type=float, help="λ of (5.4)/(5.7), λ2 of (5.12)/(5.20)")
     sp.add_argument("--laplacian", type=_laplacian_value, help="λ1 of the *_lap/*_combined methods: a positive number or 'auto'")
@@ -123,16 +126,17 @@ def _method_params(args) -> tuple[dict, dict]:
     from qcore.methods import SPARSE_METHODS
 
     sparse = {k: getattr(args, k) for k in _SPARSE_FLAGS if getattr(args, k) is not None}
+    common = {} if args.align is None else {"align": args.align}
     if args.method in SPARSE_METHODS:
         dense = [f for f, given in (("--solver", args.solver != "auto"), ("--mass", args.mass is not None),
                                     ("--center", args.center != "centroid"), ("--subtract-mean", args.subtract_mean)) if given]
         if dense:
             raise ValueError(f"{', '.join(dense)}: not parameters of {args.method}")
-        return sparse, {}
+        return {**sparse, **common}, {}
     if sparse:
         flags = ", ".join(_FLAG_NAMES.get(k, "--" + k.replace("_", "-")) for k in sparse)
         raise ValueError(f"{flags}: parameters of the sparse methods, not of {args.method}")
-    return {"solver": args.solver, "subtract_mean": args.subtract_mean}, {"mass": args.mass, "center": args.center}
+    return {"solver": args.solver, "subtract_mean": args.subtract_mean, **common}, {"mass": args.mass, "center": args.center}
 
 
 _nonnegative_int = _checked(int, lambda v: v >= 0, "expected an integer >= 0")

@@ -85,7 +85,7 @@ def encode(space: ShapeSpace, vertices, faces=None) -> dict:
     """Weights, centroids, E_RMS (per frame and overall) and compression of frames of the space's mesh."""
     v = check_frames(space, vertices, faces)
     enc = space.encode(v)
-    rec = space.decode(enc.weights, enc.centroids)
+    rec = space.decode(enc.weights, enc.centroids, enc.motions)
     total_mass = space.n_vertices if space.masses is None else float(np.sum(space.masses))
     per_frame = np.sqrt(squared_errors(v, rec, space.masses) / total_mass)
     return {
@@ -95,6 +95,9 @@ def encode(space: ShapeSpace, vertices, faces=None) -> dict:
         "quaternion": space.quaternion,
         "weights": np.asarray(enc.weights, dtype=np.float64),
         "centroids": None if enc.centroids is None else np.asarray(enc.centroids, dtype=np.float64),
+        # align="rigid": each frame's motion, which /decode takes back (frame = aligned @ R.T + t)
+        "rotations": None if enc.motions is None else np.asarray(enc.motions[0], dtype=np.float64),
+        "translations": None if enc.motions is None else np.asarray(enc.motions[1], dtype=np.float64),
         "e_rms": [float(x) for x in per_frame],
         "e_rms_all": float(enc.e_rms),
         "compression": compression(space, int(v.shape[0])),
@@ -157,9 +160,24 @@ def check_decode_size(space: ShapeSpace, n_frames: int, limits, max_bytes: int |
                                     f"max_total_vertices={limits.max_total_vertices}", 413, "limit_exceeded")
 
 
-def decode(space: ShapeSpace, weights, centroids=None) -> tuple[np.ndarray, np.ndarray | None, np.ndarray]:
+def check_motions(space: ShapeSpace, rotations, translations, n_frames: int):
+    """align="rigid": the (rotations (frames, 3, 3), translations (frames, 3)) given to decode, or None."""
+    if rotations is None and translations is None:
+        return None
+    if rotations is None or translations is None:
+        missing = "rotations" if rotations is None else "translations"
+        raise CodecError(missing, "rotations and translations go together (as /encode answers them)")
+    try:
+        return space.check_motions((rotations, translations), n_frames)
+    except ValueError as exc:
+        raise CodecError("rotations", str(exc)) from None
+
+
+def decode(space: ShapeSpace, weights, centroids=None, rotations=None,
+           translations=None) -> tuple[np.ndarray, np.ndarray | None, np.ndarray]:
     """(weights, centroids, frames) validated and decoded; frames are ``(frames, n, 3)`` float64,
-    and they, the weights and the centroids fit the single-precision files (|x| <= MAX_COORDINATE)."""
+    and they, the weights and the centroids fit the single-precision files (|x| <= MAX_COORDINATE).
+    ``rotations``/``translations`` (align="rigid" spaces): the frames' motions, put back last."""
     try:
         w = space.check_weights(weights)
     except ValueError as exc:
@@ -168,8 +186,9 @@ def decode(space: ShapeSpace, weights, centroids=None) -> tuple[np.ndarray, np.n
         c = space.check_centroids(centroids, len(w))
     except ValueError as exc:
         raise CodecError("centroids", str(exc)) from None
+    motions = check_motions(space, rotations, translations, len(w))
     with np.errstate(over="ignore", invalid="ignore"):
-        frames = space.decode(w, c)
+        frames = space.decode(w, c, motions)
     for name, values, blamed in (("weights", w, "weights"), ("centroids", c, "centroids"), ("frames", frames, "weights")):
         largest = 0.0 if values is None or values.size == 0 else float(np.abs(values).max())
         if not largest <= MAX_COORDINATE:  # also NaN, from inf - inf
@@ -179,7 +198,7 @@ def decode(space: ShapeSpace, weights, centroids=None) -> tuple[np.ndarray, np.n
 
 
 def frames_file_bytes(space: ShapeSpace, weights, centroids=None, fmt: str = "npz", *, fps: float = 24.0,
-                      scratch: Path | None = None) -> tuple[bytes, dict]:
+                      scratch: Path | None = None, rotations=None, translations=None) -> tuple[bytes, dict]:
     """The decoded frames as the bytes of an ``.npz`` or ``.glb``, and the compression of them.
 
     ``npz``: ``vertices`` float32 (frames, n, 3) and ``faces`` int64 (m, 3) -- a mesh sequence
@@ -189,7 +208,8 @@ def frames_file_bytes(space: ShapeSpace, weights, centroids=None, fmt: str = "np
     """
     if fmt not in FORMATS:
         raise CodecError("format", f"unknown output format {fmt!r}; choose one of {', '.join(FORMATS)}")
-    w, c, frames = decode(space, weights, centroids)
+    w, c, frames = decode(space, weights, centroids, rotations, translations)
+    motions = check_motions(space, rotations, translations, len(w))
     if fmt == "npz":
         arrays = {"vertices": frames.astype(np.float32)}
         if space.faces is not None:
@@ -205,20 +225,22 @@ def frames_file_bytes(space: ShapeSpace, weights, centroids=None, fmt: str = "np
         with tempfile.TemporaryDirectory(dir=scratch, prefix="decode-") as tmp:
             path = Path(tmp) / "frames.glb"
             try:
-                write_basis_glb(path, space, w, c, fps=fps, extras={"decoded": {"n_frames": int(len(w)), "fps": float(fps)}})
+                write_basis_glb(path, space, w, c, fps=fps, extras={"decoded": {"n_frames": int(len(w)), "fps": float(fps)}},
+                                motions=motions)
             except ValueError as exc:  # float32 overflow of huge weights, a bad fps
                 raise CodecError("weights", str(exc)) from None
             data = path.read_bytes()
     return data, compression(space, int(len(w)))
 
 
-def write_frames(path, space: ShapeSpace, weights, centroids=None, *, fps: float = 24.0) -> dict:
+def write_frames(path, space: ShapeSpace, weights, centroids=None, *, fps: float = 24.0, rotations=None,
+                 translations=None) -> dict:
     """Decode into ``path`` (``.npz`` or ``.glb`` by its suffix), atomically; returns the compression."""
     p = Path(path)
     fmt = p.suffix.lower().lstrip(".")
     if fmt not in FORMATS:
         raise ValueError(f"{p}: the output must end in .npz (frames) or .glb (glTF morph targets and animation)")
-    data, comp = frames_file_bytes(space, weights, centroids, fmt, fps=fps)
+    data, comp = frames_file_bytes(space, weights, centroids, fmt, fps=fps, rotations=rotations, translations=translations)
     write_bytes_atomic(p, data)
     return comp
 

@@ -58,6 +58,13 @@ def _default(cls, name: str):
     return inspect.signature(cls.__init__).parameters[name].default
 
 
+def _align_field():
+    return Field(_default(PCA, "align"),
+                 description="'rigid': align every frame to the rest frame (Kabsch: a proper rotation and a translation) "
+                             "before fitting, and put the motions back in the reconstructions and the glTF animation "
+                             "(node rotation and translation); 'none': fit the frames as given")
+
+
 class PCAParams(Strict):
     """Parameters of ``pca`` and ``qpca`` (qcore.PCA / qcore.QPCA) besides ``mass`` and ``center``."""
 
@@ -65,6 +72,7 @@ class PCAParams(Strict):
         _default(PCA, "solver"), description="eigen solver: the f x f Gram matrix (snapshots), the covariance, or the smaller (auto)")
     subtract_mean: bool = Field(_default(PCA, "subtract_mean"),
                                 description="also subtract the mean frame (default: the first component carries it)")
+    align: Literal["none", "rigid"] = _align_field()
 
 
 class SparseParams(Strict):
@@ -89,6 +97,7 @@ class SparseParams(Strict):
     nonnegative_weights: bool = Field(_default(SPLOCS, "nonnegative_weights"),
                                       description="keep every weight >= 0 (the SPLOCS reference's convention; the "
                                                   "thesis's (5.2) allows signed weights); real methods only")
+    align: Literal["none", "rigid"] = _align_field()
 
 
 class SparseLaplacianParams(SparseParams):
@@ -286,6 +295,12 @@ class EncodeOut(BaseModel):
     compression_ratio: float = Field(..., description="raw float32 frames / (basis + weights + centroids or rest shape), "
                                                       "as compression.ratio")
     compression: Compression
+    rotations: Optional[list[list[list[float]]]] = Field(
+        None, description="align='rigid' jobs: (frames, 3, 3) each frame's rotation found by aligning it to the rest "
+                          "frame (Kabsch); post it with translations to /decode to get the frames back in their pose. "
+                          "Null otherwise")
+    translations: Optional[list[list[float]]] = Field(
+        None, description="align='rigid' jobs: (frames, 3) each frame's translation (frame = aligned @ R.T + t); null otherwise")
 
 
 # ----------------------------------------------------------------------------------------------

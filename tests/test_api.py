@@ -420,6 +420,8 @@ BAD_JOBS = [
     ({"method": "qpca", "dataset_id": "ds_missing"}, "dataset_id", "should match pattern"),
     ({"method": "splocs", "params": {"nonnegative_weights": "yes"}}, "params.nonnegative_weights", "boolean"),
     ({"method": "qsplocs", "params": {"nonnegative_weights": True}}, "params.nonnegative_weights", "no sign"),
+    ({"method": "qpca", "params": {"align": "affine"}}, "params.align", "'none' or 'rigid'"),
+    ({"method": "splocs", "params": {"align": 1}}, "params.align", "'none' or 'rigid'"),
     ({"method": "qpca", "dataset_id": "ds_a\u0000b"}, "dataset_id", "should match pattern"),
     ({"method": "qpca", "dataset_id": None}, "dataset_id", ""),
     # values of the wrong JSON type are errors, not converted

@@ -177,6 +177,19 @@ def _cv_estimator(spec: DecompositionSpec, model):
     return make_estimator(spec.method, model.n_components_, spec.estimator_params())
 
 
+def _alignment_summary(space) -> dict:
+    """result.json's ``alignment`` of an align="rigid" job: what the fit removed from the frames."""
+    R, t = space.motions
+    cos = np.clip((np.trace(R, axis1=1, axis2=2) - 1) / 2, -1.0, 1.0)
+    shift = np.linalg.norm(t - t[:1], axis=1)
+    return {"align": "rigid", "reference": "rest shape" if space.sparse else "first frame",
+            "mass_weighted": space.masses is not None,
+            "max_rotation_degrees": float(np.degrees(np.arccos(cos)).max()),
+            "max_translation": float(shift.max()),
+            "artifacts": ["rotations.npy", "translations.npy"],
+            "note": "frame i = R_i (aligned frame i) + t_i; rotations.npy (frames, 3, 3), translations.npy (frames, 3)"}
+
+
 def _pad_to(curve, k: int) -> list:
     """A curve of a rank-limited fit, extended to K = k with its last value."""
     curve = list(curve)
@@ -283,7 +296,8 @@ def _decompose(sequence: MeshSequence, spec: DecompositionSpec, out_dir, progres
     test = curves["test_erms"]
     if test is not None and len(test) < model.n_components_:  # a fold kept fewer components: its last value on
         test = test + [test[-1]] * (model.n_components_ - len(test))
-    table, files = rate_distortion(space, v, model.weights_, centroids, full_train, test, extras=extras)
+    table, files = rate_distortion(space, v, model.weights_, centroids, full_train, test, extras=extras,
+                                   motions=space.motions)
     timings["rate_distortion_seconds"] = time.perf_counter() - t0
     selection = None
     weights = model.weights_
@@ -294,7 +308,8 @@ def _decompose(sequence: MeshSequence, spec: DecompositionSpec, out_dir, progres
         if k < space.n_components:
             space, weights = space.truncated(k), weights[:, :k]
             curves = _truncate_curves(curves, k)
-            files = encode_forms(space, weights, centroids, full_train[k - 1], vertices=v, extras=extras)
+            files = encode_forms(space, weights, centroids, full_train[k - 1], vertices=v, extras=extras,
+                                 motions=space.motions)
 
     report("writing", 0.95, None)
     out = Path(out_dir)
@@ -303,6 +318,9 @@ def _decompose(sequence: MeshSequence, spec: DecompositionSpec, out_dir, progres
     write_npy_atomic(out / "weights.npy", weights.astype(np.float32))
     if not sparse:  # the training frames' centroids, so that decoding weights.npy puts them back in place
         write_npy_atomic(out / "centroids.npy", model.centroids_.astype(np.float32))
+    if space.motions is not None:  # align="rigid": the motions that put decoded weights.npy back in each frame's pose
+        write_npy_atomic(out / "rotations.npy", space.rotations.astype(np.float32))
+        write_npy_atomic(out / "translations.npy", space.translations.astype(np.float32))
     params = {k: _jsonable(val) for k, val in model.get_params().items() if k != "n_components"}
     result = {
         "method": spec.method,
@@ -321,6 +339,8 @@ def _decompose(sequence: MeshSequence, spec: DecompositionSpec, out_dir, progres
         "input_sha256": digest,
         "qshape_version": qcore.__version__,
     }
+    if space.motions is not None:
+        result["alignment"] = _alignment_summary(space)
     space.save(out / "model.npz")
     result["compression"] = space.compression(int(v.shape[0]))
     artifacts = {}

@@ -390,7 +390,9 @@ async def encode(job_id: JobId, request: Request, who: Principal = Depends(princ
     return EncodeOut(method=out["method"], n_frames=out["n_frames"], n_components=out["n_components"], quaternion=out["quaternion"],
                      weights=out["weights"].tolist(), centroids=None if out["centroids"] is None else out["centroids"].tolist(),
                      e_rms=out["e_rms"], e_rms_all=out["e_rms_all"], compression_ratio=out["compression"]["ratio"],
-                     compression=out["compression"])
+                     compression=out["compression"],
+                     rotations=None if out["rotations"] is None else out["rotations"].tolist(),
+                     translations=None if out["translations"] is None else out["translations"].tolist())
 
 
 DECODE_OPENAPI = multipart_openapi(
@@ -400,6 +402,9 @@ DECODE_OPENAPI = multipart_openapi(
     "answered",
     centroids="optional, pca/qpca only: a .npy (frames, 3) of per-frame centroids (as /encode answers); without it "
     "the frames are centred at the origin",
+    rotations="optional, jobs with align='rigid' only, with translations: a .npy (frames, 3, 3) of each frame's "
+    "rotation (as /encode answers, or the job's rotations.npy); the frames are then moved back into their pose",
+    translations="optional, with rotations: a .npy (frames, 3) of each frame's translation (frame = aligned @ R.T + t)",
 )
 _DECODE_HEADERS = {
     "X-QShape-Compression-Ratio": {"description": "raw float32 frames / (basis + weights + centroids or rest shape) bytes",
@@ -426,7 +431,8 @@ async def decode(job_id: JobId, request: Request,
 
     Multipart body: the field ``weights``, a ``.npy`` of shape (frames, K) (real methods) or
     (frames, K, 4) (quaternion methods, (w, x, y, z)), and for pca/qpca optionally ``centroids``,
-    a ``.npy`` (frames, 3).  The frames are ``U W`` plus the mean and the centroids (pca/qpca,
+    a ``.npy`` (frames, 3); for a job with align='rigid' optionally ``rotations`` (frames, 3, 3)
+    and ``translations`` (frames, 3), which move each frame back into its pose.  The frames are ``U W`` plus the mean and the centroids (pca/qpca,
     real parts dropped for quaternions) or ``rest + U W`` (sparse methods).  The answer is the
     file; its headers state the compression ratio (``X-QShape-Compression-Ratio``: raw float32
     frames against basis plus weights).  A wrong shape, dtype, non-finite value or a file that
@@ -435,16 +441,17 @@ async def decode(job_id: JobId, request: Request,
     job = await run_in_threadpool(_succeeded, svc, who, job_id)
     space = await svc.heavy(_space, svc, job)
     limits = svc.settings.limits()
-    per_frame = space.n_components * (4 if space.quaternion else 1) + 3
+    per_frame = space.n_components * (4 if space.quaternion else 1) + 3 + (12 if space.align == "rigid" else 0)
     cap = min(svc.settings.max_upload_bytes, limits.max_frames * per_frame * 8 + 2 * 4096)
-    parts = await receive_parts(request, ("weights", "centroids"), ("weights",), cap)
+    parts = await receive_parts(request, ("weights", "centroids", "rotations", "translations"), ("weights",), cap)
 
     def compute():
         weights = codec.load_npy(parts["weights"], "weights")
         centroids = codec.load_npy(parts["centroids"], "centroids") if "centroids" in parts else None
+        motions = {k: codec.load_npy(parts[k], k) if k in parts else None for k in ("rotations", "translations")}
         if weights.ndim >= 1:
             codec.check_decode_size(space, int(weights.shape[0]), limits, svc.settings.max_decode_bytes)
-        return codec.frames_file_bytes(space, weights, centroids, fmt, fps=fps, scratch=svc.store.tmp)
+        return codec.frames_file_bytes(space, weights, centroids, fmt, fps=fps, scratch=svc.store.tmp, **motions)
 
     try:
         data, comp = await svc.heavy(compute)
