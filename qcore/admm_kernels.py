@@ -66,10 +66,9 @@ def _combine4_form(g, p, a, b, out, diagonal, lp, li, lx):  # pragma: no cover -
 
 #: per group size (3: xyz triplets, 4: quaternions), the fraction of nonzero groups above which
 #: the Gram matrix (two GEMMs) gives <X* X, W W*> faster than the shrink's products over the
-#: nonzero groups.  Measured with n = 8431 and K = 50 (horse-gallop's size), the shrink's extra
-#: time against the Gram matrix's: real 2.5 against 2.6 ms at 50 % nonzero, 3.6 against 2.3 at
-#: 70 %; quaternion 6.4 against 8.7 ms at 60 %, 9.0 against 8.8 at 80 % (the quaternion product
-#: costs 16 multiplications per entry, the real one 3, but the Gram matrix grows as 16 K^2 too).
+#: nonzero groups: the shrink's cost grows with the nonzero groups, the Gram matrix's does not
+#: (a quaternion product costs 16 multiplications per entry, a real one 3, but the quaternion
+#: Gram matrix grows as 16 K^2 too, so the crossover is later for quaternions) (figures: benchmarks/README.md, "Why the kernels are shaped so").
 MAX_SPARSE_FRACTION = {3: 0.6, 4: 0.75}
 
 _CHUNKS = 64  # row ranges of the shrink, shared out among the threads (each has its own scratch)

@@ -8,14 +8,13 @@ The factorization is SciPy's SuperLU in its symmetric mode: a minimum-degree ord
 ``A + Aᵀ`` applied to rows and columns alike and no pivoting off the diagonal, so that
 ``P A Pᵀ = L U`` with ``U = D Lᵀ``; for a positive-definite matrix every pivot is positive, which
 is checked.  The solves run through :func:`~qcore.sparse_kernels.lu_solve`, which goes
-through the right-hand sides in cache-sized blocks of columns in parallel threads (3.7-3.9
-times faster than CHOLMOD's solve for 150-200 columns on horse-gallop).
+through the right-hand sides in cache-sized blocks of columns in parallel threads.
 
 A matrix with the sparsity pattern of one already factorized (the sparse methods' Laplacian
 system ``λ1 L + ρ I`` and the heat step ``M + t L`` of the support maps, both on the cotangent
 Laplacian's pattern) can reuse that factor's ordering and fill pattern (``pattern_of``): then
 only the numbers are computed, by an up-looking LDLᵀ on the known pattern (:func:`_ldl_on_pattern`),
-which on horse-gallop took 6 ms against SuperLU's 17 ms (and needs none of its conversions).
+which skips the symbolic analysis and needs none of SuperLU's conversions.
 """
 
 from __future__ import annotations
@@ -143,9 +142,8 @@ class SparseCholesky:
 
     The factorization is always computed in double precision.  ``dtype`` is the precision of
     the solves' substitution: with ``np.float32`` the factor is rounded to single precision and
-    the substitution runs in it, which halves its memory traffic (2.5 times faster for 150
-    columns on horse-gallop) at a relative error of about ``cond(A)`` times 6e-8 in the worst
-    case (7e-7 measured on horse-gallop's Laplacian system, cond 456).  An ADMM step's dual
+    the substitution runs in it, which halves its memory traffic, at a relative error of about
+    ``cond(A)`` times 6e-8 in the worst case (tests/test_cholesky.py bounds it).  An ADMM step's dual
     variable is kept in the same precision; right-hand sides and results stay double.
     """
 

@@ -4,7 +4,7 @@
 fit, so it is factorized once and every step is one multi-right-hand-side solve: 3K columns for
 SPLOCS (x, y, z of each component), 4K for QSPLOCS (the four real parts; L is real, so no
 quaternion arithmetic is needed).  The factorization reuses the ordering and fill of the heat
-method's factor, which has the same pattern (9 instead of 22 ms on horse-gallop).  The
+method's factor, which has the same pattern, so only the numbers are computed.  The
 quadratic form of ``λ1 L`` gives the Laplacian energy, on its own or in the pass that makes the
 next U-step's argument from the same iterate.
 

@@ -7,9 +7,8 @@ for a three-quarter view), projected orthographically and drawn as Gouraud-shade
 mesh (closed but for small holes) drops its back faces (half the triangles, and no painter's-order
 artefacts); any other mesh draws every face, lit from both sides.  Lighting is Lambert with one light from the upper left
 front plus an ambient term; colours per vertex come from a colour map (a heat map) or are a plain
-grey.  A 16k-triangle mesh draws in about 20-25 ms on a panel of a few hundred pixels; meshes of
-more than :data:`MAX_FACES` faces are simplified first (vertex clustering), so a picture's cost is
-bounded whatever the input's size.
+grey.  Meshes of more than :data:`MAX_FACES` faces are simplified first (vertex clustering), so a
+picture's cost is bounded whatever the input's size.
 """
 
 from __future__ import annotations

@@ -2,14 +2,13 @@
 
 The sparse fits run BLAS single-threaded: OpenBLAS's own worker threads spin between calls and
 take the cores from the compiled kernels of :mod:`~qcore.sparse_kernels` and
-:mod:`~qcore.admm_kernels` (two BLAS threads made SPLOCS on horse-gallop 1.9x slower).  The
+:mod:`~qcore.admm_kernels`.  The
 large products -- the U-step ``T S`` (n x K by K x K) of every iteration, and the Gram matrices
 ``U^T U``, ``U^T Y`` and the product ``Y W^T`` of every weight update -- are split here instead:
 one half of the rows per thread, each a single-threaded GEMM.  The halves run on numba's own
 worker threads, the ones that run the compiled kernels: with a Python helper thread instead,
 the operating system often put both halves on one core right after a compiled kernel had used
-both, and the product took as long as one thread's (9 ms instead of 6 for the U-step of QSPLOCS
-on horse-gallop).
+both, and the product took as long as one thread's (figures: benchmarks/README.md, "Why the kernels are shaped so").
 """
 
 from __future__ import annotations

@@ -6,11 +6,9 @@ recorded objective needs the Laplacian energy (5.12)/(5.20) of the iterate.  Wit
 the work is bound by memory traffic, not by flops, so the solve goes through the columns in
 blocks of up to a hundred, one block per thread: the block of unknowns, ``n x width`` numbers,
 stays in cache while the whole factor streams past it, and the running sum of a row stays in
-vector registers (see :func:`_make_lu_solve`).  On horse-gallop (n = 8431, 150 and 200 columns)
-this measured 3.7-3.9 times faster than CHOLMOD's solve (through cholespy) and 7-9 times faster
-than SuperLU's, with single-threaded BLAS as in a fit (``benchmarks/bench_splocs.py --solver``).
-The substitution runs in the factor's precision: in single precision (the Laplacian step's) it
-moves half the bytes and measured 2.5 times faster than in double for 150 columns.
+vector registers (see :func:`_make_lu_solve`); ``benchmarks/bench_splocs.py --solver`` compares
+it with CHOLMOD's and SuperLU's solves.  The substitution runs in the factor's precision: in
+single precision (the Laplacian step's) it moves half the bytes.
 
 The kernels are compiled on first use and cached on disk (``NUMBA_CACHE_DIR`` to move the cache).
 
@@ -38,9 +36,8 @@ FLOATS = (np.float64, np.float32)
 #: the parallel kernels (here and in admm_kernels) run on the threading layer numba finds:
 #: OpenMP where libgomp is installed (as on these machines), else its own workqueue layer, which
 #: must not be entered by two Python threads at once (the service's worker thread and a
-#: caller's), so they take turns.  (On horse-gallop, OpenMP fitted SPLOCS in 1.31 s against
-#: 1.63 s with the workqueue layer; making OpenMP's idle threads sleep or spin longer changed
-#: nothing measurable.)
+#: caller's), so they take turns.  OpenMP is the faster of the two (the Dockerfile installs
+#: libgomp for it).
 KERNEL_LOCK = threading.Lock()
 
 #: the widest block of columns: wider blocks mean fewer passes over the factor, and n x 104
@@ -52,19 +49,19 @@ MAX_BLOCK_COLUMNS = 104
 LANES = 8
 
 
-#: compiled block widths from 17 to 47 columns run 2-3 times slower per column than 16 or 48 and
-#: more (LLVM splits the short running sum into scalars), so such blocks are widened to this
+#: compiled block widths from 17 to 47 columns are slower per column than 16 or 48 and more
+#: (LLVM splits the short running sum into scalars), so such blocks are widened to this
 NARROWEST_WIDE_BLOCK = 48
 
 
 def block_width(k: int, threads: int) -> int:
     """Columns per block for ``k > 1`` right-hand sides, a multiple of :data:`LANES`: as few blocks as
     :data:`MAX_BLOCK_COLUMNS` allows, in a multiple of the thread count so that no thread waits on
-    another's extra block (150 columns as 2 blocks of 75 measured 20-35 % faster than 5 of 32 on
-    horse-gallop; the block is padded to 80).  A width between 16 and 48 becomes 48: 50 columns
-    (the support maps' geodesics) then take 2.3 ms as 48 + 2 instead of 3.8 ms as 2 x 25.  A
-    single column is a block of its own width, 1: 0.35 ms instead of 0.85 ms padded to 8 (the
-    greedy initialization's geodesics, one centre at a time)."""
+    another's extra block.  A width between 16 and 48 becomes 48, so that 50 columns (the support
+    maps' geodesics) are one wide block and a narrow one rather than two narrow ones: each pass
+    streams the whole factor, whatever the block's width.  A single column (the greedy
+    initialization's geodesics, one centre at a time) is a block of its own width, 1, not padded
+    to :data:`LANES` (figures: benchmarks/README.md, "Why the kernels are shaped so")."""
     if k == 1:
         return 1
     blocks = threads * -(-k // (threads * MAX_BLOCK_COLUMNS))
@@ -225,8 +222,8 @@ def _make_lu_solve(width: int):
        dual`` for an ADMM step, which also keeps R in ``dual``; the columns past k are zero;
     2. ``substitute``: ``y <- U^-1 L^-1 y`` in place, forward then back substitution row by row.
        The running sum of a row, ``width`` numbers of the scratch's dtype on the stack, stays in
-       vector registers for the whole row of the factor (1.3-1.6 times faster on horse-gallop
-       than a run-time width in memory), and no loop has a run-time length;
+       vector registers for the whole row of the factor (a compile-time width, where a run-time
+       one would keep it in memory), and no loop has a run-time length;
     3. ``scatter``: ``out[order] = x`` with ``x = scale y``; for an ADMM step ``dual <- R - x``
        (the dual update) and ``out[order] = x - dual``.
 
@@ -234,16 +231,12 @@ def _make_lu_solve(width: int):
     order, the blocks' layout and the factor's precision, so that it is only ever read and
     written in order of memory, and in single precision moves half the bytes (inside a fit it
     has left the cache by the next step).
-    Gathering and scattering apart from the substitution measured 25 % faster than doing them
-    on the fly.  The blocks are independent, so the phases need no barrier between them: one
-    parallel region instead of three made the step 15-25 % faster with warm caches (150 and 200
-    columns; a single column 0.52 -> 0.33 ms), 5-9 % slower with the caches flushed before each
-    step, and the Laplacian fits on horse-gallop 2 % faster (best of 8 fits each, old and new
-    code in turns in fresh processes), and it is one kernel instead of three.  The scatter
-    asks the cache for the rows of ``out`` it will write :data:`PREFETCH_ROWS` rows ahead: they
-    come in the factor's order, scattered over ``out`` (150 columns: 0.9 instead of 1.3 ms).
-    (The same requests for the rows the gather reads, or for the rows of unknowns a
-    substitution reads a few terms ahead, measured no faster.)  Unsigned flat indices spare the
+    Gathering and scattering are passes of their own, apart from the substitution, so that the
+    substitution reads only contiguous memory.  The blocks are independent, so the phases need
+    no barrier between them and run as one parallel region, one kernel instead of three.  The
+    scatter asks the cache for the rows of ``out`` it will write :data:`PREFETCH_ROWS` rows
+    ahead: they come in the factor's order, scattered over ``out``, which the hardware
+    prefetcher cannot foresee (figures: benchmarks/README.md, "Why the kernels are shaped so").  Unsigned flat indices spare the
     copies numba's checks for negative indices.
 
     The phases are module-level functions that take ``width`` from the kernel's closure, where

@@ -49,18 +49,15 @@ INITS = ("greedy", "random")
 
 #: The precision of the ADMM U-step (5.10)/(5.16)/(5.22): its argument ``T = G + D - V_D (+ ...)``,
 #: the K x K matrix S it is multiplied by, and its result U; float64 gives a double U-step.
-#: The GEMM ``T S`` is the largest product of an iteration, and in single precision it takes half
-#: the time and memory traffic (horse-gallop, K = 50: 5.1 against 9.8 ms for QSPLOCS's (8431, 200)
-#: by (200, 200), 1.2 against 2.8 ms for SPLOCS's (25293, 50) by (50, 50)).  The shrink's result
+#: The GEMM ``T S`` is the largest product of an iteration, and in single precision it moves half
+#: the bytes and runs twice the lanes.  The shrink's result
 #: and dual variable and the recorded objective stay double: U only enters the proximal and
 #: Laplacian steps, each of which adds it to its dual variable, so each iteration rounds it once,
-#: far below what 10-20 ADMM iterations leave of their own error.  On horse-gallop
-#: (``benchmarks/bench_splocs.py --precision``) the six final objectives move by at most 2e-6
-#: relative, E_RMS by less than 1e-6.  Some builds break a near tie instead: in one, splocs moved
-#: by 8e-5 (E_RMS 1e-5), as one component's support-map centre, the argmax of its norms (5.5),
-#: landed for one outer iteration on the neighbouring vertex, whose norm was within 2e-6 of the
-#: largest: a tie that any rounding, a double one included, can break either way (another broke
-#: such a tie in qsplocs_combined: 7e-4, E_RMS 9e-4).
+#: far below what 10-20 ADMM iterations leave of their own error
+#: (``benchmarks/bench_splocs.py --precision`` compares the final objectives with a double
+#: U-step).  A near tie between two vertices' norms in a support-map centre (the argmax of (5.5))
+#: can be broken either way by any rounding, a double one included, and then moves a fit's
+#: result by more than the rounding itself.
 U_STEP_DTYPE = np.float32
 
 
@@ -417,8 +414,7 @@ class _SparseComponents(RigidAlignment):
         but the run's last, which its record needs, comes from the pass that makes the next
         U-step's argument from it (:meth:`~qcore.laplacian_solver.LaplacianSolver.combine_and_energy`),
         so an iteration is recorded when the next one starts, and the last after the loop, with
-        an energy pass of its own (on its own, the energy reads E through memory once more:
-        1.4-1.9 ms a record on horse-gallop, against 0.5-0.7 ms in the pass).
+        an energy pass of its own (on its own, the energy would read E through memory once more).
         The U-step's side -- G, T, S, U and, with the Laplacian, D - V_D -- is in the precision
         of :data:`U_STEP_DTYPE` (single); the shrink's result (D, or E) and its dual variable are
         double (the Laplacian step keeps its V_D in single precision,

@@ -1,10 +1,10 @@
 """How many threads one fit uses: the one setting of the process (``QSHAPE_FIT_THREADS``).
 
 A worker shares its machine with other workers and the API, so a fit must not assume the cores
-are free.  OpenBLAS's worker threads spin-wait between calls: on a loaded 2-core machine a
-two-thread PCA or QPCA fit ran 5-20 times slower from run to run with CPU time equal to wall time,
-while single-threaded fits stayed steady and were faster under load (``benchmarks/bench_threads.py``
-prints the comparison).  Every fit therefore runs inside :func:`fit_threads`:
+are free.  OpenBLAS's worker threads spin-wait between calls, so when other processes use the
+cores a multi-threaded fit's time swings widely from run to run, with CPU time equal to wall
+time, while a single-threaded fit stays steady (benchmarks/README.md, "Answers in seconds").
+Every fit therefore runs inside :func:`fit_threads`:
 
 * BLAS (threadpoolctl) uses :func:`thread_count` threads for pca/qpca, and one thread for the
   sparse methods, whose large products are split over the compiled kernels' threads instead
@@ -24,7 +24,8 @@ import threading
 __all__ = ["ENV_VAR", "DEFAULT_THREADS", "thread_count", "fit_threads"]
 
 ENV_VAR = "QSHAPE_FIT_THREADS"
-#: one thread: the count that is steady under load, and (measured) no slower when idle for the dense fits
+#: one thread: the count that is steady when other processes share the cores (BLAS threads spin
+#: rather than wait); a host that runs one fit and nothing else may raise it
 DEFAULT_THREADS = 1
 
 _local = threading.local()
