@@ -92,7 +92,7 @@ def _start(svc: Services) -> None:
         svc.embedded_worker = EmbeddedWorker(svc.celery, svc.settings.queue)
         svc.embedded_worker.start()
     log_event(log, "api_started", mode="embedded" if svc.settings.embedded else "distributed",
-              database=redact_url(svc.settings.resolved_database_url), store=str(svc.store.root))
+              database=redact_url(svc.settings.resolved_database_url), store=svc.store.describe())
 
 
 def _stop(svc: Services) -> None:

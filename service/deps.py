@@ -21,7 +21,7 @@ from .db import Database
 from .errors import ApiError
 from .metrics import Metrics
 from .settings import Settings
-from .store import Store
+from .store import BaseStore as Store
 
 __all__ = ["Services", "services", "principal", "LRUCache", "SESSION_COOKIE", "request_authorization"]
 

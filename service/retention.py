@@ -5,6 +5,10 @@ A dataset or a job may carry an expiry (``expires_in`` seconds when it is made, 
 a finished job with its artifacts, callback and idempotency records; a dataset with its file once
 no queued or running job needs it (a job that is still active keeps what it reads until it ends).
 The routes' DELETE uses the same two functions, so a deletion is the same whoever makes it.
+
+:func:`sweep_unpublished` deletes what an object store holds that no record points at once it is
+older than a grace period: the attempts of a worker killed while uploading them, a dataset whose
+record was never written (the local store has no such pass; it cleans its ``tmp/`` at start-up).
 """
 
 from __future__ import annotations
@@ -18,9 +22,9 @@ from sqlalchemy import delete, select
 from .db import (
     ACTIVE_STATES, Callback, CallbackAttempt, Database, Dataset, Expiry, IdempotencyKey, Job, utcnow,
 )
-from .store import Store
+from .store import BaseStore as Store
 
-__all__ = ["delete_job", "delete_dataset", "set_expiry", "expiry_of", "sweep", "MAX_EXPIRY_SECONDS"]
+__all__ = ["delete_job", "delete_dataset", "set_expiry", "expiry_of", "sweep", "sweep_unpublished", "MAX_EXPIRY_SECONDS"]
 
 log = logging.getLogger("qshape.retention")
 
@@ -91,4 +95,34 @@ def sweep(db: Database, store: Store, limit: int = 100) -> list[tuple[str, str]]
             delete_dataset(db, store, object_id)
         log.info("expired_deleted", extra={"fields": {"kind": kind, "id": object_id}})
         done.append((kind, object_id))
+    return done
+
+
+def sweep_unpublished(db: Database, store: Store, grace: float) -> list[str]:
+    """Delete the store's groups of objects (:meth:`service.store.BaseStore.stored_groups`) that no
+    record points at and that nothing wrote for ``grace`` seconds: a job attempt other than the one
+    its record points at (never the attempt of a job still queued or running, which may be
+    uploading), a dataset without a record, a leftover probe.  The relative names deleted."""
+    import time
+
+    limit = time.time() - grace
+    done = []
+    for kind, object_id, relative, mtime in store.stored_groups():
+        if mtime > limit:
+            continue
+        if kind == "job":
+            with db.session() as s:
+                job = s.get(Job, object_id)
+            if job is not None and (job.artifacts_path == relative
+                                    or (job.state in ACTIVE_STATES and relative.endswith(f"/a{job.attempt}"))):
+                continue
+        elif kind == "dataset":
+            with db.session() as s:
+                if s.get(Dataset, object_id) is not None:
+                    continue
+        elif kind != "tmp":
+            continue
+        store.discard_group(relative)
+        log.info("unpublished_deleted", extra={"fields": {"kind": kind, "path": relative}})
+        done.append(relative)
     return done

@@ -13,7 +13,10 @@ Modes follow from two variables:
 
 Records live in ``QSHAPE_DATABASE_URL`` (default SQLite in ``DATA_DIR/qshape.db``), artifacts
 and datasets in ``QSHAPE_STORE_DIR`` (default ``DATA_DIR/store``), a folder every API and worker
-process must share.
+process must share -- or, with ``QSHAPE_STORE_URL=s3://bucket/prefix``, in an S3-compatible object
+store (``QSHAPE_S3_ENDPOINT_URL`` for MinIO and the like; credentials and region from boto3's own
+chain: ``AWS_ACCESS_KEY_ID``, ``AWS_SECRET_ACCESS_KEY``, ``AWS_DEFAULT_REGION``, profiles, instance
+roles), and each process keeps only a local scratch folder (``QSHAPE_SCRATCH_DIR``).
 """
 
 from __future__ import annotations
@@ -68,6 +71,18 @@ class Settings(BaseModel):
     database_url: Optional[str] = Field(None, description="SQLAlchemy URL; default sqlite:///DATA_DIR/qshape.db")
     broker_url: Optional[str] = Field(None, description="Celery broker (redis://...); unset: embedded worker")
     store_dir: Optional[Path] = Field(None, description="artifact and dataset folder; default DATA_DIR/store")
+    store_url: Optional[str] = Field(None, description="s3://bucket/prefix: datasets and artifacts in an S3-compatible "
+                                                 "object store instead of QSHAPE_STORE_DIR")
+    scratch_dir: Optional[Path] = Field(None, description="with QSHAPE_STORE_URL: this process's local scratch "
+                                                          "folder; default DATA_DIR/scratch")
+    s3_endpoint_url: Optional[str] = Field(None, pattern=r"^https?://", description="the object store's endpoint "
+                                                                                    "(MinIO, moto...); unset: AWS")
+    s3_region: Optional[str] = Field(None, max_length=64, description="the bucket's region; unset: boto3's "
+                                                                      "(AWS_DEFAULT_REGION, the profile)")
+    s3_addressing_style: Literal["auto", "path", "virtual"] = Field(
+        "auto", description="bucket in the path or in the host name; auto: path with QSHAPE_S3_ENDPOINT_URL")
+    s3_orphan_seconds: float = Field(3600.0, gt=0, description="objects of the store that no record points at "
+                                                               "(an attempt killed mid-upload) are deleted after this")
     host: str = "127.0.0.1"
     port: int = Field(8000, ge=0, le=65535)
     queue: str = Field("qshape", pattern=r"^[A-Za-z0-9._-]+$", description="Celery queue name")
@@ -135,6 +150,10 @@ class Settings(BaseModel):
         return (self.store_dir or self.data_dir / "store").absolute()
 
     @property
+    def resolved_scratch_dir(self) -> Path:
+        return (self.scratch_dir or self.data_dir / "scratch").absolute()
+
+    @property
     def loopback_only(self) -> bool:
         return is_loopback(self.host)
 
@@ -179,6 +198,17 @@ class Settings(BaseModel):
             value = value.split(",")
         return tuple(host_name(str(v)) for v in value if str(v).strip())
 
+    @field_validator("store_url")
+    @classmethod
+    def _store_url(cls, value):
+        """``s3://bucket`` or ``s3://bucket/prefix`` (a bucket name as S3 allows it)."""
+        import re
+
+        if value is not None and not re.fullmatch(r"s3://[a-z0-9][a-z0-9.-]{1,61}[a-z0-9](/[^\s]*)?", value):
+            raise ValueError(f"expected s3://bucket/prefix (a bucket of 3 to 63 lower-case letters, digits, dots and "
+                             f"hyphens), got {value!r}")
+        return value
+
     @field_validator("read_limits")
     @classmethod
     def _known_read_limits(cls, value: dict) -> dict:
@@ -194,6 +224,12 @@ ENV_VARS: dict[str, str] = {
     "QSHAPE_DATABASE_URL": "database_url",
     "QSHAPE_BROKER_URL": "broker_url",
     "QSHAPE_STORE_DIR": "store_dir",
+    "QSHAPE_STORE_URL": "store_url",
+    "QSHAPE_SCRATCH_DIR": "scratch_dir",
+    "QSHAPE_S3_ENDPOINT_URL": "s3_endpoint_url",
+    "QSHAPE_S3_REGION": "s3_region",
+    "QSHAPE_S3_ADDRESSING_STYLE": "s3_addressing_style",
+    "QSHAPE_S3_ORPHAN_SECONDS": "s3_orphan_seconds",
     "QSHAPE_HOST": "host",
     "QSHAPE_PORT": "port",
     "QSHAPE_QUEUE": "queue",

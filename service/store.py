@@ -9,6 +9,11 @@ Layout under the root (paths kept in the database are relative to it)::
 Nothing is ever visible half-written: a dataset is written under ``tmp/`` and renamed into place;
 a job writes all its artifacts into a folder under ``tmp/`` that is renamed to
 ``jobs/<id>/a<attempt>`` as a whole, and the job record points at it only once it has succeeded.
+
+The same layout and guarantees have a second implementation on an S3-compatible object store
+(:class:`service.store_s3.S3Store`, ``QSHAPE_STORE_URL=s3://bucket/prefix``), so that workers need
+no shared folder.  Everything outside this module and that one goes through the narrow interface
+of :class:`BaseStore`; :func:`open_store` picks the implementation from the settings.
 """
 
 from __future__ import annotations
@@ -19,9 +24,13 @@ import secrets
 import socket
 import shutil
 import time
+from contextlib import contextmanager
+from dataclasses import dataclass
+from datetime import datetime
 from pathlib import Path
+from typing import Iterator, Optional
 
-__all__ = ["Store", "MEDIA_TYPES"]
+__all__ = ["BaseStore", "Store", "LocalStore", "ArtifactInfo", "MEDIA_TYPES", "open_store", "media_type"]
 
 MEDIA_TYPES = {
     ".json": "application/json",
@@ -81,29 +90,46 @@ def _abandoned(name: str) -> bool:
     return False
 
 
-class Store:
-    def __init__(self, root):
-        self.root = Path(root).absolute()
-        self.tmp = self.root / "tmp"
+def media_type(name: str) -> str:
+    return MEDIA_TYPES.get("." + name.rsplit(".", 1)[-1].lower(), "application/octet-stream")
+
+
+@dataclass(frozen=True)
+class ArtifactInfo:
+    """One file of a published attempt.  ``path`` is set when it is a local file (the local store):
+    it is then served as a file; otherwise :meth:`BaseStore.artifact_stream` streams it."""
+
+    name: str
+    size: int
+    etag: Optional[str] = None
+    last_modified: Optional[datetime] = None
+    path: Optional[Path] = None
+
+
+class BaseStore:
+    """The narrow interface every store implements (the routes, the uploads, the worker and the
+    retention sweep use nothing else).  Relative names (``datasets/<id>/sequence.npz``,
+    ``jobs/<id>/a<n>``) are what the database keeps.
+
+    ``tmp`` is a local scratch folder of this process (uploads being received, a dataset being
+    written, a job's staging folder, a downloaded copy); :meth:`temp_path` and :meth:`clean_tmp`
+    manage it the same way for both stores.
+    """
+
+    tmp: Path
+
+    def describe(self) -> str:
+        """Where the store is, for logs."""
+        raise NotImplementedError
 
     def ensure(self) -> None:
-        for sub in ("tmp", "datasets", "jobs"):
-            (self.root / sub).mkdir(parents=True, exist_ok=True)
+        raise NotImplementedError
 
     def check(self) -> None:
-        """Raise OSError unless the store is writable."""
-        self.ensure()
-        probe = self.tmp / f".probe-{secrets.token_hex(4)}"
-        probe.write_bytes(b"ok")
-        probe.unlink()
+        """Raise (OSError or the backend's error) unless the store is writable."""
+        raise NotImplementedError
 
-    def path(self, relative: str) -> Path:
-        p = (self.root / relative).resolve()
-        if self.root.resolve() not in p.parents and p != self.root.resolve():
-            raise ValueError(f"{relative!r} is outside the store")
-        return p
-
-    # ------------------------------------------------------------------ temporary files
+    # scratch ----------------------------------------------------------------------------------
     def temp_path(self, prefix: str, suffix: str = "") -> Path:
         """A fresh name in ``tmp/`` that says which process owns it (:func:`_owner`)."""
         self.tmp.mkdir(parents=True, exist_ok=True)
@@ -127,6 +153,96 @@ class Store:
                 pass
         return count
 
+    # datasets ---------------------------------------------------------------------------------
+    def put_dataset(self, dataset_id: str, sequence) -> str:
+        """Store a validated sequence as ``datasets/<id>/sequence.npz`` (atomically); the relative name."""
+        raise NotImplementedError
+
+    @contextmanager
+    def local_copy(self, relative: str) -> Iterator[Path]:
+        """A local file with the content of a stored file (a dataset's ``sequence.npz``, an artifact),
+        valid inside the ``with``."""
+        raise NotImplementedError
+        yield  # pragma: no cover
+
+    def dataset_faces(self, relative: str):
+        raise NotImplementedError
+
+    def dataset_names(self, relative: str) -> list[str]:
+        raise NotImplementedError
+
+    def delete_dataset(self, dataset_id: str) -> None:
+        raise NotImplementedError
+
+    # job artifacts ----------------------------------------------------------------------------
+    def staging_dir(self, job_id: str, attempt: int) -> Path:
+        """A fresh local folder name for one attempt's artifacts (created by the writer)."""
+        return self.temp_path(f"job-{job_id}-a{attempt}")
+
+    def publish(self, staging: Path, job_id: str, attempt: int) -> str:
+        """Store a complete staging folder as ``jobs/<id>/a<attempt>``; returns the relative name.
+        Nothing points at it until the job record does."""
+        raise NotImplementedError
+
+    def discard(self, path) -> None:
+        """Remove a staging folder (an absolute local path) or a published attempt (relative)."""
+        raise NotImplementedError
+
+    def delete_job(self, job_id: str) -> None:
+        raise NotImplementedError
+
+    def artifact_names(self, relative: str) -> list[str]:
+        raise NotImplementedError
+
+    def artifact_info(self, relative: str, name: str) -> Optional[ArtifactInfo]:
+        """Size (and where known the ETag, the modification time, the local path) of one artifact."""
+        raise NotImplementedError
+
+    def artifact_stream(self, relative: str, name: str, start: int = 0, end: Optional[int] = None,
+                        chunk: int = 256 * 1024) -> Iterator[bytes]:
+        """The bytes ``start..end`` (inclusive; ``end`` None: to the end) of one artifact, in chunks."""
+        raise NotImplementedError
+
+    # leftovers --------------------------------------------------------------------------------
+    def stored_groups(self) -> Iterator[tuple[str, str, str, float]]:
+        """``(kind, id, relative, newest_mtime)`` of every group of stored objects, for the sweep of
+        leftovers nothing points at (:func:`service.retention.sweep_unpublished`): kind ``job``
+        (relative ``jobs/<id>/a<n>``), ``dataset`` (``datasets/<id>``) or ``tmp``.  The local store
+        yields nothing: its temporary files are cleaned at start-up (:meth:`clean_tmp`)."""
+        return iter(())
+
+    def discard_group(self, relative: str) -> None:
+        """Remove every stored object under ``relative`` (a group of :meth:`stored_groups`)."""
+        raise NotImplementedError
+
+
+class Store(BaseStore):
+    """The local folder (shared by every process in distributed mode)."""
+
+    def __init__(self, root):
+        self.root = Path(root).absolute()
+        self.tmp = self.root / "tmp"
+
+    def describe(self) -> str:
+        return str(self.root)
+
+    def ensure(self) -> None:
+        for sub in ("tmp", "datasets", "jobs"):
+            (self.root / sub).mkdir(parents=True, exist_ok=True)
+
+    def check(self) -> None:
+        """Raise OSError unless the store is writable."""
+        self.ensure()
+        probe = self.tmp / f".probe-{secrets.token_hex(4)}"
+        probe.write_bytes(b"ok")
+        probe.unlink()
+
+    def path(self, relative: str) -> Path:
+        p = (self.root / relative).resolve()
+        if self.root.resolve() not in p.parents and p != self.root.resolve():
+            raise ValueError(f"{relative!r} is outside the store")
+        return p
+
     # ------------------------------------------------------------------ datasets
     def put_dataset(self, dataset_id: str, sequence) -> str:
         """Write a validated sequence as ``datasets/<id>/sequence.npz``; returns the relative path."""
@@ -146,6 +262,10 @@ class Store:
             raise
         return f"datasets/{dataset_id}/sequence.npz"
 
+    @contextmanager
+    def local_copy(self, relative: str) -> Iterator[Path]:
+        yield self.path(relative)
+
     def dataset_faces(self, relative: str):
         """The faces (m, 3) of a stored dataset, read alone from its ``sequence.npz``."""
         import numpy as np
@@ -164,10 +284,6 @@ class Store:
         _remove(self.root / "datasets" / dataset_id)
 
     # ------------------------------------------------------------------ job artifacts
-    def staging_dir(self, job_id: str, attempt: int) -> Path:
-        """A fresh folder name under ``tmp/`` for one attempt's artifacts (created by the writer)."""
-        return self.temp_path(f"job-{job_id}-a{attempt}")
-
     def publish(self, staging: Path, job_id: str, attempt: int) -> str:
         """Rename a complete staging folder to ``jobs/<id>/a<attempt>``; returns the relative path."""
         parent = self.root / "jobs" / job_id
@@ -198,6 +314,55 @@ class Store:
         if name not in self.artifact_names(relative):
             return None
         return self.root / relative / name
+
+    def artifact_info(self, relative: str, name: str) -> Optional[ArtifactInfo]:
+        path = self.artifact_file(relative, name)
+        if path is None:
+            return None
+        try:
+            st = path.stat()
+        except FileNotFoundError:
+            return None
+        return ArtifactInfo(name=name, size=st.st_size, path=path)
+
+    def artifact_stream(self, relative: str, name: str, start: int = 0, end: Optional[int] = None,
+                        chunk: int = 256 * 1024) -> Iterator[bytes]:
+        path = self.artifact_file(relative, name)
+        if path is None:
+            raise FileNotFoundError(f"{relative}/{name}")
+        fh = open(path, "rb")
+
+        def chunks():
+            with fh:
+                fh.seek(start)
+                left = None if end is None else end - start + 1
+                while left is None or left > 0:
+                    data = fh.read(chunk if left is None else min(chunk, left))
+                    if not data:
+                        return
+                    if left is not None:
+                        left -= len(data)
+                    yield data
+
+        return chunks()
+
+    def discard_group(self, relative: str) -> None:
+        _remove(self.path(relative))
+
+
+#: the local store under its interface's name
+LocalStore = Store
+
+
+def open_store(settings) -> BaseStore:
+    """The store the settings name: ``QSHAPE_STORE_URL=s3://...`` an object store (with a local
+    scratch folder), otherwise the local folder ``QSHAPE_STORE_DIR``."""
+    if settings.store_url:
+        from .store_s3 import S3Store
+
+        return S3Store(settings.store_url, scratch=settings.resolved_scratch_dir, endpoint_url=settings.s3_endpoint_url,
+                       region=settings.s3_region, addressing_style=settings.s3_addressing_style)
+    return Store(settings.resolved_store_dir)
 
 
 def _remove(path: Path) -> None:

@@ -29,7 +29,7 @@ from qcore.io import LimitExceeded, MeshSequenceError, load_sequence
 
 from .errors import ApiError, field
 from .guard import BodyPace
-from .store import Store
+from .store import BaseStore as Store
 
 __all__ = ["Upload", "receive_upload", "read_sequence", "receive_parts", "UPLOAD_OPENAPI", "multipart_openapi"]
 

@@ -6,8 +6,9 @@ delivery that finds no job to claim drops its message; an attempt that learns it
 taken over or is being shut down stops at its next progress call; the final state is a
 compare-and-set on the attempt, so a job ends exactly once.
 
-``decompose`` (the same function ``qshape decompose`` runs) writes into a staging folder that is
-renamed into place only when complete, and the job record points at it only when it succeeded.
+``decompose`` (the same function ``qshape decompose`` runs) writes into a local staging folder
+that is published as a whole (renamed into place, or uploaded to the object store under the
+attempt's own prefix) only when complete, and the job record points at it only when it succeeded.
 """
 
 from __future__ import annotations
@@ -26,7 +27,7 @@ from service.callbacks import Deliverer
 from service.db import Database, Dataset
 from service.logs import bind, log_event
 from service.settings import Settings
-from service.store import Store
+from service.store import open_store
 
 from .pipeline import DecompositionSpec, dataset_name, decompose
 
@@ -134,7 +135,8 @@ class Runtime:
         self.settings = settings
         self.celery = celery_app
         self.db = Database(settings.resolved_database_url)
-        self.store = Store(settings.resolved_store_dir)
+        self.store = open_store(settings)
+        self._orphans_swept = float("-inf")  # monotonic time of the last sweep_unpublished
         self.shutdown = threading.Event()  # set by the embedded worker before it stops
         self.callbacks = Deliverer(self.db, settings, self._job_json)
 
@@ -193,6 +195,13 @@ class Runtime:
             retention.sweep(self.db, self.store)  # what expired: records and files together
         except Exception:
             log.warning("retention sweep failed", exc_info=True)
+        grace = s.s3_orphan_seconds
+        if s.store_url and time.monotonic() - self._orphans_swept >= min(300.0, grace):
+            self._orphans_swept = time.monotonic()  # a listing of the whole store: not every pass
+            try:
+                retention.sweep_unpublished(self.db, self.store, grace)
+            except Exception:
+                log.warning("sweep of unpublished objects failed", exc_info=True)
         self.callbacks.kick()  # POST the callbacks of jobs that ended (a thread of its own)
 
     # ------------------------------------------------------------------ the task body
@@ -271,4 +280,5 @@ class Runtime:
             filename = None if dataset is None else dataset.filename
         if path is None:
             raise ValueError(f"dataset {claim.dataset_id} was deleted before the job ran")
-        return load_sequence(self.store.path(path), self.settings.limits()), filename
+        with self.store.local_copy(path) as local:
+            return load_sequence(local, self.settings.limits()), filename

@@ -177,7 +177,8 @@ async def dataset_frames(dataset_id: DatasetId, who: Principal = Depends(princip
         raise _not_found(dataset_id)
 
     def raw() -> bytes:
-        sequence = load_sequence(svc.store.path(d.path), svc.settings.limits())
+        with svc.store.local_copy(d.path) as local:
+            sequence = load_sequence(local, svc.settings.limits())
         return (np.ascontiguousarray(sequence.vertices, dtype="<f4").tobytes()
                 + np.ascontiguousarray(sequence.faces, dtype="<u4").tobytes())
 

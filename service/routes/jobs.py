@@ -9,7 +9,7 @@ from typing import Annotated, Literal, Optional
 
 from fastapi import APIRouter, Body, Depends, Header, Query, Request, Response
 from fastapi import Path as FastAPIPath
-from fastapi.responses import FileResponse
+from fastapi.responses import FileResponse, PlainTextResponse, StreamingResponse
 from sqlalchemy import select
 from sqlalchemy.exc import IntegrityError
 from starlette.concurrency import run_in_threadpool
@@ -30,7 +30,7 @@ from ..schemas import (
     Progress, Timings,
 )
 from ..codec import CodecError
-from ..store import MEDIA_TYPES
+from ..store import ArtifactInfo, media_type as _media_type
 from ..uploads import UPLOAD_OPENAPI, multipart_openapi, read_sequence, receive_parts, receive_upload
 from .common import JobId, Limit, Offset, aware, errors, page
 from .datasets import get_dataset
@@ -308,14 +308,12 @@ def list_artifacts(job_id: JobId, who: Principal = Depends(principal), svc: Serv
     job = _succeeded(svc, who, job_id)
     items = []
     for name in svc.store.artifact_names(job.artifacts_path):
-        path = svc.store.artifact_file(job.artifacts_path, name)
-        items.append(ArtifactOut(name=name, size_bytes=path.stat().st_size, media_type=_media_type(name),
+        info = svc.store.artifact_info(job.artifacts_path, name)
+        if info is None:
+            continue
+        items.append(ArtifactOut(name=name, size_bytes=info.size, media_type=_media_type(name),
                                  url=f"/v1/jobs/{job_id}/artifacts/{name}"))
     return ArtifactList(items=items)
-
-
-def _media_type(name: str) -> str:
-    return MEDIA_TYPES.get("." + name.rsplit(".", 1)[-1].lower(), "application/octet-stream")
 
 
 #: media types a browser shows in place: served inline, everything else as an attachment
@@ -326,19 +324,83 @@ INLINE_MEDIA_TYPES = frozenset({"image/png"})
     "application/json": {}, "application/octet-stream": {}, "model/gltf-binary": {}, "image/png": {}},
     "description": "the artifact"}},
     response_class=FileResponse, summary="Download an artifact")
-def download_artifact(job_id: JobId, name: Annotated[str, FastAPIPath(pattern=r"^[A-Za-z0-9._-]{1,100}$")], who: Principal = Depends(principal), svc: Services = Depends(services)):
+def download_artifact(job_id: JobId, name: Annotated[str, FastAPIPath(pattern=r"^[A-Za-z0-9._-]{1,100}$")], request: Request,
+                      who: Principal = Depends(principal), svc: Services = Depends(services)):
     """``result.json``, ``weights.npy``, ``basis.glb`` (when written): the files ``qshape decompose`` writes.
 
     The figures (``*.png``) are served as ``image/png`` with ``Content-Disposition: inline`` (a
-    browser shows them); every other file is an attachment."""
+    browser shows them); every other file is an attachment.  ``Range: bytes=...`` answers 206 with
+    ``Content-Range`` (416 when no byte of it exists), whichever store keeps the file."""
     job = _succeeded(svc, who, job_id)
-    path = svc.store.artifact_file(job.artifacts_path, name)
-    if path is None:
+    info = svc.store.artifact_info(job.artifacts_path, name)
+    if info is None:
         available = ", ".join(svc.store.artifact_names(job.artifacts_path))
         raise ApiError(404, f"job {job_id} has no artifact {name!r}; available: {available}")
     media_type = _media_type(name)
     disposition = "inline" if media_type in INLINE_MEDIA_TYPES else "attachment"
-    return FileResponse(path, media_type=media_type, filename=name, content_disposition_type=disposition)
+    if info.path is not None:  # a local file
+        return FileResponse(info.path, media_type=media_type, filename=name, content_disposition_type=disposition)
+    return _streamed(svc, job, info, request, media_type, disposition)
+
+
+def _byte_range(header: str, size: int) -> Optional[tuple[int, int]]:
+    """The one range ``(start, end)`` (inclusive) of a ``Range`` header, as Starlette's FileResponse
+    reads it for local files; None to answer the whole file (several ranges: a server may ignore
+    Range).  Raises ``ValueError`` (400) when malformed, ``IndexError`` (416) when unsatisfiable."""
+    units, sep, spec = header.partition("=")
+    if not sep or units.strip().lower() != "bytes":
+        raise ValueError("Malformed range header." if not sep else "Only support bytes range")
+    ranges = []
+    for part in spec.split(","):
+        first, dash, last = part.strip().partition("-")
+        if not dash or not (first.strip() or last.strip()):
+            continue
+        try:
+            first, last = first.strip(), last.strip()
+            start = int(first) if first else max(size - int(last), 0)
+            end = min(int(last), size - 1) if first and last else size - 1
+        except ValueError:
+            continue
+        ranges.append((start, end))
+    if not ranges:
+        raise ValueError("Range header: range must be requested")
+    if any(not 0 <= start < size for start, _ in ranges):
+        raise IndexError(size)
+    if any(start > end for start, end in ranges):
+        raise ValueError("Range header: start must be less than end")
+    return ranges[0] if len(ranges) == 1 else None
+
+
+def _streamed(svc: Services, job: Job, info: ArtifactInfo, request: Request, media_type: str, disposition: str):
+    """An artifact of the object store, streamed from one (ranged) GET, never held whole in memory."""
+    from email.utils import formatdate
+
+    headers = {"Accept-Ranges": "bytes", "Content-Disposition": f'{disposition}; filename="{info.name}"'}
+    if info.etag:
+        headers["ETag"] = info.etag
+    if info.last_modified is not None:
+        headers["Last-Modified"] = formatdate(info.last_modified.timestamp(), usegmt=True)
+    wanted = request.headers.get("range")
+    if_range = request.headers.get("if-range")
+    if wanted is not None and if_range is not None and if_range not in (headers.get("ETag"), headers.get("Last-Modified")):
+        wanted = None  # the client's copy is of another version: the whole file
+    span = None
+    if wanted is not None:
+        try:
+            span = _byte_range(wanted, info.size)
+        except ValueError as exc:
+            return PlainTextResponse(str(exc), status_code=400)
+        except IndexError:
+            return PlainTextResponse("", status_code=416, headers={"Content-Range": f"bytes */{info.size}"})
+    start, end = span if span is not None else (0, info.size - 1)
+    try:
+        chunks = svc.store.artifact_stream(job.artifacts_path, info.name, start, end if span is not None else None)
+    except FileNotFoundError:
+        raise ApiError(404, f"job {job.id} has no artifact {info.name!r}") from None
+    headers["Content-Length"] = str(max(end - start + 1, 0))
+    if span is not None:
+        headers["Content-Range"] = f"bytes {start}-{end}/{info.size}"
+    return StreamingResponse(chunks, status_code=206 if span is not None else 200, media_type=media_type, headers=headers)
 
 
 # ------------------------------------------------------------------------------------------------
@@ -348,11 +410,14 @@ def download_artifact(job_id: JobId, name: Annotated[str, FastAPIPath(pattern=r"
 
 def _space(svc: Services, job: Job) -> ShapeSpace:
     """The job's ``model.npz``, loaded once and kept in the services' LRU cache."""
-    path = svc.store.path(job.artifacts_path) / "model.npz"  # every succeeded job has one (worker.pipeline)
+    if svc.store.artifact_info(job.artifacts_path, "model.npz") is None:
+        raise ApiError(409, f"job {job.id} has no model.npz (it ran before jobs stored their shape space); "
+                            f"run the job again to encode or decode with it")
 
     def load():
         try:
-            return ShapeSpace.load(path)
+            with svc.store.local_copy(f"{job.artifacts_path}/model.npz") as path:
+                return ShapeSpace.load(path)
         except (ValueError, OSError) as exc:
             with bind(job_id=job.id):
                 log.error("model.npz of job %s cannot be read", job.id, exc_info=True)
