@@ -1,4 +1,4 @@
-"""Helpers shared by the service tests (test_api, test_integration, test_embedded)."""
+"""Helpers shared by the service tests (tests/api, test_integration, test_embedded)."""
 
 from __future__ import annotations
 
