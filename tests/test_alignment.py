@@ -237,6 +237,47 @@ def test_model_npz_and_gltf_round_trip(tmp_path, moving_tube, method):
         assert np.abs(decode_quaternion_frames(q) - exact).max() < 1e-3 * scale  # 16-bit integers
 
 
+@pytest.mark.parametrize("method", ["pca", "qsplocs"])
+def test_gltf_with_motions_validates_and_replays_in_three(tmp_path, moving_tube, method):
+    """The Khronos validator finds nothing wrong with the rotation channel, and three.js's
+    GLTFLoader replays the same world positions as read_basis_frames: the original moving frames."""
+    import shutil
+    import subprocess
+
+    from conftest import REPO, require
+
+    tools = REPO / "tools" / "gltf"
+    require(shutil.which("node") is not None and (tools / "node_modules" / "three").is_dir()
+            and (tools / "node_modules" / "gltf-validator").is_dir(),
+            "Node.js and tools/gltf/node_modules (npm ci --prefix tools/gltf) run the validator and three.js")
+    X, Vm, F, _ = moving_tube
+    sparse = method in SPARSE_METHODS
+    model = make_estimator(method, 4, {"align": "rigid", **(FAST_SPARSE if sparse else {})}).fit(Vm, F)
+    space = ShapeSpace.from_model(method, model, faces=F)
+    c = None if sparse else model.centroids_
+    exact = space.decode(model.weights_, c, space.motions)
+    paths = {}
+    for compact in (None, "quantized"):
+        paths[compact] = tmp_path / f"{method}-{compact or 'plain'}.glb"
+        write_basis_glb(paths[compact], space, model.weights_, c, compact=compact, motions=space.motions)
+    proc = subprocess.run(["node", str(tools / "check.mjs"), "--frames", *map(str, paths.values())],
+                          capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    reports = {item["file"]: item for item in json.loads(proc.stdout)["files"]}
+    for compact, path in paths.items():
+        report = reports[str(path)]
+        v = report["validator"]
+        assert v["errors"] == 0 and v["warnings"] == 0, [m for m in v["messages"] if m["severity"] <= 1]
+        three = report["three"]
+        assert three["ok"], three.get("error")
+        assert any(t.endswith(".quaternion") for t in three["tracks"]), three["tracks"]
+        replayed = np.asarray(three["frames"], dtype=float).reshape(len(three["frames"]), -1, 3)
+        ours = read_basis_frames(path)
+        scale = np.abs(Vm).max()
+        assert np.abs(replayed - ours).max() < 1e-6 * scale
+        assert np.abs(ours - exact).max() < (1e-5 if compact is None else 1e-2) * scale
+
+
 def test_align_none_is_unchanged(moving_tube, tmp_path):
     """align="none" (the default) fits exactly what the estimators fitted before the option: the
     same numbers as an explicit "none", no motions, and model.npz without alignment arrays."""
