@@ -9,6 +9,15 @@
 #
 # The API refuses to listen beyond loopback until a key exists. Set QSHAPE_DB_PASSWORD to
 # something other than the default before exposing the database.
+#
+# Without a shared volume (profile s3): datasets and artifacts in an S3-compatible object store,
+# here a MinIO container; the workers then mount their own scratch volume, not the API's.
+#
+#   docker compose --env-file compose-s3.env --profile s3 up -d --scale worker=4
+#
+# compose-s3.env sets QSHAPE_STORE_URL, QSHAPE_S3_ENDPOINT_URL, the credentials (AWS_ACCESS_KEY_ID,
+# AWS_SECRET_ACCESS_KEY, which MinIO also takes as its root user) and WORKER_DATA_VOLUME; for AWS S3
+# set QSHAPE_STORE_URL and the AWS_* variables alone and leave out the profile.  Needs Compose 2.20+.
 
 x-qshape-env: &qshape-env
   QSHAPE_DATA_DIR: /data
@@ -17,6 +26,12 @@ x-qshape-env: &qshape-env
   QSHAPE_LOG_FORMAT: json
   QSHAPE_LEASE_SECONDS: "30"
   QSHAPE_VISIBILITY_TIMEOUT: "60"
+  # the object store (unset: the artifacts volume); credentials from boto3's AWS_* variables
+  QSHAPE_STORE_URL: ${QSHAPE_STORE_URL:-}
+  QSHAPE_S3_ENDPOINT_URL: ${QSHAPE_S3_ENDPOINT_URL:-}
+  AWS_ACCESS_KEY_ID: ${AWS_ACCESS_KEY_ID:-}
+  AWS_SECRET_ACCESS_KEY: ${AWS_SECRET_ACCESS_KEY:-}
+  AWS_DEFAULT_REGION: ${AWS_DEFAULT_REGION:-us-east-1}
 
 # The threads of one worker's fits (qcore/threads.py reads QSHAPE_FIT_THREADS; the others stop
 # OpenBLAS, MKL, OpenMP and numba from starting one thread per core in every worker process, which
@@ -35,6 +50,9 @@ x-qshape-depends: &qshape-depends
     condition: service_healthy
   postgres:
     condition: service_healthy
+  minio-bucket:  # profile s3 only: the bucket exists before the API and workers start
+    condition: service_completed_successfully
+    required: false
 
 services:
   api:
@@ -62,7 +80,7 @@ services:
     environment:
       <<: [*qshape-env, *thread-env]
     volumes:
-      - artifacts:/data
+      - ${WORKER_DATA_VOLUME:-artifacts}:/data  # compose-s3.env: scratch, no volume shared with the API
       - kernels:/home/qshape/.cache/numba
     depends_on: *qshape-depends
     # healthy while this container's worker answers a remote-control ping over the broker (its
@@ -106,8 +124,41 @@ services:
       retries: 10
     restart: unless-stopped
 
+  # profile s3: an S3-compatible object store for datasets and artifacts, and its bucket
+  minio:
+    image: minio/minio:latest
+    profiles: [s3]
+    command: ["server", "/data", "--console-address", ":9001"]
+    environment:
+      MINIO_ROOT_USER: ${AWS_ACCESS_KEY_ID:-qshape}
+      MINIO_ROOT_PASSWORD: ${AWS_SECRET_ACCESS_KEY:-qshape-secret}
+    volumes:
+      - objects:/data
+    healthcheck:
+      test: ["CMD", "mc", "ready", "local"]
+      interval: 5s
+      timeout: 5s
+      retries: 10
+    restart: unless-stopped
+
+  minio-bucket:
+    image: minio/mc:latest
+    profiles: [s3]
+    depends_on:
+      minio:
+        condition: service_healthy
+    environment:
+      MINIO_ROOT_USER: ${AWS_ACCESS_KEY_ID:-qshape}
+      MINIO_ROOT_PASSWORD: ${AWS_SECRET_ACCESS_KEY:-qshape-secret}
+    # the bucket of QSHAPE_STORE_URL (MinIO drops incomplete multipart uploads after a day itself)
+    entrypoint: ["sh", "-c", "mc alias set store http://minio:9000 \"$$MINIO_ROOT_USER\" \"$$MINIO_ROOT_PASSWORD\" && mc mb --ignore-existing store/qshape"]
+    restart: "no"
+
 volumes:
   artifacts: {}
+  # profile s3: the workers' scratch (staging folders, downloaded datasets), and MinIO's objects
+  scratch: {}
+  objects: {}
   # the compiled kernels: filled from the image's cache, and kept for a host whose CPU the image's
   # build machine did not match (numba keys its cache on the CPU), so they compile once, not per container
   kernels: {}

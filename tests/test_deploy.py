@@ -21,9 +21,12 @@ from service.settings import ENV_VARS, Settings, read_limit_env_vars
 from service_helpers import REPO
 
 COMPOSE = REPO / "docker-compose.yml"
+COMPOSE_S3_ENV = REPO / "compose-s3.env"
 DOCKERFILE = REPO / "Dockerfile"
 #: the thread pools a worker process may start besides qshape's own setting (qcore.threads)
 THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUMBA_NUM_THREADS")
+#: boto3's own variables, which the object store (QSHAPE_STORE_URL) takes its credentials from
+AWS_VARS = ("AWS_ACCESS_KEY_ID", "AWS_SECRET_ACCESS_KEY", "AWS_DEFAULT_REGION")
 
 
 def known_env_vars() -> set:
@@ -31,7 +34,7 @@ def known_env_vars() -> set:
     process settings (fit threads, memory budget) and the thread pools' own variables."""
     from qcore import memory
 
-    return set(ENV_VARS) | set(read_limit_env_vars()) | {FIT_THREADS, memory.ENV_VAR} | set(THREAD_VARS)
+    return set(ENV_VARS) | set(read_limit_env_vars()) | {FIT_THREADS, memory.ENV_VAR} | set(THREAD_VARS) | set(AWS_VARS)
 
 
 def duration(text: str) -> float:
@@ -47,9 +50,10 @@ def worker_services(compose) -> dict:
             if isinstance(svc.get("command"), list) and svc["command"][:2] == ["qshape", "worker"]}
 
 
-def interpolate(value: str) -> str:
-    """Compose's ${VAR:-default} with no variable set."""
-    return re.sub(r"\$\{([A-Z0-9_]+)(?::?-([^}]*))?\}", lambda m: m.group(2) or "", value)
+def interpolate(value: str, variables: dict | None = None) -> str:
+    """Compose's ${VAR:-default} with ``variables`` set (default: none)."""
+    variables = variables or {}
+    return re.sub(r"\$\{([A-Z0-9_]+)(?::?-([^}]*))?\}", lambda m: variables.get(m.group(1)) or m.group(2) or "", value)
 
 
 @pytest.fixture(scope="module")
@@ -57,31 +61,45 @@ def compose():
     return yaml.safe_load(COMPOSE.read_text())
 
 
-def env_of(service: dict) -> dict:
+def env_of(service: dict, variables: dict | None = None) -> dict:
     env = service.get("environment", {})
     if isinstance(env, list):
         env = dict(item.split("=", 1) for item in env)
-    return {k: interpolate(str(v)) for k, v in env.items()}
+    return {k: interpolate(str(v), variables) for k, v in env.items()}
 
 
-def volumes_of(service: dict) -> dict:
+def volumes_of(service: dict, variables: dict | None = None) -> dict:
     """mount path -> volume name."""
     out = {}
     for v in service.get("volumes", []):
-        source, target = (v["source"], v["target"]) if isinstance(v, dict) else v.split(":")[:2]
+        source, target = (v["source"], v["target"]) if isinstance(v, dict) else interpolate(v, variables).split(":")[:2]
         out[target] = source
+    return out
+
+
+def env_file(path) -> dict:
+    """A compose --env-file: VAR=value lines, # comments."""
+    out = {}
+    for line in path.read_text().splitlines():
+        if line.strip() and not line.lstrip().startswith("#"):
+            name, _, value = line.partition("=")
+            out[name.strip()] = value.strip()
     return out
 
 
 def test_compose_services_and_image(compose):
     services = compose["services"]
-    assert set(services) == {"api", "worker", "redis", "postgres"}
+    assert {n for n, s in services.items() if not s.get("profiles")} == {"api", "worker", "redis", "postgres"}
+    assert {n for n, s in services.items() if s.get("profiles")} == {"minio", "minio-bucket"}
     api, worker = services["api"], services["worker"]
     assert api["image"] == worker["image"] and api["build"] == worker["build"] == "."
     assert "container_name" not in worker and "ports" not in worker  # `--scale worker=N` works
     for name in ("api", "worker"):
         deps = services[name]["depends_on"]
-        assert {d: deps[d]["condition"] for d in deps} == {"redis": "service_healthy", "postgres": "service_healthy"}
+        assert {d: deps[d]["condition"] for d in deps if deps[d].get("required", True)} == {
+            "redis": "service_healthy", "postgres": "service_healthy"}
+        # a service of a profile that is not enabled: Compose needs `required: false` to start without it
+        assert all(services[d].get("profiles") for d in deps if deps[d].get("required") is False)
     for name in ("redis", "postgres"):
         assert services[name]["healthcheck"]["test"]
 
@@ -218,3 +236,42 @@ def test_openapi_schema_is_committed_and_current():
     for path in ("/v1/datasets", "/v1/datasets/{dataset_id}", "/v1/jobs", "/v1/jobs/{job_id}", "/v1/jobs/{job_id}/cancel",
                  "/v1/jobs/{job_id}/artifacts/{name}", "/v1/jobs/{job_id}/encode", "/healthz", "/readyz", "/metrics"):
         assert path in doc["paths"], path
+
+
+def test_compose_s3_profile_needs_no_shared_volume(compose, tmp_path):
+    """``docker compose --env-file compose-s3.env --profile s3 up``: the API and the workers keep
+    datasets and artifacts in the profile's MinIO, in the bucket its setup service makes, with
+    MinIO's root credentials; the workers mount a volume of their own, not the API's."""
+    from service.store import open_store
+    from service.store_s3 import S3Store, parse_store_url
+
+    services = compose["services"]
+    variables = env_file(COMPOSE_S3_ENV)
+    assert "s3" in variables["COMPOSE_PROFILES"].split(",")
+    assert "--env-file compose-s3.env --profile s3" in COMPOSE.read_text()
+    minio, setup = services["minio"], services["minio-bucket"]
+    assert minio["profiles"] == setup["profiles"] == ["s3"] and minio["healthcheck"]["test"]
+    assert setup["depends_on"]["minio"]["condition"] == "service_healthy" and setup["restart"] == "no"
+    root = env_of(minio, variables)
+    assert root == env_of(setup, variables)
+    for name in ("api", "worker"):
+        env = env_of(services[name], variables)
+        assert set(env) <= known_env_vars(), set(env) - known_env_vars()
+        settings = Settings.from_env(env)
+        assert settings.store_url and not settings.embedded
+        endpoint = urlsplit(settings.s3_endpoint_url)
+        assert endpoint.hostname == "minio" and str(endpoint.port) in " ".join(minio["command"]) + " 9000"
+        bucket, _ = parse_store_url(settings.store_url)
+        assert f"store/{bucket}" in " ".join(setup["entrypoint"])  # the setup makes this bucket
+        assert (env["AWS_ACCESS_KEY_ID"], env["AWS_SECRET_ACCESS_KEY"]) == (root["MINIO_ROOT_USER"], root["MINIO_ROOT_PASSWORD"])
+        deps = services[name]["depends_on"]
+        assert deps["minio-bucket"]["condition"] == "service_completed_successfully"
+        store = open_store(Settings.from_env({**env, "QSHAPE_DATA_DIR": str(tmp_path)}))
+        assert isinstance(store, S3Store) and store.tmp == tmp_path / "scratch"
+    api_data = volumes_of(services["api"], variables)[env_of(services["api"], variables)["QSHAPE_DATA_DIR"]]
+    worker_data = volumes_of(services["worker"], variables)[env_of(services["worker"], variables)["QSHAPE_DATA_DIR"]]
+    assert worker_data != api_data and worker_data in compose["volumes"]
+    assert volumes_of(minio)["/data"] in compose["volumes"]
+    # without the env file: the shared artifacts volume, and no object store
+    assert volumes_of(services["worker"])["/data"] == volumes_of(services["api"])["/data"] == "artifacts"
+    assert Settings.from_env(env_of(services["worker"])).store_url is None
