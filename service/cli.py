@@ -20,7 +20,8 @@ The client of a server (``--server URL --api-key KEY``, or ``QSHAPE_SERVER`` and
 ``qshape serve [--host H] [--port P] [--data-dir DIR]`` runs the HTTP API; with no configuration
 it also runs the worker in-process (embedded mode), with ``QSHAPE_BROKER_URL`` set it only
 enqueues and ``qshape worker`` processes compute.  ``qshape keys create|list|revoke`` manages the
-API keys, ``qshape schema`` writes the OpenAPI document.  Configuration: :mod:`service.settings`.
+API keys, ``qshape db upgrade`` migrates the database (every start does it too), ``qshape schema``
+writes the OpenAPI document.  Configuration: :mod:`service.settings`.
 """
 
 from __future__ import annotations

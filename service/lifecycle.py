@@ -34,7 +34,8 @@ from sqlalchemy.orm import aliased
 
 from .db import ACTIVE_STATES, Database, Job, utcnow
 
-__all__ = ["Claim", "claim", "next_queued", "queued_of", "heartbeat", "report_progress", "finish", "release", "cancel", "mark_dispatched", "reap", "state_of"]
+__all__ = ["Claim", "claim", "next_queued", "queued_of", "heartbeat", "report_progress", "finish", "release", "cancel", "mark_dispatched", "reap", "state_of",
+           "running_on"]
 
 
 @dataclass(frozen=True)
@@ -147,6 +148,13 @@ def _fail_lost(db: Database, job_id: str, attempt: int, now: datetime) -> bool:
             "error": f"the worker running this job was lost {attempt} times (killed or out of memory); giving up",
         },
     )
+
+
+def running_on(db: Database, worker: str) -> list[Claim]:
+    """The running attempts of the worker process ``worker`` (``host/pid``): one, or none."""
+    with db.session() as s:
+        jobs = s.execute(select(Job).where(Job.state == "running", Job.worker == worker)).scalars().all()
+        return [Claim(j.id, j.attempt, j.started_at, j.spec, j.dataset_id, j.tenant_id) for j in jobs]
 
 
 def _mine(c: Claim):

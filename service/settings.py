@@ -27,7 +27,7 @@ import os
 from pathlib import Path
 from typing import Literal, Mapping, Optional
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 __all__ = ["Settings", "SettingsError", "ENV_VARS", "default_data_dir", "is_loopback"]
 
@@ -126,6 +126,11 @@ class Settings(BaseModel):
     redispatch_seconds: float = Field(600.0, gt=0, description="a queued job is published again after this long")
     progress_interval: float = Field(0.25, ge=0, description="least seconds between two progress writes of a job")
     worker_concurrency: int = Field(1, ge=1, description="jobs one `qshape worker` runs at once")
+    job_soft_time_limit: float = Field(3600.0, gt=0, description="seconds one attempt of a job may run; beyond it the job "
+                                                                 "fails ('exceeded the time limit of N s'), not retried")
+    job_time_limit: Optional[float] = Field(None, gt=0, description="seconds after which Celery kills a worker process "
+                                                                    "still running a job, which then fails; default the "
+                                                                    "soft limit + 60")
 
     # logs
     log_level: Literal["DEBUG", "INFO", "WARNING", "ERROR"] = "INFO"
@@ -152,6 +157,10 @@ class Settings(BaseModel):
     @property
     def resolved_scratch_dir(self) -> Path:
         return (self.scratch_dir or self.data_dir / "scratch").absolute()
+
+    @property
+    def resolved_job_time_limit(self) -> float:
+        return self.job_time_limit or self.job_soft_time_limit + 60.0
 
     @property
     def loopback_only(self) -> bool:
@@ -209,6 +218,13 @@ class Settings(BaseModel):
                              f"hyphens), got {value!r}")
         return value
 
+    @model_validator(mode="after")
+    def _hard_limit_after_soft(self):
+        if self.job_time_limit is not None and self.job_time_limit <= self.job_soft_time_limit:
+            raise ValueError(f"QSHAPE_JOB_TIME_LIMIT ({self.job_time_limit:g}) must exceed QSHAPE_JOB_SOFT_TIME_LIMIT "
+                             f"({self.job_soft_time_limit:g}): the soft limit fails the job cleanly, the hard one kills")
+        return self
+
     @field_validator("read_limits")
     @classmethod
     def _known_read_limits(cls, value: dict) -> dict:
@@ -261,6 +277,8 @@ ENV_VARS: dict[str, str] = {
     "QSHAPE_REDISPATCH_SECONDS": "redispatch_seconds",
     "QSHAPE_PROGRESS_INTERVAL": "progress_interval",
     "QSHAPE_WORKER_CONCURRENCY": "worker_concurrency",
+    "QSHAPE_JOB_SOFT_TIME_LIMIT": "job_soft_time_limit",
+    "QSHAPE_JOB_TIME_LIMIT": "job_time_limit",
     "QSHAPE_LOG_LEVEL": "log_level",
     "QSHAPE_LOG_FORMAT": "log_format",
 }

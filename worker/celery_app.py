@@ -7,26 +7,34 @@ redelivered after a short, configurable visibility timeout.  The job lease in th
 (:mod:`service.lifecycle`) makes the resulting duplicates harmless.  A worker bootstep runs the
 reaper (:func:`service.lifecycle.reap`) every half lease.
 
+Time limits (:class:`JobTask`): past ``QSHAPE_JOB_SOFT_TIME_LIMIT`` an attempt fails its job with
+"exceeded the time limit of N s" (the job's progress calls check the deadline in every pool,
+Celery's soft limit interrupts a prefork process between them); a prefork process still running
+at ``QSHAPE_JOB_TIME_LIMIT`` is killed, its job failed by :class:`JobRequest`.  Either way the
+message is acknowledged, so a job that times out is not delivered again.
+
 ``celery -A worker.celery_app worker`` works too: the module attribute ``app`` is built lazily
 from the environment (``QSHAPE_*``), as ``qshape worker`` does.
 """
 
 from __future__ import annotations
 
+import logging
 import os
 import socket
 import time
 
-from celery import Celery, bootsteps
+from celery import Celery, Task, bootsteps
 from celery.exceptions import Reject
 from celery.signals import setup_logging
+from celery.worker.request import Request
 from sqlalchemy.exc import InterfaceError, OperationalError
 
 from service.settings import Settings
 
 from .tasks import TASK_NAME, Runtime
 
-__all__ = ["make_celery", "worker_name", "RETRY_MAX_SECONDS"]
+__all__ = ["make_celery", "worker_name", "JobTask", "JobRequest", "RETRY_MAX_SECONDS"]
 
 #: the longest wait between two tries of a job whose database was unreachable: a job starts at
 #: most this long after the database is back (one query every few seconds costs an outage nothing)
@@ -36,6 +44,8 @@ RETRY_MAX_SECONDS = 8
 MAX_REQUEUES = 25
 
 _outage = {"failures": 0}  # consecutive database failures of this worker process
+
+log = logging.getLogger("qshape.worker")
 
 
 @setup_logging.connect(weak=False)
@@ -63,8 +73,32 @@ class Reaper(bootsteps.StartStopStep):
             self.tref = None
 
 
-def worker_name(hostname: str | None) -> str:
-    return f"{hostname or socket.gethostname()}/{os.getpid()}"
+def worker_name(hostname: str | None, pid: int | None = None) -> str:
+    """``host/pid`` of the process running a job (this one by default): the job row's ``worker``."""
+    return f"{hostname or socket.gethostname()}/{pid or os.getpid()}"
+
+
+class JobRequest(Request):
+    """A delivery of the job task as the worker's main process sees it: when the pool kills the
+    process running it at the hard time limit, the job that process claimed is failed here."""
+
+    def on_timeout(self, soft, timeout):
+        super().on_timeout(soft, timeout)
+        if not soft and self.worker_pid:
+            try:
+                self.task.app.qshape_runtime.fail_killed(worker_name(self.hostname, self.worker_pid))
+            except Exception:  # the database is away: the lease expires and the reaper takes the job
+                log.warning("could not fail the job of a process killed at the time limit", exc_info=True)
+
+
+class JobTask(Task):
+    """The job task: acknowledged late, requeued when its worker is lost, acknowledged at a time
+    limit (the job has failed then); :func:`make_celery` sets the limits from the settings."""
+
+    Request = JobRequest
+    acks_late = True
+    reject_on_worker_lost = True
+    acks_on_timeout = True
 
 
 def make_celery(settings: Settings) -> Celery:
@@ -103,7 +137,8 @@ def make_celery(settings: Settings) -> Celery:
     runtime = Runtime(settings, app)
     app.qshape_runtime = runtime
 
-    @app.task(name=TASK_NAME, bind=True, acks_late=True, reject_on_worker_lost=True, shared=False)
+    @app.task(name=TASK_NAME, bind=True, base=JobTask, shared=False,
+              soft_time_limit=settings.job_soft_time_limit, time_limit=settings.resolved_job_time_limit)
     def run_job(self, job_id: str) -> str:
         try:
             result = runtime.execute(job_id, worker=worker_name(self.request.hostname))

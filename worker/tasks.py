@@ -19,6 +19,7 @@ import time
 from contextlib import contextmanager
 from typing import Optional
 
+from celery.exceptions import SoftTimeLimitExceeded
 from sqlalchemy.exc import InterfaceError, OperationalError
 
 from qcore.io import load_sequence
@@ -31,7 +32,7 @@ from service.store import open_store
 
 from .pipeline import DecompositionSpec, dataset_name, decompose
 
-__all__ = ["Runtime", "TASK_NAME", "JobStopped", "JobCancelled", "LeaseLost", "WorkerShutdown", "Reporter"]
+__all__ = ["Runtime", "TASK_NAME", "JobStopped", "JobCancelled", "LeaseLost", "WorkerShutdown", "JobTimedOut", "Reporter"]
 
 TASK_NAME = "qshape.run_job"
 
@@ -54,17 +55,29 @@ class WorkerShutdown(JobStopped):
     pass
 
 
+class JobTimedOut(Exception):
+    """The attempt ran past ``QSHAPE_JOB_SOFT_TIME_LIMIT``: the job fails (run again, it would time out again)."""
+
+    def __init__(self, seconds: float):
+        super().__init__(f"exceeded the time limit of {seconds:g} s")
+
+
 class Reporter:
     """The ``progress(stage, fraction, iteration)`` callback of one attempt.
 
     Writes progress (at most every ``interval`` seconds, and at every change of stage) and renews
     the lease; raises :class:`JobStopped` when the job was cancelled or taken over, or when the
-    worker is shutting down.  :meth:`heartbeating` renews the lease from a thread during long
-    stages that report nothing.
+    worker is shutting down, and :class:`JobTimedOut` once ``time_limit`` seconds have passed
+    (in every pool, the embedded worker's too; Celery's own soft limit interrupts a prefork
+    worker's stages that report nothing).  :meth:`heartbeating` renews the lease from a thread
+    during long stages that report nothing.
     """
 
-    def __init__(self, db: Database, claim: lifecycle.Claim, interval: float, shutdown: threading.Event | None = None):
+    def __init__(self, db: Database, claim: lifecycle.Claim, interval: float, shutdown: threading.Event | None = None,
+                 time_limit: float | None = None):
         self.db, self.claim, self.interval, self.shutdown = db, claim, interval, shutdown
+        self.time_limit = time_limit
+        self._deadline = float("inf") if time_limit is None else time.monotonic() + time_limit
         self._stopped: Optional[type[JobStopped]] = None
         self._why = ""
         self._last = float("-inf")
@@ -85,6 +98,8 @@ class Reporter:
             raise self._stopped(self._why)
         if self.shutdown is not None and self.shutdown.is_set():
             raise WorkerShutdown("worker shutting down")
+        if time.monotonic() >= self._deadline:
+            raise JobTimedOut(self.time_limit)
 
     def _lost(self) -> None:
         self._mark_lost()
@@ -120,8 +135,8 @@ class Reporter:
 
 
 def describe_error(exc: BaseException) -> str:
-    """The error message a user sees: qcore's ValueErrors as they are, anything else with its type."""
-    if isinstance(exc, ValueError):
+    """The error message a user sees: qcore's ValueErrors and time limits as they are, anything else with its type."""
+    if isinstance(exc, (ValueError, JobTimedOut)):
         return str(exc)
     if isinstance(exc, MemoryError):
         return "out of memory while computing this job"
@@ -221,7 +236,7 @@ class Runtime:
         s, job_id = self.settings, claim.job_id
         with bind(attempt=claim.attempt, tenant_id=claim.tenant_id):
             log_event(log, "job_started", worker=worker, method=claim.spec.get("method"))
-            reporter = Reporter(self.db, claim, s.progress_interval, self.shutdown)
+            reporter = Reporter(self.db, claim, s.progress_interval, self.shutdown, s.job_soft_time_limit)
             staging = self.store.staging_dir(job_id, claim.attempt)
             try:
                 with reporter.heartbeating(period=max(s.lease_seconds / 4, 0.05)):
@@ -247,9 +262,12 @@ class Runtime:
                 raise
             except Exception as exc:
                 self.store.discard(staging)
+                if isinstance(exc, SoftTimeLimitExceeded):  # Celery's soft limit (prefork), the same setting
+                    exc = JobTimedOut(s.job_soft_time_limit)
                 message = describe_error(exc)
-                level = logging.INFO if isinstance(exc, ValueError) else logging.ERROR
-                log.log(level, "job_failed", exc_info=not isinstance(exc, ValueError), extra={"fields": {"error": message}})
+                expected = isinstance(exc, (ValueError, JobTimedOut))
+                log.log(logging.INFO if expected else logging.ERROR, "job_failed", exc_info=not expected,
+                        extra={"fields": {"error": message}})
                 if lifecycle.finish(self.db, claim, "failed", error=message):
                     log_event(log, "job_finished", state="failed")
                     self._after_finish(claim)
@@ -262,6 +280,17 @@ class Runtime:
             self.store.discard(published)
             log_event(log, "job_superseded")
             return "superseded"
+
+    def fail_killed(self, worker: str) -> None:
+        """Celery killed the process ``worker`` at the hard time limit (``QSHAPE_JOB_TIME_LIMIT``):
+        fail the job it was running, so that the reaper does not run it again, and drop its staging."""
+        for claim in lifecycle.running_on(self.db, worker):
+            for partial in self.store.tmp.glob(f"job-{claim.job_id}-a{claim.attempt}~*"):  # its staging_dir
+                self.store.discard(partial)
+            with bind(job_id=claim.job_id, attempt=claim.attempt):
+                if lifecycle.finish(self.db, claim, "failed", error=str(JobTimedOut(self.settings.resolved_job_time_limit))):
+                    log_event(log, "job_finished", logging.WARNING, state="failed", reason="hard time limit")
+                    self._after_finish(claim)
 
     def _after_finish(self, claim: lifecycle.Claim) -> None:
         """A job ended: POST its callback, and with QSHAPE_TENANT_RUNNING_JOBS set publish a message for
