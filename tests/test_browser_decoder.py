@@ -44,7 +44,7 @@ TOOLS = REPO / "tools" / "gltf"
 CHROMIUM = Path(os.environ.get("CHROMIUM", "/usr/bin/chromium"))
 TOLERANCE = 1e-5  # of the bounding box's diagonal
 K = 4
-CASES = ("default", "coarse", "float32", "contract", "cli")
+CASES = ("default", "coarse", "float32", "contract", "cli", "aligned")
 
 
 def browser_ready() -> tuple[bool, str]:
@@ -140,6 +140,19 @@ def files(tmp_path_factory):
     assert proc.returncode == 0, proc.stderr[-3000:]
     path = root / "cli" / "basis.quaternion.glb"
     out["cli"] = (path, decode_quaternion_frames(path), None)
+    # align="rigid": the frames moved by large rotations and translations, the motions in the file's
+    # rotations and translations (the root node's quaternion and position in three.js)
+    from qcore.rigid import move
+    from scipy.spatial.transform import Rotation
+
+    # (within the view of the page's camera, which frames the first frame)
+    R = Rotation.from_rotvec(np.linspace(0, 1.5, len(vertices))[:, None] * np.array([0.6, 0.0, 0.8])).as_matrix()
+    t = np.linspace(0, 0.3 * diagonal, len(vertices))[:, None] * np.array([1.0, 0.5, 0.0])
+    aligned = QPCA(K, align="rigid").fit(move(vertices, R, t))
+    space = ShapeSpace.from_model("qpca", aligned, faces=faces)
+    path = root / "aligned.glb"
+    write_quaternion_glb(path, space, aligned.weights_, aligned.centroids_, motions=space.motions)
+    out["aligned"] = (path, decode_quaternion_frames(path), None)
     return out
 
 
@@ -237,8 +250,17 @@ def test_set_time_and_set_weights(case, files, gpu):
     """setTime halfway between keyframes 0 and 1 is the mean frame; setWeights(0) the base shape."""
     path, reference, _ = files[case]
     result = gpu[case]["result"]
-    assert deviation(result["mid"], 0.5 * (reference[0] + reference[1])) <= TOLERANCE
     numbers = read_quaternion_basis(path)
+    if numbers.rotations is None:
+        mid = 0.5 * (reference[0] + reference[1])
+    else:  # halfway: mean weights and translations, the rotations slerped (glTF's LINEAR rotation)
+        q0, q1 = (q / np.linalg.norm(q) for q in numbers.rotations[:2].astype(float))
+        q = q0 + np.sign(q0 @ q1) * q1
+        halfway = dataclasses.replace(numbers, weights=numbers.weights[:2].mean(0, keepdims=True),
+                                      translations=numbers.translations[:2].mean(0, keepdims=True),
+                                      rotations=(q / np.linalg.norm(q))[None], times=numbers.times[:1])
+        mid = decode_quaternion_frames(halfway)[0]
+    assert deviation(result["mid"], mid) <= TOLERANCE
     still = dataclasses.replace(numbers, weights=np.zeros_like(numbers.weights))
     assert deviation(result["zero"], decode_quaternion_frames(still)[result["zeroFrame"]]) <= TOLERANCE
 

@@ -12,7 +12,8 @@
  * the translation of the mesh node's parent.  The file's extension
  * `primitives[0].extensions.QSHAPE_quaternion_basis` holds {components: [accessor per k, VEC4 x n],
  * scales: [s_k] (optional, u_k = s_k * accessor value), weights: VEC4 x f*K frame-major (element
- * t*K + k is w_{t,k}), times: SCALAR x f, translations: VEC3 x f (optional)}.
+ * t*K + k is w_{t,k}), times: SCALAR x f, translations: VEC3 x f (optional), rotations: VEC4 x f
+ * as (x, y, z, w) (optional: align=rigid files, the root node's rotation per frame)}.
  *
  * The layout on the GPU.  The components go to one RGBA32F texture, one texel per vertex per
  * component: texel i = k*n + v (dequantized, u_k[v] = (r, g, b, a) = (w, x, y, z)) at
@@ -30,7 +31,7 @@
  * `QUATERNION_BASIS_GLSL` is the vertex-shader code (it needs QB_K, QB_N, QB_WIDTH defined, see
  * `qb.defines`, and the uniforms in `qb.uniforms`), so another program can decode the same way.
  */
-import { DataTexture, FloatType, NearestFilter, RGBAFormat } from 'three';
+import { DataTexture, FloatType, NearestFilter, Quaternion, RGBAFormat } from 'three';
 
 export const EXTENSION = 'QSHAPE_quaternion_basis';
 export const MAX_TEXTURE_WIDTH = 4096;
@@ -66,17 +67,19 @@ export class QuaternionBasis {
 	 * @param {Float32Array} o.weights    f*K*4 floats, frame-major
 	 * @param {Float32Array} o.times      f floats (seconds)
 	 * @param {Float32Array|null} o.translations f*3 floats, or null
+	 * @param {Float32Array|null} o.rotations f*4 floats (x, y, z, w), or null (align=rigid files)
 	 * @param {number} o.n vertex count
 	 * @param {import('three').Mesh|null} o.mesh the mesh to patch
 	 * @param {import('three').Object3D|null} o.root where c_t goes (the mesh node's parent)
 	 */
-	constructor( { components, weights, times, translations = null, n, mesh = null, root = null } ) {
+	constructor( { components, weights, times, translations = null, rotations = null, n, mesh = null, root = null } ) {
 		this.n = n;
 		this.componentCount = components.length / ( 4 * n );
 		this.frameCount = times.length;
 		this.frameWeights = weights;
 		this.times = times;
 		this.translations = translations;
+		this.rotations = rotations;
 		this.mesh = mesh;
 		this.root = root;
 		this.frame = 0;
@@ -114,9 +117,10 @@ export class QuaternionBasis {
 		if ( ! ext ) throw new Error( `no mesh with ${ EXTENSION } in this glTF` );
 
 		const accessor = ( i ) => parser.getDependency( 'accessor', i );
-		const [ comps, w, t, c ] = await Promise.all( [
+		const [ comps, w, t, c, r ] = await Promise.all( [
 			Promise.all( ext.components.map( accessor ) ), accessor( ext.weights ), accessor( ext.times ),
 			ext.translations === undefined ? null : accessor( ext.translations ),
+			ext.rotations === undefined ? null : accessor( ext.rotations ),
 		] );
 		const n = comps[ 0 ].count;
 		const components = new Float32Array( comps.length * n * 4 );
@@ -143,7 +147,8 @@ export class QuaternionBasis {
 		const mesh = node && ! node.isMesh ? node.children.find( ( o ) => o.isMesh && parser.associations.get( o )?.primitives === 0 ) : node;
 
 		return new QuaternionBasis( {
-			components, weights: flat( w ), times: flat( t ), translations: c ? flat( c ) : null, n, mesh, root,
+			components, weights: flat( w ), times: flat( t ), translations: c ? flat( c ) : null,
+			rotations: r ? flat( r ) : null, n, mesh, root,
 		} );
 	}
 
@@ -181,6 +186,7 @@ export class QuaternionBasis {
 		const K4 = 4 * this.componentCount;
 		this.setWeights( this.frameWeights.subarray( t * K4, ( t + 1 ) * K4 ) );
 		if ( this.translations && this.root ) this.root.position.fromArray( this.translations, 3 * t );
+		if ( this.rotations && this.root ) this.root.quaternion.fromArray( this.rotations, 4 * t ).normalize();
 		this.frame = t;
 	}
 
@@ -194,6 +200,10 @@ export class QuaternionBasis {
 		const mix = ( src, size ) => Float32Array.from( { length: size }, ( _, e ) => ( 1 - a ) * src[ i * size + e ] + a * src[ j * size + e ] );
 		this.setWeights( mix( this.frameWeights, K4 ) );
 		if ( this.translations && this.root ) this.root.position.fromArray( mix( this.translations, 3 ) );
+		if ( this.rotations && this.root ) { // slerp, as glTF's LINEAR rotation channels
+			const qa = new Quaternion().fromArray( this.rotations, 4 * i ).normalize();
+			this.root.quaternion.slerpQuaternions( qa, new Quaternion().fromArray( this.rotations, 4 * j ).normalize(), a );
+		}
 		this.frame = a < 0.5 ? i : j;
 	}
 
