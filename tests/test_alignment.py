@@ -135,6 +135,22 @@ def test_rigid_alignment_restores_the_motion_free_error(moving_tube, method):
     assert needed >= (2 * K if method == "pca" else K + 3), (needed, curve[:12])
 
 
+def test_mass_weighted_fits_align_by_mass_weighted_kabsch(moving_tube):
+    """With mass weighting the frames are aligned by the masses (what the fit minimizes): a
+    sequence still in that sense, moved, gives the still sequence's mass-weighted error curve."""
+    from qcore.evaluation import error_curve
+    from qcore.preprocessing import vertex_masses
+
+    X, _, F, _ = moving_tube
+    m = vertex_masses("median", X, F)
+    Xw = unmove(X, *kabsch(X, X[0], m))
+    Vw = move(Xw, *_motions(len(X), 17))
+    still = make_estimator("pca", 5, {"mass": "median"}).fit(Xw, F)
+    aligned = make_estimator("pca", 5, {"mass": "median", "align": "rigid"}).fit(Vw, F)
+    assert np.allclose(error_curve(aligned, Vw), error_curve(still, Xw), rtol=1e-8)
+    assert np.allclose(aligned.masses_, m)
+
+
 def test_reconstructions_and_error_curves_are_in_the_input_pose(moving_tube):
     from qcore.evaluation import error_curve, error_curves
 
