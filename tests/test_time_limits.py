@@ -35,28 +35,38 @@ def test_the_celery_task_has_the_limits_and_is_acknowledged_at_a_timeout(tmp_pat
     assert task.Request is JobRequest
 
 
-def test_a_job_past_the_soft_limit_fails_cleanly_and_is_not_run_again(tmp_path):
+def slow_decompose(sequence, spec, out, progress, name=None):
+    """A job that reports progress every 50 ms for 30 s, having written part of its artifacts."""
+    out.mkdir(parents=True)
+    (out / "weights.npy").write_bytes(b"partial")
+    for i in range(600):
+        progress("fit", i / 600, i)
+        time.sleep(0.05)
+    raise AssertionError("the time limit did not stop the job")
+
+
+def test_a_job_past_the_soft_limit_fails_cleanly_and_is_not_run_again(tmp_path, monkeypatch):
     """Embedded mode (the solo pool, where Celery enforces no limit): the job's progress calls do."""
+    import worker.tasks
     from service.app import create_app
 
-    settings = Settings(data_dir=tmp_path, lease_seconds=1.0, progress_interval=0.0, job_soft_time_limit=4.0)
-    v, f = heavy_sequence(5000, 50)
+    settings = Settings(data_dir=tmp_path, lease_seconds=1.0, progress_interval=0.0, job_soft_time_limit=5.0)
     with local_client(create_app(settings)) as client:
         svc = client.app.state.services
-        heavy = client.post("/v1/datasets", files={"file": ("heavy.npz", npz_bytes(v, f))}).json()
-        # about ten seconds; the small job below about 1.5
-        job = client.post("/v1/jobs", json={"dataset_id": heavy["id"], "method": "qpca", "n_components": 6, "folds": 10}).json()
+        ds = client.post("/v1/datasets", files={"file": ("small.npz", npz_bytes(*small_sequence(3)))}).json()
+        monkeypatch.setattr(worker.tasks, "decompose", slow_decompose)
+        job = client.post("/v1/jobs", json={"dataset_id": ds["id"], "method": "pca", "n_components": 2}).json()
         done = wait_for_job(client.get, job["id"], timeout=60)
-        assert done["state"] == "failed" and done["error"] == "exceeded the time limit of 4 s", done
+        assert done["state"] == "failed" and done["error"] == "exceeded the time limit of 5 s", done
+        assert 5.0 <= done["timings"]["run_seconds"] < 10.0
         assert done["artifacts"] == [] and done["attempts"] == 1
         assert not (svc.store.root / "jobs" / job["id"]).exists()
         assert not [p for p in svc.store.tmp.iterdir() if job["id"] in p.name]  # its staging folder is gone
         time.sleep(2.5)  # a few reaper passes (every half lease): the job stays failed, never claimed again
         again = client.get(f"/v1/jobs/{job['id']}").json()
         assert (again["state"], again["attempts"], again["error"]) == ("failed", 1, done["error"])
-        # the worker goes on with the next job
-        small = client.post("/v1/datasets", files={"file": ("small.npz", npz_bytes(*small_sequence(3)))}).json()
-        quick = client.post("/v1/jobs", json={"dataset_id": small["id"], "method": "pca", "n_components": 2}).json()
+        monkeypatch.undo()  # the worker goes on with the next job, a real one of about 1.5 s
+        quick = client.post("/v1/jobs", json={"dataset_id": ds["id"], "method": "pca", "n_components": 2}).json()
         finished = wait_for_job(client.get, quick["id"], timeout=60)
         assert finished["state"] == "succeeded", finished
 
@@ -101,16 +111,17 @@ def test_a_prefork_worker_fails_a_job_past_the_soft_limit(tmp_path, redis_url):
     prefix = f"qshape-test-{secrets.token_hex(4)}:"
     env = clean_env(QSHAPE_DATA_DIR=tmp_path, QSHAPE_BROKER_URL=redis_url, QSHAPE_BROKER_KEY_PREFIX=prefix,
                     QSHAPE_LEASE_SECONDS=1, QSHAPE_PROGRESS_INTERVAL=0, QSHAPE_LOG_FORMAT="json",
-                    QSHAPE_JOB_SOFT_TIME_LIMIT=4, QSHAPE_JOB_TIME_LIMIT=30)
+                    QSHAPE_JOB_SOFT_TIME_LIMIT=1, QSHAPE_JOB_TIME_LIMIT=30)
     stack = Stack(env, tmp_path)
     stack.start_worker()
     try:
         v, f = heavy_sequence(5000, 50)
         with stack.client() as c:
             heavy = c.post("/v1/datasets", files={"file": ("heavy.npz", npz_bytes(v, f))}).json()
+            # a few seconds: at least three times the limit
             job = c.post("/v1/jobs", json={"dataset_id": heavy["id"], "method": "qpca", "n_components": 6, "folds": 10}).json()
             done = wait_for_job(c.get, job["id"], timeout=90)
-            assert done["state"] == "failed" and done["error"] == "exceeded the time limit of 4 s", done
+            assert done["state"] == "failed" and done["error"] == "exceeded the time limit of 1 s", done
             time.sleep(2.0)  # reaper passes: not run again
             again = c.get(f"/v1/jobs/{job['id']}").json()
             assert (again["state"], again["attempts"], done["artifacts"]) == ("failed", 1, [])
