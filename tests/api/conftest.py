@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import pytest
-from api_support import _settings
 from service_helpers import (
     local_client,
     npz_bytes,
@@ -11,6 +10,8 @@ from service_helpers import (
 )
 
 from service.app import create_app
+
+from .api_support import _settings
 
 
 @pytest.fixture(scope="module")

@@ -10,7 +10,6 @@ from __future__ import annotations
 import json
 
 import pytest
-from api_support import _settings, error_fields, upload
 from service_helpers import (
     local_client,
     npz_bytes,
@@ -20,6 +19,8 @@ from service_helpers import (
 from service.app import create_app
 from service.auth import create_key, revoke_key
 from service.settings import Settings
+
+from .api_support import _settings, error_fields, upload
 
 
 @pytest.fixture(scope="module")

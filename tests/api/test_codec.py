@@ -11,12 +11,13 @@ import io
 
 import numpy as np
 import pytest
-from api_support import MiB, error_fields, upload
 from service_helpers import (
     npz_bytes,
     small_sequence,
     wait_for_job,
 )
+
+from .api_support import MiB, error_fields, upload
 
 
 def test_encode_new_frames(client, dataset, seq):

@@ -12,7 +12,6 @@ import io
 
 import numpy as np
 import pytest
-from api_support import MiB, _settings, counts, error_fields, upload
 from service_helpers import (
     glb_bytes,
     local_client,
@@ -28,6 +27,8 @@ from service.app import create_app
 from service.auth import create_key
 from service.settings import Settings
 from worker.pipeline import MeshSequence, sequence_digest
+
+from .api_support import MiB, _settings, counts, error_fields, upload
 
 
 def test_health_readiness_and_metrics(client, dataset):

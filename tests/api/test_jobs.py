@@ -11,7 +11,6 @@ import json
 
 import numpy as np
 import pytest
-from api_support import error_fields, upload
 from service_helpers import (
     decompose_locally,
     heavy_sequence,
@@ -25,6 +24,8 @@ from sqlalchemy import func, select
 from qcore.methods import METHODS, method_parameters
 from service.db import Job
 from service.schemas import METHOD_PARAMS, TOP_LEVEL_PARAMS
+
+from .api_support import error_fields, upload
 
 
 def test_method_table_matches_qcore():
