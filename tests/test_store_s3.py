@@ -117,6 +117,30 @@ def local_files(folder: Path) -> list[str]:
                   and not p.name.startswith(("broker.sqlite", "qshape.db")))
 
 
+def check_ranges(c, url: str, size: int) -> None:
+    """What a download answers, whole and by Range: the same for both stores."""
+    whole = c.get(url)
+    assert whole.status_code == 200 and whole.headers["accept-ranges"] == "bytes"
+    assert whole.headers["content-type"] == "model/gltf-binary"
+    assert whole.headers["content-disposition"] == 'attachment; filename="basis.glb"'
+    assert len(whole.content) == size == int(whole.headers["content-length"])
+    r = c.get(url, headers={"Range": "bytes=0-11"})
+    assert r.status_code == 206 and r.content == whole.content[:12] and r.content[:4] == b"glTF"
+    assert r.headers["content-range"] == f"bytes 0-11/{size}" and r.headers["content-length"] == "12"
+    r = c.get(url, headers={"Range": "bytes=-10"})
+    assert r.status_code == 206 and r.content == whole.content[-10:]
+    r = c.get(url, headers={"Range": f"bytes=100-{size + 50}"})
+    assert r.status_code == 206 and r.content == whole.content[100:]
+    assert r.headers["content-range"] == f"bytes 100-{size - 1}/{size}"
+    r = c.get(url, headers={"Range": f"bytes={size}-"})
+    assert r.status_code == 416 and r.headers["content-range"] == f"bytes */{size}"
+    assert c.get(url, headers={"Range": "lines=1-2"}).status_code == 400
+    r = c.get(url, headers={"Range": "bytes=0-3", "If-Range": whole.headers["etag"]})
+    assert r.status_code == 206 and r.content == b"glTF"
+    r = c.get(url, headers={"Range": "bytes=0-3", "If-Range": '"another-version"'})
+    assert r.status_code == 200 and r.content == whole.content
+
+
 # -------------------------------------------------------------------------------------------------
 # the store's interface alone
 # -------------------------------------------------------------------------------------------------
@@ -224,28 +248,7 @@ def test_embedded_upload_job_and_ranged_downloads(tmp_path, s3_endpoint, bucket)
         listing = {a["name"]: a["size_bytes"] for a in c.get(f"/v1/jobs/{job['id']}/artifacts").json()["items"]}
         assert set(listing) == set(job["artifacts"]) >= {"result.json", "weights.npy", "basis.glb", "model.npz"}
 
-        url = f"/v1/jobs/{job['id']}/artifacts/basis.glb"
-        whole = c.get(url)
-        assert whole.status_code == 200 and whole.headers["accept-ranges"] == "bytes"
-        assert whole.headers["content-type"] == "model/gltf-binary"
-        assert whole.headers["content-disposition"] == 'attachment; filename="basis.glb"'
-        size = len(whole.content)
-        assert size == listing["basis.glb"] == int(whole.headers["content-length"])
-        r = c.get(url, headers={"Range": "bytes=0-11"})
-        assert r.status_code == 206 and r.content == whole.content[:12] and r.content[:4] == b"glTF"
-        assert r.headers["content-range"] == f"bytes 0-11/{size}" and r.headers["content-length"] == "12"
-        r = c.get(url, headers={"Range": "bytes=-10"})
-        assert r.status_code == 206 and r.content == whole.content[-10:]
-        r = c.get(url, headers={"Range": f"bytes=100-{size + 50}"})
-        assert r.status_code == 206 and r.content == whole.content[100:]
-        assert r.headers["content-range"] == f"bytes 100-{size - 1}/{size}"
-        r = c.get(url, headers={"Range": f"bytes={size}-"})
-        assert r.status_code == 416 and r.headers["content-range"] == f"bytes */{size}"
-        assert c.get(url, headers={"Range": "lines=1-2"}).status_code == 400
-        r = c.get(url, headers={"Range": "bytes=0-3", "If-Range": whole.headers["etag"]})
-        assert r.status_code == 206 and r.content == b"glTF"
-        r = c.get(url, headers={"Range": "bytes=0-3", "If-Range": '"another-version"'})
-        assert r.status_code == 200 and r.content == whole.content
+        check_ranges(c, f"/v1/jobs/{job['id']}/artifacts/basis.glb", listing["basis.glb"])
         png = [n for n in job["artifacts"] if n.endswith(".png")]
         if png:
             assert c.get(f"/v1/jobs/{job['id']}/artifacts/{png[0]}").headers["content-disposition"].startswith("inline")
@@ -267,6 +270,21 @@ def test_embedded_upload_job_and_ranged_downloads(tmp_path, s3_endpoint, bucket)
         assert keys(s3_endpoint, bucket) == []
     local, local_weights = decompose_locally(tmp_path, data, "seq.npz", ["--method", "qpca", "-k", "5", "--folds", "4"])
     assert without_timings(result) == without_timings(local) and weights == local_weights
+
+
+def test_local_store_answers_ranges_the_same(tmp_path):
+    """The embedded default (local disk, no QSHAPE_STORE_URL): the same answers, from FileResponse."""
+    from service.app import create_app
+    from service.settings import Settings
+
+    settings = Settings(data_dir=tmp_path / "data", progress_interval=0, log_format="json")
+    with local_client(create_app(settings)) as c:
+        d = c.post("/v1/datasets", files={"file": ("seq.npz", npz_bytes(*small_sequence(3)))}).json()
+        job = c.post("/v1/jobs", json={"dataset_id": d["id"], "method": "pca", "n_components": 3}).json()
+        job = wait_for_job(c.get, job["id"], timeout=120)
+        assert job["state"] == "succeeded", job
+        size = (settings.resolved_store_dir / "jobs" / job["id"] / "a1" / "basis.glb").stat().st_size
+        check_ranges(c, f"/v1/jobs/{job['id']}/artifacts/basis.glb", size)
 
 
 def test_reader_never_sees_an_attempt_being_uploaded(tmp_path, s3_endpoint, bucket, monkeypatch):
@@ -433,6 +451,8 @@ def test_distributed_worker_killed_mid_job_on_s3(s3_stack, s3_endpoint, aws_env)
         assert f"jobs/{job['id']}/a1" in retention.sweep_unpublished(svc.db, svc.store, grace=0)
         assert {k[len(prefix):].split("/")[0] for k in keys(s3_endpoint, stack.bucket, prefix)} == {"a2"}
         assert c.get(f"/v1/jobs/{job['id']}/artifacts/result.json").status_code == 200
-    assert local_files(stack.api_dir) == []
-    for folder in ("worker-0", "worker-1"):
-        assert local_files(stack.base / folder) == [] or all(p.startswith("scratch/") for p in local_files(stack.base / folder))
+    assert local_files(stack.api_dir) == [] and local_files(stack.base / "worker-1") == []
+    # what the killed worker left in its scratch folder goes when a worker starts there again
+    stack.env["QSHAPE_DATA_DIR"] = str(stack.base / "worker-0")
+    stack.start_worker()
+    assert local_files(stack.base / "worker-0") == []

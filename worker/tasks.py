@@ -152,6 +152,13 @@ class Runtime:
         self.db = Database(settings.resolved_database_url)
         self.store = open_store(settings)
         self._orphans_swept = float("-inf")  # monotonic time of the last sweep_unpublished
+        if settings.store_url and not settings.embedded:
+            # this process's own scratch folder (no other host shares it): what a process killed
+            # here left (a staging folder, a downloaded dataset), before this one writes anything
+            try:
+                self.store.clean_tmp()
+            except OSError:
+                log.warning("cleaning the scratch folder failed", exc_info=True)
         self.shutdown = threading.Event()  # set by the embedded worker before it stops
         self.callbacks = Deliverer(self.db, settings, self._job_json)
 
