@@ -35,6 +35,12 @@ from qcore.methods import METHODS
 
 __all__ = ["main", "build_parser"]
 
+#: the top-level modules of the ``service`` extra (pyproject.toml): without them the library and
+#: ``decompose``, ``encode --model``, ``decode --model`` and ``warmup`` run, the rest says what is missing
+SERVICE_MODULES = frozenset({"fastapi", "uvicorn", "httptools", "uvloop", "pydantic", "multipart", "python_multipart",
+                             "celery", "kombu", "redis", "sqlalchemy", "psycopg2", "prometheus_client", "httpx",
+                             "boto3", "botocore", "alembic", "starlette"})
+
 
 def _checked(kind, accept, message: str):
     """An argparse type: ``kind(text)`` that ``accept`` admits, else ``message`` naming the text."""
@@ -272,7 +278,7 @@ _page_size = _checked(int, lambda v: 1 <= v <= 1000, "--page-size takes 1 to 100
 
 def _listing_parsers(sub, client) -> None:
     """`qshape datasets`, `jobs`, `cancel` and `delete`: the caller's datasets and jobs on a server."""
-    from .client import STATES
+    from .states import JOB_STATES as STATES
 
     pages = argparse.ArgumentParser(add_help=False)
     pages.add_argument("--page-size", type=_page_size, default=100, metavar="N",
@@ -560,10 +566,15 @@ def main(argv=None) -> int:
     except (MeshSequenceError, ValueError) as exc:
         print(f"qshape: error: {exc}", file=sys.stderr)
         return 2
+    except ModuleNotFoundError as exc:
+        if exc.name is None or exc.name.split(".")[0] not in SERVICE_MODULES:
+            raise
+        print(f"qshape: error: `qshape {args.command}` needs the service extra, which is not installed "
+              f"(no module {exc.name!r}): pip install 'qshape[service]'", file=sys.stderr)
+        return 2
     except Exception as exc:
-        from sqlalchemy.exc import SQLAlchemyError
-
-        if not isinstance(exc, SQLAlchemyError):
+        sa = sys.modules.get("sqlalchemy.exc")  # imported by the commands that use a database
+        if sa is None or not isinstance(exc, sa.SQLAlchemyError):
             raise
         print(f"qshape: error: cannot use the database: {str(exc).splitlines()[0]}", file=sys.stderr)
         return 2

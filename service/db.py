@@ -25,9 +25,7 @@ from sqlalchemy.orm import DeclarativeBase, Mapped, Session, mapped_column, sess
 
 __all__ = ["Base", "Tenant", "ApiKey", "Dataset", "Job", "IdempotencyKey", "CallbackSecret", "Callback", "CallbackAttempt", "Expiry", "Database", "utcnow", "new_id", "redact_url", "JOB_STATES", "TERMINAL_STATES"]
 
-JOB_STATES = ("queued", "running", "succeeded", "failed", "cancelled")
-TERMINAL_STATES = frozenset({"succeeded", "failed", "cancelled"})
-ACTIVE_STATES = frozenset({"queued", "running"})
+from .states import ACTIVE_STATES, JOB_STATES, TERMINAL_STATES  # noqa: E402  (re-exported)
 
 
 def redact_url(url: str) -> str:

@@ -3,7 +3,7 @@
 Adding a method to the API is one line in :data:`METHOD_PARAMS`: its name and the pydantic
 model of its own parameters (those of :func:`qcore.methods.method_parameters`
 except ``mass`` and ``center``, which are top-level fields of every job request, as in
-``qshape decompose``).  ``tests/test_api.py`` fails while the table and ``qcore.methods``
+``qshape decompose``).  ``tests/api/test_jobs.py`` fails while the table and ``qcore.methods``
 disagree.
 """
 
@@ -17,6 +17,8 @@ from pydantic import BaseModel, ConfigDict, Field, PlainValidator, StrictInt, cr
 
 from qcore.pca import PCA
 from qcore.splocs import MAX_STRENGTH, RHO_RANGE, SPLOCS
+
+from .states import State
 
 __all__ = [
     "PCAParams", "SparseParams", "SparseLaplacianParams", "METHOD_PARAMS", "TOP_LEVEL_PARAMS", "JobCreate", "JobCreateBase", "JobOut", "JobList",
@@ -212,7 +214,7 @@ class JobOut(BaseModel):
     id: str
     dataset_id: str
     method: str
-    state: Literal["queued", "running", "succeeded", "failed", "cancelled"]
+    state: State
     progress: Progress
     error: Optional[str] = None
     timings: Timings

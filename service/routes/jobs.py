@@ -30,6 +30,7 @@ from ..schemas import (
     Progress, Timings,
 )
 from ..codec import CodecError
+from ..states import State
 from ..store import ArtifactInfo, media_type as _media_type
 from ..uploads import UPLOAD_OPENAPI, multipart_openapi, read_sequence, receive_parts, receive_upload
 from .common import JobId, Limit, Offset, aware, errors, page
@@ -39,7 +40,6 @@ router = APIRouter(prefix="/v1/jobs", tags=["jobs"], responses=errors(400, 401, 
 
 log = logging.getLogger("qshape.api")
 
-State = Literal["queued", "running", "succeeded", "failed", "cancelled"]
 
 
 def job_out(job: Job, svc: Services) -> JobOut:
