@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import argparse
 import io
-import json
 import os
 import subprocess
 import sys
@@ -226,7 +225,7 @@ def cold_start():
             for _ in range(2):
                 job = httpx.post(f"{base}/v1/jobs", json={"dataset_id": ds["id"], "method": "splocs", "n_components": 20,
                                                           "params": {"n_iter": 5}}).json()
-                while (done := httpx.get(f"{base}/v1/jobs/{job['id']}").json())["state"] not in ("succeeded", "failed"):
+                while httpx.get(f"{base}/v1/jobs/{job['id']}").json()["state"] not in ("succeeded", "failed"):
                     time.sleep(0.2)
                 result = httpx.get(f"{base}/v1/jobs/{job['id']}/artifacts/result.json").json()
                 fits.append(result["timings"]["fit_seconds"])

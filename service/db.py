@@ -23,7 +23,7 @@ from sqlalchemy import JSON, DateTime, Float, ForeignKey, Index, Integer, String
 from sqlalchemy.engine import Engine, make_url
 from sqlalchemy.orm import DeclarativeBase, Mapped, Session, mapped_column, sessionmaker
 
-__all__ = ["Base", "Tenant", "ApiKey", "Dataset", "Job", "IdempotencyKey", "CallbackSecret", "Callback", "CallbackAttempt", "Expiry", "Database", "utcnow", "new_id", "redact_url", "JOB_STATES", "TERMINAL_STATES"]
+__all__ = ["Base", "Tenant", "ApiKey", "Dataset", "Job", "IdempotencyKey", "CallbackSecret", "Callback", "CallbackAttempt", "Expiry", "Database", "utcnow", "new_id", "redact_url", "JOB_STATES", "ACTIVE_STATES", "TERMINAL_STATES"]
 
 from .states import ACTIVE_STATES, JOB_STATES, TERMINAL_STATES  # noqa: E402  (re-exported)
 

@@ -14,10 +14,12 @@ import logging
 import sys
 import time
 import traceback
+from collections.abc import Mapping
+from types import MappingProxyType
 
 __all__ = ["configure", "bind", "JsonFormatter", "log_event", "current"]
 
-_context: contextvars.ContextVar[dict] = contextvars.ContextVar("qshape_log_context", default={})
+_context: contextvars.ContextVar[Mapping] = contextvars.ContextVar("qshape_log_context", default=MappingProxyType({}))
 
 _RESERVED = set(vars(logging.LogRecord("", 0, "", 0, "", (), None))) | {"message", "asctime", "fields", "color_message"}
 

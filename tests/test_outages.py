@@ -114,7 +114,7 @@ class RedisServer:
                 return
             except OSError:
                 if time.monotonic() > deadline:
-                    raise AssertionError("redis-server did not start")
+                    raise AssertionError("redis-server did not start") from None
                 time.sleep(0.05)
 
     def kill(self) -> None:
@@ -204,5 +204,5 @@ def test_a_broker_killed_and_restarted_empty_idles_no_job(tmp_path):
     finally:
         stack.stop_all()
         redis.kill()
-    for job in [*jobs, job]:
-        assert len(stack.events("job_finished", job["id"])) == 1
+    for each in [*jobs, job]:
+        assert len(stack.events("job_finished", each["id"])) == 1
