@@ -31,6 +31,7 @@ import secrets
 import shutil
 import threading
 import time
+import weakref
 from collections import OrderedDict
 from contextlib import contextmanager
 from pathlib import Path
@@ -103,6 +104,13 @@ class S3Store(BaseStore):
         self._lock = threading.Lock()
         self._listings: OrderedDict = OrderedDict()  # relative -> {name: ArtifactInfo}
         self._names: OrderedDict = OrderedDict()  # dataset relative -> frame names
+        if hasattr(os, "register_at_fork"):  # a pool child forked while another thread held the lock
+            ref = weakref.WeakMethod(self._after_fork)
+            os.register_at_fork(after_in_child=lambda: ref() and ref()())
+
+    def _after_fork(self) -> None:
+        self._lock = threading.Lock()
+        self._client = None
 
     # ------------------------------------------------------------------ plumbing
     @property
