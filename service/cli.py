@@ -78,6 +78,9 @@ def _word_or(kind, words: tuple[str, ...], message: str):
 
 _mass_value = _word_or(int, ("first", "median"), "--mass takes 'first', 'median' or a frame index")
 _laplacian_value = _word_or(float, ("auto",), "--laplacian takes 'auto' or a positive number")
+_UNSET = object()  # a limit flag not given (None is 'default')
+_limit_value = _word_or(_checked(int, lambda v: v >= 0, "a limit is a non-negative integer (0: no limit)"), ("default",),
+                        "a limit is a non-negative integer (0: no limit) or 'default' (the setting's)")
 _rest_shape_value = _word_or(int, ("first", "mean"), "--rest-shape takes 'first', 'mean' or a frame index")
 
 
@@ -257,6 +260,23 @@ def build_parser() -> argparse.ArgumentParser:
     kr.add_argument("key_id", help="the key id (the part after 'qsk_', as in `qshape keys list`)")
     _data_dir_option(kr)
 
+    ten = sub.add_parser("tenants", help="list tenants with their usage and limits; set one tenant's own limits")
+    tsub = ten.add_subparsers(dest="tenants_command", required=True)
+    tl = tsub.add_parser("list", help="each tenant: datasets, stored bytes, active and running jobs, and the limits")
+    tl.add_argument("--json", action="store_true", help="print JSON")
+    _data_dir_option(tl)
+    tq = tsub.add_parser("quota", help="set a tenant's own limits (the others keep the settings' values)",
+                         description="Replace, for one tenant, the limits every tenant has from the settings "
+                                     "(QSHAPE_MAX_ACTIVE_JOBS, QSHAPE_TENANT_*): N (0: no limit), or 'default' to "
+                                     "go back to the setting. Limits not given keep what they were.")
+    tq.add_argument("--tenant", required=True, help="the tenant's name (as in `qshape keys create --tenant`)")
+    tq.add_argument("--json", action="store_true", help="print the tenant's usage and limits as JSON")
+    from service.limits import TENANT_LIMITS
+
+    for name, (_, what) in TENANT_LIMITS.items():
+        tq.add_argument(f"--{name.replace('_', '-')}", dest=name, type=_limit_value, default=_UNSET, help=what)
+    _data_dir_option(tq)
+
     dbp = sub.add_parser("db", help="migrate the records' database to this release (every start does it too)")
     dbsub = dbp.add_subparsers(dest="db_command", required=True)
     du = dbsub.add_parser("upgrade", help="upgrade the database to the newest revision and print it",
@@ -393,6 +413,54 @@ def _warm_worker_kernels(pool: str) -> None:
 def _keys(args) -> int:
     """`qshape keys create|list|revoke`."""
     return _on_database(args, _keys_on)
+
+
+def _tenants(args) -> int:
+    """`qshape tenants list|quota`."""
+    return _on_database(args, _tenants_on)
+
+
+def _tenants_on(db, args) -> int:
+    from sqlalchemy import select
+
+    from service import quotas
+    from service.db import Tenant
+    from service.limits import TENANT_LIMITS
+
+    db.upgrade()
+    settings = _settings(args)
+    if args.tenants_command == "quota":
+        with db.session() as s:
+            tenant_id = s.execute(select(Tenant.id).where(Tenant.name == args.tenant.strip())).scalar_one_or_none()
+        if tenant_id is None:
+            raise ValueError(f"no tenant {args.tenant!r} (tenants come with their first key: qshape keys create --tenant)")
+        given = {name: None if getattr(args, name) == "default" else getattr(args, name)
+                 for name in TENANT_LIMITS if getattr(args, name) is not _UNSET}
+        if not given:
+            raise ValueError("give at least one limit, e.g. --datasets 100 (0: no limit, 'default': the setting's)")
+        quotas.set_limits(db, tenant_id, **given)
+    with db.session() as s:
+        tenants = s.execute(select(Tenant.id, Tenant.name).order_by(Tenant.name)).all()
+    if args.tenants_command == "quota":
+        tenants = [t for t in tenants if t.name == args.tenant.strip()]
+    rows = []
+    for tenant_id, name in tenants:
+        limits = quotas.limits_of(db, settings, tenant_id)
+        rows.append({"tenant": name, "usage": quotas.usage_of(db, tenant_id),
+                     "limits": {k: getattr(limits, k) for k in TENANT_LIMITS}, "own": sorted(limits.own)})
+    if getattr(args, "json", False):
+        print(json.dumps(rows, indent=2))
+        return 0
+    print(f"{'tenant':<24}" + "".join(f"{k:>22}" for k in TENANT_LIMITS))
+    for r in rows:
+        cells = []
+        for k in TENANT_LIMITS:
+            cap = r["limits"][k]
+            used = "" if k not in r["usage"] else f"{r['usage'][k]} / "
+            cells.append(f"{used}{cap or 'no limit'}{'*' if k in r['own'] else ''}")
+        print(f"{r['tenant']:<24}" + "".join(f"{c:>22}" for c in cells))
+    print("(used / limit; * this tenant's own, else the setting's)", file=sys.stderr)
+    return 0
 
 
 def _db(args) -> int:
@@ -550,6 +618,8 @@ def main(argv=None) -> int:
             return _worker(args)
         if args.command == "keys":
             return _keys(args)
+        if args.command == "tenants":
+            return _tenants(args)
         if args.command == "db":
             return _db(args)
         if args.command == "schema":

@@ -19,11 +19,11 @@ from datetime import datetime, timezone
 from pathlib import Path
 from typing import Optional
 
-from sqlalchemy import JSON, DateTime, Float, ForeignKey, Index, Integer, String, Text, create_engine, event, text
+from sqlalchemy import JSON, BigInteger, DateTime, Float, ForeignKey, Index, Integer, String, Text, create_engine, event, text
 from sqlalchemy.engine import Engine, make_url
 from sqlalchemy.orm import DeclarativeBase, Mapped, Session, mapped_column, sessionmaker
 
-__all__ = ["Base", "Tenant", "ApiKey", "Dataset", "Job", "IdempotencyKey", "CallbackSecret", "Callback", "CallbackAttempt", "Expiry", "Database", "utcnow", "new_id", "redact_url", "JOB_STATES", "ACTIVE_STATES", "TERMINAL_STATES"]
+__all__ = ["Base", "Tenant", "ApiKey", "Dataset", "Job", "IdempotencyKey", "CallbackSecret", "Callback", "CallbackAttempt", "Expiry", "TenantQuota", "Database", "utcnow", "new_id", "redact_url", "JOB_STATES", "ACTIVE_STATES", "TERMINAL_STATES"]
 
 from .states import ACTIVE_STATES, JOB_STATES, TERMINAL_STATES  # noqa: E402  (re-exported)
 
@@ -178,6 +178,21 @@ class Expiry(Base):
     id: Mapped[str] = mapped_column(String(40), primary_key=True)
     tenant_id: Mapped[str] = mapped_column(ForeignKey("tenants.id"), index=True)
     expires_at: Mapped[datetime] = mapped_column(DateTime, index=True)
+
+
+class TenantQuota(Base):
+    """One tenant's own limits, where an operator set them (``qshape tenants quota``); a null column
+    is the setting's value for every tenant (:mod:`service.quotas`)."""
+
+    __tablename__ = "tenant_quotas"
+
+    tenant_id: Mapped[str] = mapped_column(ForeignKey("tenants.id"), primary_key=True)
+    active_jobs: Mapped[Optional[int]] = mapped_column(Integer, nullable=True)
+    running_jobs: Mapped[Optional[int]] = mapped_column(Integer, nullable=True)
+    datasets: Mapped[Optional[int]] = mapped_column(Integer, nullable=True)
+    stored_bytes: Mapped[Optional[int]] = mapped_column(BigInteger, nullable=True)
+    uploads_per_minute: Mapped[Optional[int]] = mapped_column(Integer, nullable=True)
+    updated_at: Mapped[datetime] = mapped_column(DateTime, default=utcnow, onupdate=utcnow)
 
 
 def _sqlite_pragmas(dbapi_connection, _record):

@@ -32,7 +32,7 @@ from typing import Optional
 from sqlalchemy import and_, func, or_, select, update
 from sqlalchemy.orm import aliased
 
-from .db import ACTIVE_STATES, Database, Job, utcnow
+from .db import ACTIVE_STATES, Database, Job, TenantQuota, utcnow
 
 __all__ = ["Claim", "claim", "next_queued", "queued_of", "heartbeat", "report_progress", "finish", "release", "cancel", "mark_dispatched", "reap", "state_of",
            "running_on"]
@@ -92,13 +92,14 @@ def claim(db: Database, job_id: str, worker: str, lease_seconds: float, max_atte
 def next_queued(db: Database, max_running: int = 0) -> Optional[tuple[str, int]]:
     """(id, attempt) of the queued job due next: the tenant with the fewest running jobs first,
     then the tenant whose last start is the oldest (never started first), then the oldest job;
-    none of a tenant already running ``max_running`` jobs (when > 0)."""
+    none of a tenant already running as many jobs as it may: its own ``running_jobs`` quota
+    (:class:`service.db.TenantQuota`) where set, else ``max_running`` (0: no limit)."""
     other = aliased(Job)
     running = select(func.count()).where(other.tenant_id == Job.tenant_id, other.state == "running").scalar_subquery()
     last_start = select(func.max(other.started_at)).where(other.tenant_id == Job.tenant_id).scalar_subquery()
-    due = select(Job.id, Job.attempt).where(Job.state == "queued")
-    if max_running > 0:
-        due = due.where(running < max_running)
+    own = select(TenantQuota.running_jobs).where(TenantQuota.tenant_id == Job.tenant_id).scalar_subquery()
+    cap = func.coalesce(own, max_running)
+    due = select(Job.id, Job.attempt).where(Job.state == "queued", or_(cap <= 0, running < cap))
     with db.session() as s:
         row = s.execute(due.order_by(running, last_start.asc().nulls_first(), Job.created_at, Job.id).limit(1)).first()
     return None if row is None else (row[0], row[1])

@@ -798,6 +798,70 @@ def test_tenant_quotas_on_datasets_bytes_and_upload_rate(tmp_path):
             assert client.post("/v1/datasets", files=files(3), headers=b).status_code == 201
 
 
+def test_a_tenants_own_quota_replaces_the_setting_for_it_alone(tmp_path, capsys, monkeypatch):
+    """`qshape tenants quota` gives one tenant its own limits: its refusals name that quota, other
+    tenants keep the setting's, 'default' goes back to the setting and 0 means no limit."""
+    from service.cli import main
+
+    def files(seed):
+        return {"file": ("s.npz", npz_bytes(*small_sequence(seed)))}
+
+    def quota(*flags):
+        assert main(["tenants", "quota", "--tenant", "a", *flags, "--data-dir", str(tmp_path), "--json"]) == 0
+        return json.loads(capsys.readouterr().out)[0]
+
+    monkeypatch.setenv("QSHAPE_TENANT_DATASETS", "3")  # the server's setting, which `qshape tenants` shows too
+    app = create_app(Settings.from_env(data_dir=tmp_path, auth_cache_seconds=0.0))
+    with local_client(app) as client:
+        a, b = ({"Authorization": f"Bearer {create_key(app.state.services.db, n)[1]}"} for n in ("a", "b"))
+        row = quota("--datasets", "1", "--active-jobs", "1")
+        assert row["limits"]["datasets"] == 1 and row["own"] == ["active_jobs", "datasets"]
+        ds = client.post("/v1/datasets", files=files(0), headers=a).json()["id"]
+        r = client.post("/v1/datasets", files=files(1), headers=a)
+        assert r.status_code == 413 and "this tenant's quota datasets=1" in r.json()["detail"], r.text
+        assert [client.post("/v1/datasets", files=files(i), headers=b).status_code for i in range(3)] == [201] * 3
+        r = client.post("/v1/datasets", files=files(3), headers=b)
+        assert r.status_code == 413 and "QSHAPE_TENANT_DATASETS=3" in r.json()["detail"]
+        slow = {"dataset_id": ds, "method": "splocs", "n_components": 3, "params": {"n_iter": 1000, "n_admm_iter": 100}}
+        first = client.post("/v1/jobs", json=slow, headers=a).json()["id"]
+        r = client.post("/v1/jobs", json=slow, headers=a)
+        assert r.status_code == 429 and "this tenant's quota active_jobs=1" in r.json()["detail"], r.text
+        client.post(f"/v1/jobs/{first}/cancel", headers=a)
+        assert quota("--datasets", "default")["limits"]["datasets"] == 3
+        assert [client.post("/v1/datasets", files=files(i), headers=a).status_code for i in (1, 2, 3)] == [201, 201, 413]
+        row = quota("--datasets", "0", "--active-jobs", "default")
+        assert row["own"] == ["datasets"] and row["usage"]["datasets"] == 3
+        assert client.post("/v1/datasets", files=files(4), headers=a).status_code == 201  # 0: no limit
+    assert main(["tenants", "quota", "--tenant", "nobody", "--datasets", "1", "--data-dir", str(tmp_path)]) == 2
+    assert "no tenant 'nobody'" in capsys.readouterr().err
+
+
+def test_a_tenants_own_running_quota_holds_its_jobs_back(tmp_path):
+    from service import lifecycle, quotas
+    from service.db import Database, Tenant, new_id
+
+    db = Database(f"sqlite:///{tmp_path / 'q.db'}")
+    db.upgrade()
+    with db.session() as s:
+        s.add_all([Tenant(id=name, name=name) for name in "ab"])
+        s.flush()
+        for tenant in "aab":
+            s.add(Job(id=new_id("job"), tenant_id=tenant, dataset_id="ds", method="pca", spec={}, state="queued", attempt=0))
+        s.commit()
+    quotas.set_limits(db, "a", running_jobs=1)
+
+    def start_due(max_running=0):
+        due = lifecycle.next_queued(db, max_running)
+        if due is None:
+            return None
+        return lifecycle.claim(db, due[0], "w", lease_seconds=60, max_attempts=3, max_running=max_running)[0].tenant_id
+
+    assert start_due() == "a" and start_due() == "b"
+    assert start_due() is None  # a runs its one; b's setting (0) is no limit but b has nothing queued
+    quotas.set_limits(db, "a", running_jobs=2)
+    assert start_due(max_running=1) == "a"  # its own quota, not the setting, holds for a
+
+
 def test_what_expired_is_swept_with_its_files_but_not_while_a_job_reads_it(tmp_path):
     """expires_in on a dataset and a job: the sweep deletes the finished job with its artifacts and
     the dataset with its file, not before they expire, and not a dataset an active job still reads."""

@@ -9,6 +9,7 @@ except under CI=true.
 
 from __future__ import annotations
 
+import importlib
 import subprocess
 import sys
 import textwrap
@@ -66,8 +67,13 @@ def test_upgrade_is_idempotent_and_keeps_the_rows(db):
         assert s.get(Tenant, "t1").name == "acme"
 
 
+initial = importlib.import_module("service.migrations.versions.0001_initial")
+#: the tables ``create_all`` made at 0.1.0, the last release before migrations (revision 0001's)
+BASELINE_TABLES = [Base.metadata.tables[name] for name in initial.TABLES]
+
+
 def test_a_database_made_by_create_all_is_stamped_not_recreated(db):
-    Base.metadata.create_all(db.engine)  # how every start made the tables before migrations
+    Base.metadata.create_all(db.engine, tables=BASELINE_TABLES)  # how every start made the tables before migrations
     with db.session() as s:
         s.add(Tenant(id="t1", name="acme"))
         s.commit()
@@ -79,7 +85,7 @@ def test_a_database_made_by_create_all_is_stamped_not_recreated(db):
 
 
 def test_a_create_all_database_of_an_older_release_gets_its_missing_tables(db):
-    older = [t for name, t in Base.metadata.tables.items() if name not in ("expiries", "callbacks", "callback_attempts")]
+    older = [t for t in BASELINE_TABLES if t.name not in ("expiries", "callbacks", "callback_attempts")]
     Base.metadata.create_all(db.engine, tables=older)
     assert db.upgrade() == head()
     assert differences(db) == []

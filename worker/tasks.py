@@ -23,7 +23,7 @@ from celery.exceptions import SoftTimeLimitExceeded
 from sqlalchemy.exc import InterfaceError, OperationalError
 
 from qcore.io import load_sequence
-from service import lifecycle, retention
+from service import lifecycle, quotas, retention
 from service.callbacks import Deliverer
 from service.db import Database, Dataset
 from service.logs import bind, log_event
@@ -300,10 +300,11 @@ class Runtime:
                     self._after_finish(claim)
 
     def _after_finish(self, claim: lifecycle.Claim) -> None:
-        """A job ended: POST its callback, and with QSHAPE_TENANT_RUNNING_JOBS set publish a message for
-        a queued job of its tenant (a delivery that found only capped tenants' jobs dropped its message)."""
+        """A job ended: POST its callback, and where the tenant's running jobs are capped
+        (QSHAPE_TENANT_RUNNING_JOBS or its own quota) publish a message for a queued job of its
+        tenant (a delivery that found only capped tenants' jobs dropped its message)."""
         self.callbacks.kick()
-        if self.settings.tenant_running_jobs:
+        if quotas.limits_of(self.db, self.settings, claim.tenant_id).running_jobs:
             waiting = lifecycle.queued_of(self.db, claim.tenant_id)
             if waiting is not None:
                 self.dispatch(waiting)
