@@ -12,7 +12,7 @@ variant against its plain counterpart (target <= 1.3): the ratio of the best tim
 median and range of the ratios within one repeat.
 
 ``--solver`` times only the Laplacian step (5.18), ρ (λ1 L + ρ I)^-1 X with 3K and 4K columns,
-with :class:`~qcore.cholesky.SparseCholesky` (in double precision, and in the single precision
+with :class:`~qcore.kernels.cholesky.SparseCholesky` (in double precision, and in the single precision
 the step uses) against SciPy's SuperLU solve of the same factor
 (and CHOLMOD through ``cholespy`` when that is installed), interleaved, median of 15: the solve
 alone, and the whole step of an iteration (X = U + V_D, the solve, V_D = X - D, D - V_D).
@@ -26,6 +26,11 @@ costs: the Laplacian steps (5.18) and the recorded Laplacian energy (most of it 
 that makes the next U-step's argument), inside each variant's fit and at their isolated minimum
 on the fit's own matrix.
 
+``--backends`` fits the six methods on horse-gallop and on pcow with the compiled backend and with
+the reference one (``QSHAPE_KERNELS``, :mod:`qcore.sparse_backend`), interleaved, best of
+``--repeats``: each one's final objective, E_RMS and wall time, and the relative differences of
+the objective and E_RMS (target <= 1e-5).
+
 ``--reference`` runs, side by side in one process, the re-implementation of the public SPLOCS
 reference in ``benchmarks/splocs_reference.py`` (λ = 2, ρ = 10, twice), qshape's ``SPLOCS`` at the
 equivalent settings (λ = 4, ρ = 20, ``nonnegative_weights=True``) and ``QSPLOCS`` at the same
@@ -37,7 +42,7 @@ compilation or cache load included); warm: the best of three later fits in this 
 reference: its first and second run here, with its BLAS on one thread unless ``--reference-blas``
 says otherwise).
 
-    .venv/bin/python benchmarks/bench_splocs.py [--repeats 3] [-k 50] [--solver | --budget | --precision | --reference]
+    .venv/bin/python benchmarks/bench_splocs.py [--repeats 3] [-k 50] [--solver | --budget | --precision | --backends | --reference]
 """
 
 from __future__ import annotations
@@ -77,7 +82,7 @@ def bench_solver(vertices, faces, k: int):
     import scipy.sparse as sp
     import scipy.sparse.linalg as sla
 
-    from qcore.cholesky import SparseCholesky
+    from qcore.kernels.cholesky import SparseCholesky
 
     L, weight = _fit_laplacian(vertices, faces)
     n = L.shape[0]
@@ -176,7 +181,7 @@ def bench_budget(vertices, faces, k: int, repeats: int):
     times (and at the initialization and the end), work its plain counterpart does not do: all but
     the last energy of an ADMM run come from the pass that makes the next U-step's argument
     (``combine_and_energy``), which costs more than the plain fit's pass without the energy
-    (``admm_kernels.combine``), the others from a pass of their own.  One run prints 0.3 x the plain fit's best time (what the target leaves for it),
+    (``qcore.kernels.admm.combine``), the others from a pass of their own.  One run prints 0.3 x the plain fit's best time (what the target leaves for it),
     the time that work took inside each variant's best fit (the steps, the energies on their own,
     and the passes with the energy less as many plain passes at their isolated minimum), and its
     isolated minimum (best of 30, on the fit's own matrix, single-threaded BLAS as in a fit)
@@ -184,8 +189,8 @@ def bench_budget(vertices, faces, k: int, repeats: int):
     """
     from threadpoolctl import threadpool_limits
 
-    from qcore import admm_kernels
-    from qcore.laplacian_solver import LaplacianSolver
+    from qcore.kernels import admm as admm_kernels
+    from qcore.kernels.laplacian import LaplacianSolver
 
     names = ["splocs", "splocs_lap", "splocs_combined", "qsplocs", "qsplocs_lap", "qsplocs_combined"]
     methods = ("step", "energy", "combine_and_energy")
@@ -214,7 +219,7 @@ def bench_budget(vertices, faces, k: int, repeats: int):
             times = {"step": [], "energy": [], "pass": [], "plain pass": []}
             for _ in range(30):
                 for name, work in (("step", lambda: solver.step(U, out)), ("energy", lambda: solver.energy(E)),
-                                   ("pass", lambda: solver.combine_and_energy(G, P, E, VE, T, lambda a: a)),
+                                   ("pass", lambda: solver.combine_and_energy(G, P, E, VE, T)),
                                    ("plain pass", lambda: admm_kernels.combine(G, E, VE, P, out=T))):
                     t0 = time.perf_counter()
                     work()
@@ -241,19 +246,17 @@ def bench_budget(vertices, faces, k: int, repeats: int):
 
 def bench_precision(vertices, faces, k: int, repeats: int):
     """The six fits in double precision throughout and with their single-precision parts (the
-    U-step, ``qcore.splocs.U_STEP_DTYPE``, and the Laplacian step's substitution), side by side."""
-    import functools
-
+    U-step, ``qcore.kernels.backend.U_STEP_DTYPE``, and the Laplacian step's substitution), side by side."""
     import qcore.splocs
-    from qcore.laplacian_solver import LaplacianSolver
+    from qcore.kernels.backend import CompiledBackend
 
-    default = qcore.splocs.U_STEP_DTYPE
+    default = qcore.splocs.active_backend
     times, results = {}, {}
     try:
         for _ in range(repeats):
             for dtype in (np.float64, np.float32):
-                qcore.splocs.U_STEP_DTYPE = dtype
-                qcore.splocs.LaplacianSolver = functools.partial(LaplacianSolver, dtype=dtype)
+                backend = CompiledBackend(u_step_dtype=dtype, laplacian_dtype=dtype)
+                qcore.splocs.active_backend = lambda: backend
                 for name in NAMES:
                     t0 = time.perf_counter()
                     model = make_estimator(name, k, CONFIG).fit(vertices, faces)
@@ -261,8 +264,7 @@ def bench_precision(vertices, faces, k: int, repeats: int):
                     results[name, dtype] = (model.history_[-1]["total"],
                                             e_rms(vertices, model.inverse_transform(model.weights_)))
     finally:
-        qcore.splocs.U_STEP_DTYPE = default
-        qcore.splocs.LaplacianSolver = LaplacianSolver
+        qcore.splocs.active_backend = default
     print(f"horse-gallop, K = {k}, best of {repeats}: the U-step and the Laplacian step in double and in "
           f"single precision")
     print(f"{'method':18s} {'double s':>9s} {'single s':>9s} {'ratio':>6s} {'objective, double':>18s} "
@@ -275,6 +277,46 @@ def bench_precision(vertices, faces, k: int, repeats: int):
     for precision in (np.float64, np.float32):
         ratio = min(times["qsplocs", precision]) / min(times["splocs", precision])
         print(f"qsplocs / splocs in {np.dtype(precision).name}: {ratio:.2f}")
+
+
+def bench_backends(k: int, repeats: int):
+    """The six fits on horse-gallop and pcow with the compiled and the reference backend, side by side."""
+    from qcore import sparse_backend
+
+    previous = os.environ.get(sparse_backend.ENV_VAR)
+    rows = []
+    try:
+        for dataset in ("horse-gallop", "pcow"):
+            with np.load(DATASETS / f"{dataset}.npz") as d:
+                vertices, faces = d["vertices"], d["faces"]
+            times, results = {}, {}
+            for _ in range(repeats):
+                for name in NAMES:
+                    for kernels in ("compiled", "reference"):
+                        os.environ[sparse_backend.ENV_VAR] = kernels
+                        t0 = time.perf_counter()
+                        model = make_estimator(name, k, CONFIG).fit(vertices, faces)
+                        times.setdefault((name, kernels), []).append(time.perf_counter() - t0)
+                        results[name, kernels] = (model.history_[-1]["total"],
+                                                  e_rms(vertices, model.inverse_transform(model.weights_)))
+            rows.append((dataset, vertices.shape, times, results))
+    finally:
+        if previous is None:
+            os.environ.pop(sparse_backend.ENV_VAR, None)
+        else:
+            os.environ[sparse_backend.ENV_VAR] = previous
+    worst = 0.0
+    for dataset, shape, times, results in rows:
+        print(f"{dataset}, n = {shape[1]}, f = {shape[0]}, K = {k}, best of {repeats}: compiled and reference backends")
+        print(f"{'method':18s} {'objective, compiled':>20s} {'reference':>16s} {'rel. diff':>9s} "
+              f"{'E_RMS, compiled':>16s} {'reference':>12s} {'rel. diff':>9s} {'compiled s':>10s} {'reference s':>11s}")
+        for name in NAMES:
+            (a, ea), (b, eb) = results[name, "compiled"], results[name, "reference"]
+            da, de = abs(b / a - 1), abs(eb / ea - 1)
+            worst = max(worst, da)
+            print(f"{name:18s} {a:20.10g} {b:16.10g} {da:9.1e} {ea:16.8g} {eb:12.8g} {de:9.1e} "
+                  f"{min(times[name, 'compiled']):10.2f} {min(times[name, 'reference']):11.2f}")
+    print(f"largest relative difference of the final objectives: {worst:.1e} (target <= 1e-5)")
 
 
 # issue 25: the reference's published figures on horse-gallop (λ = 2, ρ = 10 in its convention)
@@ -408,6 +450,8 @@ def main():
     parser.add_argument("--solver", action="store_true", help="time only the Laplacian step's solve")
     parser.add_argument("--budget", action="store_true", help="the Laplacian work against the 1.3x allowance")
     parser.add_argument("--precision", action="store_true", help="the fits in double against their single precision")
+    parser.add_argument("--backends", action="store_true",
+                        help="the compiled against the reference backend on horse-gallop and pcow")
     parser.add_argument("--reference", action="store_true",
                         help="side by side with the re-implemented SPLOCS reference (issue 25)")
     parser.add_argument("--reference-blas", type=int, default=1,
@@ -420,6 +464,10 @@ def main():
         t0 = time.perf_counter()
         make_estimator(args.cold, args.k, REFERENCE_METHODS[args.cold]).fit(vertices, faces)
         print(f"{time.perf_counter() - t0!r}")
+        return
+    if args.backends:
+        warm_up(vertices, faces, args.k)
+        bench_backends(args.k, args.repeats)
         return
     if args.reference:
         bench_reference(vertices, faces, args.k, args.reference_blas or None)

@@ -26,7 +26,7 @@ import scipy.sparse.csgraph as csgraph
 
 import igl
 
-from .cholesky import SparseCholesky
+from .sparse_backend import active_backend
 
 __all__ = [
     "check_mesh",
@@ -214,9 +214,10 @@ def interleave_xyz(A) -> sp.csr_matrix:
 # ----------------------------------------------------------------------------------------------
 
 
-def _factorize(A) -> SparseCholesky:
-    """Sparse Cholesky of a symmetric positive definite matrix, for multi-right-hand-side solves."""
-    return SparseCholesky(A)
+def _factorize(A):
+    """A factorization of a symmetric positive definite matrix for multi-right-hand-side solves, by
+    the sparse methods' backend (:func:`qcore.sparse_backend.active_backend`)."""
+    return active_backend().factorize(A)
 
 
 def _boundary_vertices(F: np.ndarray) -> np.ndarray:
@@ -360,10 +361,10 @@ class HeatGeodesics:
         self.n_components = int(n_comp)
 
     @property
-    def heat_factor(self) -> SparseCholesky:
+    def heat_factor(self):
         """The factorization of the heat step's ``M + t L`` (Neumann), on the cotangent Laplacian's
         sparsity pattern: a system on that pattern can reuse its ordering and fill
-        (:class:`~qcore.cholesky.SparseCholesky`'s ``pattern_of``)."""
+        (:class:`~qcore.kernels.cholesky.SparseCholesky`'s ``pattern_of``)."""
         return self._lu_neumann
 
     def distances(self, sources) -> np.ndarray:

@@ -26,7 +26,7 @@ from scipy.linalg import blas
 
 from .qfactor import qcho_solve, qcholesky
 from .quaternion import QArray, identity, random_unit_quaternions
-from .row_threads import cross_product
+from .sparse_backend import cross_product
 
 __all__ = ["RealAlgebra", "QuaternionAlgebra", "right_representation"]
 
@@ -162,7 +162,7 @@ class RealAlgebra(_GroupOperations):
 
     @staticmethod
     def small_parts(S) -> np.ndarray:
-        """A small matrix as (1, k, m) real parts, the form :func:`~qcore.admm_kernels.shrink` takes."""
+        """A small matrix as (1, k, m) real parts, the form :meth:`~qcore.sparse_backend.SparseBackend.shrink` takes."""
         return np.ascontiguousarray(S, dtype=float)[None]
 
     @staticmethod

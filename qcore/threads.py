@@ -8,7 +8,7 @@ Every fit therefore runs inside :func:`fit_threads`:
 
 * BLAS (threadpoolctl) uses :func:`thread_count` threads for pca/qpca, and one thread for the
   sparse methods, whose large products are split over the compiled kernels' threads instead
-  (:mod:`qcore.row_threads`);
+  (:mod:`qcore.kernels.row_threads`);
 * the compiled kernels (numba) use :func:`thread_count` threads.
 
 ``QSHAPE_FIT_THREADS`` (default 1) sets the count for the whole process, read once; a deployment
@@ -58,15 +58,19 @@ def fit_threads(blas: int | None = None):
     if outer is not None and want >= outer:
         yield
         return
-    import numba
+    try:
+        import numba
+    except ImportError:  # the reference backend runs without it (qcore.sparse_backend)
+        numba = None
 
-    kernels = min(n, numba.config.NUMBA_NUM_THREADS)
-    previous_kernels = numba.get_num_threads()
+    previous_kernels = numba.get_num_threads() if numba is not None else None
     _local.blas = want
     try:
-        numba.set_num_threads(kernels)
+        if numba is not None:
+            numba.set_num_threads(min(n, numba.config.NUMBA_NUM_THREADS))
         with threadpool_limits(limits=want, user_api="blas"):
             yield
     finally:
-        numba.set_num_threads(previous_kernels)
+        if numba is not None:
+            numba.set_num_threads(previous_kernels)
         _local.blas = outer

@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
-from qcore import admm_kernels as kernels
-from qcore.row_threads import cross_product, row_product
+from qcore.kernels import admm as kernels
+from qcore.kernels.row_threads import cross_product, row_product
 from qcore.sparse_algebra import QuaternionAlgebra, RealAlgebra
 
 
@@ -128,7 +128,7 @@ def test_combine_with_form_gives_the_quadratic_form_in_the_same_pass(arrays):
     it, and the form as SymmetricForm and the dense trace give it."""
     import scipy.sparse as sp
 
-    from qcore.sparse_kernels import SymmetricForm
+    from qcore.kernels.sparse import SymmetricForm
 
     D, VD, E, VE, G, _ = arrays
     B = sp.random(12, 12, density=0.3, random_state=2)

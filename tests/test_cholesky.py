@@ -7,8 +7,8 @@ import pytest
 import scipy.sparse as sp
 import scipy.sparse.linalg as sla
 
-from qcore import sparse_kernels
-from qcore.cholesky import NotPositiveDefiniteError, SparseCholesky
+from qcore.kernels import sparse as sparse_kernels
+from qcore.kernels.cholesky import NotPositiveDefiniteError, SparseCholesky
 from qcore.operators import cotangent_laplacian
 from qcore.synthetic import grid
 
@@ -225,7 +225,7 @@ def test_compiled_kernels_close_over_numbers_only():
     differently in every process, and the solve kernel that held its three phases that way was
     compiled anew in every process (2-8 s per block width); closing over the width alone, it is
     found in the cache again.  The shrink kernels close over their algebra's flag alone."""
-    from qcore import admm_kernels
+    from qcore.kernels import admm as admm_kernels
 
     for width in (1, 8, 48, 80):
         kernel = sparse_kernels._make_lu_solve(width)

@@ -75,12 +75,12 @@ def test_nonnegative_least_squares_is_optimal():
     """The final step against scipy's NNLS on the data itself."""
     import scipy.optimize
 
-    from qcore.splocs import _nonnegative_least_squares
+    from qcore.sparse_estimator import nonnegative_least_squares
 
     rng = np.random.default_rng(3)
     U = rng.standard_normal((5, 60))
     Y = rng.standard_normal((60, 7))
-    W = _nonnegative_least_squares(U @ U.T, U @ Y)
+    W = nonnegative_least_squares(U @ U.T, U @ Y)
     for t in range(7):
         np.testing.assert_allclose(W[:, t], scipy.optimize.nnls(U.T, Y[:, t])[0], atol=1e-8)
 

@@ -5,15 +5,20 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from qcore import QArray, admm_kernels
+from qcore import QArray
 from qcore.evaluation import error_curve
+from qcore.kernels import admm as admm_kernels
+from qcore.kernels.backend import CompiledBackend
 from qcore.methods import SPARSE_METHODS, make_estimator
 from qcore.operators import cotangent_laplacian
 from qcore.quaternion import pure
+from qcore.sparse_backend import REFERENCE
+from qcore.sparse_estimator import FitState
 from qcore.splocs import QSPLOCS, SPLOCS
 from qcore.synthetic import planted_deformations
 
 METHODS = sorted(SPARSE_METHODS)
+KERNELS = ["compiled", "reference"]  # QSHAPE_KERNELS: the backends the sparse fits run on
 
 
 @pytest.fixture(scope="module")
@@ -86,14 +91,16 @@ def test_history_is_the_minimized_objective(fitted, planted, name):
     np.testing.assert_allclose(last["total"], got["total"], rtol=1e-8)
 
 
+@pytest.mark.parametrize("kernels", KERNELS)
 @pytest.mark.parametrize("name", ["splocs", "qsplocs", "splocs_lap", "qsplocs_combined"])
 @pytest.mark.parametrize("admm_iterations", [1, 4])
-def test_every_record_is_the_objective_at_the_iterate_it_records(planted, name, admm_iterations, monkeypatch):
+def test_every_record_is_the_objective_at_the_iterate_it_records(planted, name, admm_iterations, kernels,
+                                                                monkeypatch):
     """Each record's data, sparsity and Laplacian terms, recomputed from the components X, weights
     W and strengths at the moment of the record: ||Y - X W||^2, Σ Λ_ij ||x_ij|| and
-    (λ1/2) tr(Xᵀ L X).  With the Laplacian, an ADMM iteration is recorded when the next one
-    starts (its energy comes from that pass) and the last after the loop; the Laplacian term is
-    carried over where a weight update leaves the components alone."""
+    (λ1/2) tr(Xᵀ L X).  Every ADMM iteration is recorded at its result; the Laplacian term is
+    carried over where a weight update leaves the components alone.  On either backend."""
+    monkeypatch.setenv("QSHAPE_KERNELS", kernels)
     v, faces, _ = planted
     from qcore.splocs import _SparseComponents
 
@@ -102,8 +109,9 @@ def test_every_record_is_the_objective_at_the_iterate_it_records(planted, name, 
 
     def capture(self, phase, X, W, state, *args, **kwargs):
         A = self._algebra
-        data = float(np.sum((state["Y"] - X @ A.rmul_matrix(W)) ** 2))
-        sparsity = float(np.vdot(state["strength"], A.norms(X)))
+        assert state.backend.name == kernels
+        data = float(np.sum((state.Y - X @ A.rmul_matrix(W)) ** 2))
+        sparsity = float(np.vdot(state.strength, A.norms(X)))
         recorded.append((data, sparsity, A.columns(X).copy()))
         return record(self, phase, X, W, state, *args, **kwargs)
 
@@ -349,25 +357,31 @@ def sparse_sums(monkeypatch):
     return paths
 
 
-# in double precision the fused ADMM is the algorithm to rounding; in the fits' single precision
-# (U-step, Laplacian substitution) it agrees to 1e-6 of the largest entry
-PRECISIONS = {"double": (np.float64, 1e-9, 1e-11), "single": (np.float32, 1e-6, 1e-6)}
+# the backends the transcriptions check, with their tolerances: the reference backend and the
+# compiled one in double precision are the algorithm to rounding; the compiled one in the fits'
+# single precision (U-step, Laplacian substitution) agrees to 1e-6 of the largest entry
+BACKENDS = {"reference": (lambda: REFERENCE, 1e-9, 1e-11),
+            "compiled-double": (lambda: CompiledBackend(np.float64, np.float64), 1e-9, 1e-11),
+            "compiled": (lambda: CompiledBackend(), 1e-6, 1e-6)}
 
 
-@pytest.mark.parametrize("precision", sorted(PRECISIONS))
+def fit_state(backend, Y, strength, W, ywt, laplacian=None):
+    """The state an ADMM run reads, as a fit's weight update leaves it."""
+    return FitState(Y=Y, yy=float(np.vdot(Y, Y)), strength=strength, backend=backend, laplacian=laplacian,
+                    outer=1, ywt=ywt, wwt=W @ (W.H if isinstance(W, QArray) else W.T))
+
+
+@pytest.mark.parametrize("backend_name", sorted(BACKENDS))
 @pytest.mark.parametrize("laplacian", [None, 2.5])
-def test_admm_matches_a_direct_transcription_of_algorithms_4_and_5(planted, laplacian, precision, monkeypatch,
+def test_admm_matches_a_direct_transcription_of_algorithms_4_and_5(planted, laplacian, backend_name, monkeypatch,
                                                                    sparse_sums):
-    """The fused, buffered ADMM on the components gives what Algorithm 4 (plain) or 5 (with the
-    Laplacian) give written out step by step with numpy and SciPy's sparse solve."""
+    """The buffered ADMM on the components, on each backend, gives what Algorithm 4 (plain) or 5
+    (with the Laplacian) give written out step by step with numpy and SciPy's sparse solve."""
     import scipy.sparse as sp
     import scipy.sparse.linalg as sla
 
-    from qcore import splocs
-    from qcore.laplacian_solver import LaplacianSolver
-
-    dtype, rtol, atol = PRECISIONS[precision]
-    monkeypatch.setattr(splocs, "U_STEP_DTYPE", dtype)
+    make_backend, rtol, atol = BACKENDS[backend_name]
+    backend = make_backend()
 
     v, faces, _ = planted
     f, n, _ = v.shape
@@ -380,10 +394,8 @@ def test_admm_matches_a_direct_transcription_of_algorithms_4_and_5(planted, lapl
 
     model = SPLOCS(K, rho=rho, n_admm_iter=iterations, laplacian=laplacian)
     model.history_ = []
-    state = {"Y": Y, "yy": float(np.vdot(Y, Y)), "progress": None, "outer": 1, "total_steps": 1,
-             "strength": strength, "ywt": Y @ W.T, "wwt": W @ W.T,
-             "lap_solver": None if laplacian is None else LaplacianSolver(L, laplacian, rho, dtype=dtype),
-             "shrink_quadratic": True}
+    state = fit_state(backend, Y, strength, W, Y @ W.T,
+                      None if laplacian is None else backend.laplacian(L, laplacian, rho))
     got = model._admm(U0.copy(), W, state).copy()
     again = model._admm(U0.copy(), W, state)  # a second run in the same (reused) buffers
     np.testing.assert_array_equal(again, got)
@@ -409,8 +421,9 @@ def test_admm_matches_a_direct_transcription_of_algorithms_4_and_5(planted, lapl
     expected = D if A_lap is None else E
     np.testing.assert_allclose(got, expected, rtol=rtol, atol=atol * np.abs(expected).max())
     # the history records the objective at the returned iterate: here the last shrink's result is
-    # sparse (its own products) without the Laplacian, dense (the Gram matrix) with it
-    assert sparse_sums[-1] == (laplacian is None)
+    # sparse (the compiled shrink's own products) without the Laplacian, dense (the Gram matrix) with it
+    compiled = backend.name == "compiled"
+    assert sparse_sums[-1] == (laplacian is None) if compiled else not sparse_sums
     norms = np.linalg.norm(got.reshape(n, 3, K), axis=1)
     C = got.reshape(n, 3 * K)
     lap = 0.0 if A_lap is None else 0.5 * laplacian * float(np.vdot(C, L @ C))
@@ -418,32 +431,29 @@ def test_admm_matches_a_direct_transcription_of_algorithms_4_and_5(planted, lapl
     last = model.history_[-1]
     assert last["phase"] == "admm"
     np.testing.assert_allclose([last["data"], last["sparsity"], last["laplacian"]], objective, rtol=1e-9)
-    explained = state["yy"] - objective[0]  # 2 <X, Y W*> - <X* X, W W*>, small next to ||Y||^2 here
-    np.testing.assert_allclose(state["yy"] - last["data"], explained, rtol=1e-8)
+    explained = state.yy - objective[0]  # 2 <X, Y W*> - <X* X, W W*>, small next to ||Y||^2 here
+    np.testing.assert_allclose(state.yy - last["data"], explained, rtol=1e-8)
     # with every result counted as dense, the Gram matrix gives each quadratic term: the same
     monkeypatch.setattr(admm_kernels, "MAX_SPARSE_FRACTION", {3: -1.0, 4: -1.0})
-    state["shrink_quadratic"] = False
+    state.shrink_quadratic = False
     del sparse_sums[:]
     model._admm(U0.copy(), W, state)
-    assert not any(sparse_sums)
+    assert not any(sparse_sums) and (len(sparse_sums) == iterations if compiled else not sparse_sums)
     dense = model.history_[-1]
-    np.testing.assert_allclose(state["yy"] - dense["data"], explained, rtol=1e-8)
+    np.testing.assert_allclose(state.yy - dense["data"], explained, rtol=1e-8)
 
 
-@pytest.mark.parametrize("precision", sorted(PRECISIONS))
-def test_quaternion_admm_matches_a_direct_transcription_of_algorithm_6(planted, precision, monkeypatch,
-                                                                      sparse_sums):
+@pytest.mark.parametrize("backend_name", sorted(BACKENDS))
+def test_quaternion_admm_matches_a_direct_transcription_of_algorithm_6(planted, backend_name, sparse_sums):
     """QSPLOCS_lap's ADMM on the components against Algorithm 6 written with quaternion matrices
     (QArray products, the inverse through the complex adjoint) and SciPy's sparse solve."""
     import scipy.sparse as sp
     import scipy.sparse.linalg as sla
 
-    from qcore import splocs
-    from qcore.laplacian_solver import LaplacianSolver
     from qcore.quaternion import complex_adjoint, random_unit_quaternions
 
-    dtype, rtol, atol = PRECISIONS[precision]
-    monkeypatch.setattr(splocs, "U_STEP_DTYPE", dtype)
+    make_backend, rtol, atol = BACKENDS[backend_name]
+    backend = make_backend()
 
     v, faces, _ = planted
     f, n, _ = v.shape
@@ -464,11 +474,10 @@ def test_quaternion_admm_matches_a_direct_transcription_of_algorithm_6(planted, 
     model = QSPLOCS(K, rho=rho, n_admm_iter=iterations, laplacian=lam1, support_maps=False)
     model.history_ = []
     Y = real(Yq)
-    state = {"Y": Y, "yy": float(np.vdot(Y, Y)), "progress": None, "outer": 1, "total_steps": 1,
-             "strength": strength, "ywt": real(Yq @ Wq.H), "wwt": Wq @ Wq.H,
-             "lap_solver": LaplacianSolver(L, lam1, rho, dtype=dtype), "shrink_quadratic": True}
+    state = fit_state(backend, Y, strength, Wq, real(Yq @ Wq.H), backend.laplacian(L, lam1, rho))
     got = quaternion(model._admm(real(Uq), Wq, state))
-    assert sparse_sums[-1]  # the last result is sparse: the history's quadratic term is the shrink's
+    if backend.name == "compiled":  # the last result is sparse: the history's quadratic term is the shrink's
+        assert sparse_sums[-1]
 
     chi = complex_adjoint(Wq @ Wq.H * 2.0 + QArray(2 * rho * np.eye(K, dtype=complex)))
     inv = np.linalg.inv(chi)
@@ -493,8 +502,8 @@ def test_quaternion_admm_matches_a_direct_transcription_of_algorithm_6(planted, 
     last = model.history_[-1]
     assert last["phase"] == "admm"
     np.testing.assert_allclose([last["data"], last["sparsity"], last["laplacian"]], objective, rtol=1e-9)
-    explained = state["yy"] - objective[0]  # 2 <X, Y W*> - <X* X, W W*>, small next to ||Y||^2 here
-    np.testing.assert_allclose(state["yy"] - last["data"], explained, rtol=1e-8)
+    explained = state.yy - objective[0]  # 2 <X, Y W*> - <X* X, W W*>, small next to ||Y||^2 here
+    np.testing.assert_allclose(state.yy - last["data"], explained, rtol=1e-8)
 
 
 @pytest.mark.parametrize("cls", [SPLOCS, QSPLOCS])
@@ -508,8 +517,7 @@ def test_weight_update_products_give_the_same_objective(planted, cls):
     n = v.shape[1]
     Y = A.data((v - v[0]) * 3.0)
     U, W = A.random(n, 3, rng), A.small_random(3, v.shape[0], rng)
-    state = {"Y": Y, "yy": A.inner(Y, Y), "progress": None, "outer": 1, "total_steps": 1,
-             "strength": rng.uniform(0.5, 2.0, (n, 3)), "lap_solver": None, "shrink_quadratic": True}
+    state = FitState(Y=Y, yy=A.inner(Y, Y), strength=rng.uniform(0.5, 2.0, (n, 3)), backend=REFERENCE, outer=1)
     model.history_ = []
     W, products = model._update_weights(Y, U, W)
     model._record("weights", U, W, state, products=products)
@@ -517,7 +525,7 @@ def test_weight_update_products_give_the_same_objective(planted, cls):
     with_products, direct = model.history_
     for term in ("data", "sparsity", "total"):
         np.testing.assert_allclose(with_products[term], direct[term], rtol=1e-10)
-    assert direct["data"] > 0.01 * state["yy"]  # a real fit residual, not a cancellation
+    assert direct["data"] > 0.01 * state.yy  # a real fit residual, not a cancellation
 
 
 @pytest.mark.parametrize("name", METHODS)

@@ -3,9 +3,12 @@
 import numba
 import pytest
 
-from qcore import admm_kernels, cholesky, row_threads, sparse_kernels, warmup
+from qcore import warmup
+from qcore.kernels import admm as admm_kernels
+from qcore.kernels import cholesky, row_threads
+from qcore.kernels import sparse as sparse_kernels
 from qcore.methods import SPARSE_METHODS, make_estimator
-from qcore.sparse_kernels import MAX_BLOCK_COLUMNS, block_width
+from qcore.kernels.sparse import MAX_BLOCK_COLUMNS, block_width
 from qcore.synthetic import articulated_tube_with_n_vertices
 
 

@@ -33,7 +33,7 @@ __all__ = ["lu_solve", "workspace_shape", "SymmetricForm", "csr64", "KERNEL_LOCK
 #: the precisions the compiled kernels take: double, and single for the Laplacian step and the U-step
 FLOATS = (np.float64, np.float32)
 
-#: the parallel kernels (here and in admm_kernels) run on the threading layer numba finds:
+#: the parallel kernels (here and in :mod:`~qcore.kernels.admm`) run on the threading layer numba finds:
 #: OpenMP where libgomp is installed (as on these machines), else its own workqueue layer, which
 #: must not be entered by two Python threads at once (the service's worker thread and a
 #: caller's), so they take turns.  OpenMP is the faster of the two (the Dockerfile installs

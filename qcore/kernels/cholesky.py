@@ -7,7 +7,7 @@ the sparse methods, the latter with 150-200 right-hand sides in every ADMM itera
 The factorization is SciPy's SuperLU in its symmetric mode: a minimum-degree ordering of
 ``A + Aᵀ`` applied to rows and columns alike and no pivoting off the diagonal, so that
 ``P A Pᵀ = L U`` with ``U = D Lᵀ``; for a positive-definite matrix every pivot is positive, which
-is checked.  The solves run through :func:`~qcore.sparse_kernels.lu_solve`, which goes
+is checked.  The solves run through :func:`~qcore.kernels.sparse.lu_solve`, which goes
 through the right-hand sides in cache-sized blocks of columns in parallel threads.
 
 A matrix with the sparsity pattern of one already factorized (the sparse methods' Laplacian
@@ -24,13 +24,10 @@ import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as sla
 
-from . import sparse_kernels
+from ..sparse_backend import NotPositiveDefiniteError
+from . import sparse as sparse_kernels
 
 __all__ = ["SparseCholesky", "NotPositiveDefiniteError"]
-
-class NotPositiveDefiniteError(ValueError):
-    """The matrix given to :class:`SparseCholesky` is not symmetric positive definite."""
-
 
 def _strict_csr(M, lower: bool) -> sp.csr_matrix:
     """The strictly lower (or upper) triangle of M as float64 CSR with sorted int64 indices."""
@@ -196,7 +193,7 @@ class SparseCholesky:
 
     def dual_variable(self, k: int) -> np.ndarray:
         """A zero dual variable V for :meth:`admm_step` with k columns, kept in this factor's
-        order, block layout (see :func:`~qcore.sparse_kernels.workspace_shape`) and dtype."""
+        order, block layout (see :func:`~qcore.kernels.sparse.workspace_shape`) and dtype."""
         return np.zeros(sparse_kernels.workspace_shape(self.shape[0], k), dtype=self.dtype)
 
     def admm_step(self, B: np.ndarray, dual: np.ndarray, out: np.ndarray, scale: float = 1.0) -> None:

@@ -20,22 +20,21 @@ operation, each of them is a pass through memory; here each group of operations 
   and the caller asks for the other sums only.
 
 The Laplacian step's counterpart, the sparse solve of ``U + V_D`` with the same dual update,
-is :meth:`~qcore.laplacian_solver.LaplacianSolver.step`; it keeps V_D itself and gives D - V_D.
+is :meth:`~qcore.kernels.laplacian.LaplacianSolver.step`; it keeps V_D itself and gives D - V_D.
 
 All arrays are C-contiguous buffers of the same shape unless said otherwise, float64 but for
-the U-step's single-precision side (:data:`~qcore.splocs.U_STEP_DTYPE`): G and the combined
+the U-step's single-precision side (:data:`~qcore.kernels.backend.U_STEP_DTYPE`): G and the combined
 argument ``out`` of :func:`combine`, and the U-step's result, ``U`` of :func:`shrink`, may be
 float32; the sums run in double precision either way.
 """
 
 from __future__ import annotations
 
-from typing import NamedTuple
-
 import numba
 import numpy as np
 
-from .sparse_kernels import FLOATS, KERNEL_LOCK, SymmetricForm, row_form
+from ..sparse_backend import ShrinkSums
+from .sparse import FLOATS, KERNEL_LOCK, SymmetricForm, row_form
 
 __all__ = ["combine", "combine_with_form", "shrink", "ShrinkSums", "MAX_SPARSE_FRACTION"]
 
@@ -200,15 +199,6 @@ def combine_with_form(G, X, V, P, form: SymmetricForm, out) -> float:
     rows = [a.reshape(n, -1) for a in (G, P, X, V, out)]
     with KERNEL_LOCK:
         return float(_combine4_form(*rows, form.diagonal, L.indptr, L.indices, L.data))
-
-
-class ShrinkSums(NamedTuple):
-    """What :func:`shrink` measures at its result X, for the recorded objective."""
-
-    quadratic: float | None  #: <X* X, W W*>, or None when skipped
-    cross: float  #: <X, Y W*>
-    weighted_norms: float  #: Σ_ij threshold_ij ||x_ij||, the sparsity term over ρ
-    nonzero_fraction: float  #: the share of X's groups that are not zero
 
 
 def shrink(U, V, threshold, out, M, YW, with_quadratic=True) -> ShrinkSums:

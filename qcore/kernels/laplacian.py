@@ -9,7 +9,7 @@ quadratic form of ``λ1 L`` gives the Laplacian energy, on its own or in the pas
 next U-step's argument from the same iterate.
 
 The solve's substitution and the dual variable V_D run in single precision
-(:class:`~qcore.cholesky.SparseCholesky` with ``dtype=np.float32``); U, D - V_D and the
+(:class:`~qcore.kernels.cholesky.SparseCholesky` with ``dtype=np.float32``); U, D - V_D and the
 Laplacian energy stay double.  The step is bound by memory traffic, which single precision
 halves: inside a fit V_D has left the cache by the next step, and keeping it in single precision
 made the combined fits on horse-gallop 4-6 % faster on top of the substitution's own 2.5x.  The
@@ -23,7 +23,8 @@ from __future__ import annotations
 import numpy as np
 import scipy.sparse as sp
 
-from . import admm_kernels, sparse_kernels
+from . import admm as admm_kernels
+from . import sparse as sparse_kernels
 from .cholesky import SparseCholesky
 
 __all__ = ["LaplacianSolver"]
@@ -63,12 +64,11 @@ class LaplacianSolver:
             raise RuntimeError("LaplacianSolver.step before reset(k)")
         self._cholesky.admm_step(U, self._dual, out, scale=self.rho)
 
-    def combine_and_energy(self, G: np.ndarray, P: np.ndarray, E: np.ndarray, VE: np.ndarray, out: np.ndarray,
-                           columns) -> float:
+    def combine_and_energy(self, G: np.ndarray, P: np.ndarray, E: np.ndarray, VE: np.ndarray, out: np.ndarray) -> float:
         """``out = G + P + E - V_E``, the next U-step's argument (5.16/5.22), and in the same pass the
-        Laplacian energy of E, :meth:`energy` of ``columns(E)``
-        (:func:`~qcore.admm_kernels.combine_with_form`); ``columns`` gives the real (n, k) view."""
-        return 0.5 * admm_kernels.combine_with_form(*(columns(a) for a in (G, E, VE, P)), self._energy, columns(out))
+        Laplacian energy of E (:func:`~qcore.kernels.admm.combine_with_form`, which reads the
+        arrays as (n, k) real columns)."""
+        return 0.5 * admm_kernels.combine_with_form(G, E, VE, P, self._energy, out)
 
     def energy(self, C: np.ndarray) -> float:
         """(λ1 / 2) tr(C^T L C) for real columns C (n, k): the Laplacian term of (5.12)/(5.20)."""

@@ -1,8 +1,8 @@
 """Products of a big matrix, its rows in two halves on two threads (the sparse fits' BLAS calls).
 
 The sparse fits run BLAS single-threaded: OpenBLAS's own worker threads spin between calls and
-take the cores from the compiled kernels of :mod:`~qcore.sparse_kernels` and
-:mod:`~qcore.admm_kernels`.  The
+take the cores from the compiled kernels of :mod:`~qcore.kernels.sparse` and
+:mod:`~qcore.kernels.admm`.  The
 large products -- the U-step ``T S`` (n x K by K x K) of every iteration, and the Gram matrices
 ``U^T U``, ``U^T Y`` and the product ``Y W^T`` of every weight update -- are split here instead:
 one half of the rows per thread, each a single-threaded GEMM.  The halves run on numba's own
@@ -16,7 +16,7 @@ from __future__ import annotations
 import numba
 import numpy as np
 
-from .sparse_kernels import FLOATS, KERNEL_LOCK
+from .sparse import FLOATS, KERNEL_LOCK
 
 __all__ = ["cross_product", "row_product"]
 
