@@ -1,11 +1,16 @@
-"""The fused ADMM passes and the row-split products against the numpy expressions they replace."""
+"""The fused ADMM passes and the row-split products against the numpy expressions they replace;
+the passes of the backend interface (qcore.sparse_backend) on both backends."""
 
 import numpy as np
 import pytest
 
 from qcore.kernels import admm as kernels
+from qcore.kernels.backend import CompiledBackend
 from qcore.kernels.row_threads import cross_product, row_product
 from qcore.sparse_algebra import QuaternionAlgebra, RealAlgebra
+from qcore.sparse_backend import REFERENCE
+
+BACKENDS = {"compiled": CompiledBackend(np.float64, np.float64), "reference": REFERENCE}
 
 
 @pytest.fixture
@@ -19,6 +24,18 @@ def test_combine(arrays):
     np.testing.assert_allclose(kernels.combine(G, D, VD), G + D - VD, rtol=1e-14, atol=1e-15)
     P = D - VD  # with the Laplacian, D - V_D comes whole from its step
     np.testing.assert_allclose(kernels.combine(G, E, VE, P), G + P + E - VE, rtol=1e-14, atol=1e-15)
+
+
+@pytest.mark.parametrize("backend", sorted(BACKENDS))
+def test_the_backends_combine(arrays, backend):
+    """The U-step's argument through the interface: G + D - V_D (5.10), G + P + E - V_E (5.16)."""
+    D, VD, E, VE, G, _ = arrays
+    out = np.empty_like(D)
+    assert BACKENDS[backend].combine(G, D, VD, out=out) is None
+    np.testing.assert_allclose(out, G + D - VD, rtol=1e-14, atol=1e-15)
+    P = D - VD
+    BACKENDS[backend].combine(G, E, VE, P, out=out)
+    np.testing.assert_allclose(out, G + P + E - VE, rtol=1e-14, atol=1e-15)
 
 
 def test_combine_writes_the_single_precision_u_step_argument(arrays):
@@ -43,8 +60,9 @@ def _objective_inputs(group, n, m, rng):
     return A, M, A.small_parts(M), A.groups(A.cross(Y, W)).copy()
 
 
+@pytest.mark.parametrize("backend", sorted(BACKENDS))
 @pytest.mark.parametrize("group", [3, 4])
-def test_shrink_is_the_group_soft_threshold(group):
+def test_shrink_is_the_group_soft_threshold(group, backend):
     """out = prox(X) and V <- X - out for X = U + V, X never stored."""
     rng = np.random.default_rng(group)
     U, V = (rng.standard_normal((30, group, 5)) for _ in range(2))
@@ -56,7 +74,7 @@ def test_shrink_is_the_group_soft_threshold(group):
     norms = np.linalg.norm(X, axis=1)
     expected = X * np.maximum(1.0 - threshold / np.maximum(norms, 1e-300), 0.0)[:, None, :]
     out, dual = np.empty_like(X), V.copy()
-    kernels.shrink(U, dual, threshold, out, *_objective_inputs(group, 30, 5, rng)[2:])
+    BACKENDS[backend].shrink(U, dual, threshold, out, *_objective_inputs(group, 30, 5, rng)[2:], with_quadratic=True)
     np.testing.assert_allclose(out, expected, rtol=1e-13, atol=1e-15)
     np.testing.assert_allclose(dual, X - expected, rtol=1e-13, atol=1e-15)
     small = (norms <= threshold) & (threshold > 0)
@@ -84,11 +102,13 @@ def test_shrink_of_a_single_precision_u_step(group):
     np.testing.assert_allclose(got, expected, rtol=1e-14)
 
 
+@pytest.mark.parametrize("backend", sorted(BACKENDS))
 @pytest.mark.parametrize("group", [3, 4])
 @pytest.mark.parametrize("rows", [1, 30, 1000])
-def test_shrink_gives_the_objective_sums_at_its_result(group, rows):
+def test_shrink_gives_the_objective_sums_at_its_result(group, rows, backend):
     """<X* X, W W*>, <X, Y W*> and Σ t_ij ||x_ij|| at the shrunk X, against the Gram matrix of
-    the algebra: the quadratic sum goes over each row's nonzero groups only."""
+    the algebra: the compiled shrink's quadratic sum goes over each row's nonzero groups only (the
+    reference shrink leaves it to the Gram matrix)."""
     rng = np.random.default_rng(rows + group)
     m = 7
     U, V = (rng.standard_normal((rows, group, m)) for _ in range(2))
@@ -96,13 +116,17 @@ def test_shrink_gives_the_objective_sums_at_its_result(group, rows):
     A, M, parts, YW = _objective_inputs(group, rows, m, rng)
     out = np.empty_like(U)
     U2, V2 = U.copy(), V.copy()
-    quadratic, cross, weighted, fraction = kernels.shrink(U, V, threshold, out, parts, YW)
+    shrink = BACKENDS[backend].shrink
+    quadratic, cross, weighted, fraction = shrink(U, V, threshold, out, parts, YW, with_quadratic=True)
     X = out.reshape(-1, m) if group == 3 else out.reshape(rows, group * m)  # the algebra's layout
     assert 0 < np.count_nonzero(A.norms(X)) < A.norms(X).size or rows == 1
     assert fraction == np.count_nonzero(A.norms(X)) / A.norms(X).size
-    skipped = kernels.shrink(U2, V2, threshold, np.empty_like(out), parts, YW, with_quadratic=False)
+    skipped = shrink(U2, V2, threshold, np.empty_like(out), parts, YW, with_quadratic=False)
     assert skipped.quadratic is None and skipped[1:] == (cross, weighted, fraction)
-    np.testing.assert_allclose(quadratic, A.inner(A.gram(X), M), rtol=1e-12, atol=1e-12)
+    if backend == "compiled":
+        np.testing.assert_allclose(quadratic, A.inner(A.gram(X), M), rtol=1e-12, atol=1e-12)
+    else:
+        assert quadratic is None
     np.testing.assert_allclose(cross, float(np.vdot(out, YW)), rtol=1e-12, atol=1e-12)
     np.testing.assert_allclose(weighted, float(np.vdot(threshold, A.norms(X))), rtol=1e-12, atol=1e-12)
 

@@ -232,3 +232,31 @@ def test_compiled_kernels_close_over_numbers_only():
         assert [cell.cell_contents for cell in kernel.py_func.__closure__] == [width]
     for kernel in admm_kernels._SHRINK.values():
         assert all(isinstance(cell.cell_contents, bool) for cell in kernel.py_func.__closure__)
+
+
+@pytest.mark.parametrize("backend", ["compiled", "reference"])
+def test_the_backends_factorizations_and_laplacian_steps(backend):
+    """Through the backend interface: the heat method's factorization solves A X = B, and the
+    Laplacian step (5.18) from V_D = 0 gives D - V_D = 2 D - U with D = ρ (λ1 L + ρ I)^-1 U, and
+    the Laplacian energy (λ1 / 2) tr(Uᵀ L U); the compiled step's single-precision substitution
+    to 1e-5 of the largest entry."""
+    from qcore.kernels.backend import CompiledBackend
+    from qcore.sparse_backend import REFERENCE
+
+    be = CompiledBackend() if backend == "compiled" else REFERENCE
+    (V,), F = grid(12, 12)
+    L = cotangent_laplacian(V, F)
+    n = L.shape[0]
+    rng = np.random.default_rng(3)
+    A = sp.csc_matrix(L + 0.5 * sp.identity(n))
+    B = rng.standard_normal((n, 5))
+    np.testing.assert_allclose(be.factorize(A).solve(B), sla.spsolve(A, B), rtol=1e-9, atol=1e-10)
+    lam1, rho, k = 2.0, 3.0, 6
+    step = be.laplacian(L, lam1, rho, pattern_of=be.factorize(A))
+    step.reset(k)
+    U, out = rng.standard_normal((n, k)), np.empty((n, k))
+    step.step(U, out)
+    D = rho * sla.spsolve(sp.csc_matrix(lam1 * L + rho * sp.identity(n)), U)
+    tol = 1e-5 if backend == "compiled" else 1e-10
+    np.testing.assert_allclose(out, 2 * D - U, rtol=tol, atol=tol * np.abs(U).max())
+    assert step.energy(U) == pytest.approx(0.5 * lam1 * float(np.vdot(U, L @ U)), rel=1e-10)
