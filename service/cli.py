@@ -37,7 +37,7 @@ __all__ = ["main", "build_parser"]
 
 #: the top-level modules of the ``service`` extra (pyproject.toml): without them the library and
 #: ``decompose``, ``encode --model``, ``decode --model`` and ``warmup`` run, the rest says what is missing
-SERVICE_MODULES = frozenset({"fastapi", "uvicorn", "httptools", "uvloop", "pydantic", "multipart", "python_multipart",
+SERVICE_MODULES = frozenset({"fastapi", "uvicorn", "httptools", "uvloop", "pydantic", "pydantic_settings", "multipart", "python_multipart",
                              "celery", "kombu", "redis", "sqlalchemy", "psycopg2", "prometheus_client", "httpx",
                              "boto3", "botocore", "alembic", "starlette"})
 

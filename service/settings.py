@@ -1,8 +1,11 @@
 """All configuration of the service and its workers, in one place.
 
-Every setting has a default, an environment variable and (for the few a user changes by hand) a
-``qshape serve`` / ``qshape worker`` flag; flags win over the environment, the environment over
-the defaults.  :data:`ENV_VARS` is the whole list (the compose file test checks against it).
+Every setting has a default, an environment variable ``QSHAPE_<NAME>`` and (for the few a user
+changes by hand) a ``qshape serve`` / ``qshape worker`` flag; flags win over the environment, the
+environment over the defaults.  :class:`Settings` is a pydantic-settings model whose environment
+source reads an explicit mapping (:meth:`Settings.from_env`), so that ``Settings(...)`` is exactly
+its arguments; :data:`ENV_VARS`, the whole list, is derived from its fields (the compose file test
+checks against it).
 
 Modes follow from two variables:
 
@@ -25,9 +28,11 @@ import dataclasses
 import ipaddress
 import os
 from pathlib import Path
-from typing import Literal, Mapping, Optional
+from typing import Annotated, Literal, Mapping, Optional
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+from pydantic import Field, ValidationError, field_validator, model_validator
+from pydantic_settings import BaseSettings, EnvSettingsSource, NoDecode, SettingsConfigDict
+from pydantic_settings.sources.utils import parse_env_vars
 
 __all__ = ["Settings", "SettingsError", "ENV_VARS", "default_data_dir", "is_loopback"]
 
@@ -62,10 +67,34 @@ class SettingsError(ValueError):
     """A configuration value is invalid; the message names the variable."""
 
 
-class Settings(BaseModel):
+#: the prefix of every setting's environment variable
+ENV_PREFIX = "QSHAPE_"
+
+
+class _Environment(EnvSettingsSource):
+    """The ``QSHAPE_*`` variables of ``environ`` (empty ones ignored; ``read_limits`` has variables of
+    its own, one per field of :class:`qcore.io.ReadLimits`, read by :meth:`Settings.from_env`)."""
+
+    def __init__(self, settings_cls, environ: Mapping[str, str]):
+        self._environ = environ
+        super().__init__(settings_cls, env_prefix=ENV_PREFIX, case_sensitive=False, env_ignore_empty=True)
+
+    def _load_env_vars(self):
+        ours = {k: v for k, v in self._environ.items() if k.isupper() and k.startswith(ENV_PREFIX)
+                and k != f"{ENV_PREFIX}READ_LIMITS"}  # QSHAPE_PORT, not qshape_port
+        return parse_env_vars(ours, False, self.env_ignore_empty, self.env_parse_none_str)
+
+
+class Settings(BaseSettings):
     """The configuration of one API or worker process (immutable)."""
 
-    model_config = ConfigDict(frozen=True, extra="forbid")
+    model_config = SettingsConfigDict(frozen=True, extra="forbid", env_prefix=ENV_PREFIX)
+
+    @classmethod
+    def settings_customise_sources(cls, settings_cls, init_settings, env_settings, dotenv_settings,
+                                   file_secret_settings):
+        """Only the arguments: the environment comes in through :meth:`from_env`, explicitly."""
+        return (init_settings,)
 
     data_dir: Path = Field(default_factory=default_data_dir, description="embedded database, broker and default store")
     database_url: Optional[str] = Field(None, description="SQLAlchemy URL; default sqlite:///DATA_DIR/qshape.db")
@@ -95,7 +124,7 @@ class Settings(BaseModel):
     read_limits: dict = Field(default_factory=dict, description="overrides of qcore.io.ReadLimits fields")
     upload_concurrency: int = Field(2, ge=1, description="uploads read and validated at once (each holds its arrays in memory)")
     max_json_bytes: int = Field(256 * 1024, ge=1024, description="largest request body other than a multipart upload (413 beyond)")
-    allowed_hosts: tuple[str, ...] = Field((), description="Host names a loopback-bound server answers besides loopback ones")
+    allowed_hosts: Annotated[tuple[str, ...], NoDecode] = Field((), description="Host names a loopback-bound server answers besides loopback ones")
     max_active_jobs: int = Field(50, ge=1, description="jobs one tenant may have queued or running at once (429 beyond)")
     tenant_running_jobs: int = Field(0, ge=0, description="jobs of one tenant the workers run at once; its others wait "
                                                           "(0: no limit beyond fairness)")
@@ -111,7 +140,7 @@ class Settings(BaseModel):
                                                              "taken body_timeout seconds (408 below; 0: no floor)")
     header_timeout: float = Field(10.0, gt=0, description="seconds a connection has to send a request's line and headers")
     max_connections: int = Field(200, ge=1, description="connections served at once (503 beyond)")
-    callback_allow_hosts: tuple[str, ...] = Field((), description="hosts (names or addresses) a job's callback_url may "
+    callback_allow_hosts: Annotated[tuple[str, ...], NoDecode] = Field((), description="hosts (names or addresses) a job's callback_url may "
                                                                    "name although they are loopback or private")
     callback_timeout: float = Field(10.0, gt=0, le=120, description="seconds one callback POST may take")
     callback_attempts: int = Field(8, ge=1, le=30, description="POSTs of a callback before it is given up "
@@ -177,13 +206,10 @@ class Settings(BaseModel):
     def from_env(cls, environ: Mapping[str, str] | None = None, **overrides) -> "Settings":
         """Settings from ``environ`` (default ``os.environ``), then ``overrides`` (None values ignored)."""
         env = os.environ if environ is None else environ
-        values: dict = {}
-        for var, name in ENV_VARS.items():
-            if var in env and env[var] != "":
-                values[name] = env[var]
+        values: dict = dict(_Environment(cls, env)())
         limits = {}
         for name in _read_limit_fields():
-            var = f"QSHAPE_{name.upper()}"
+            var = f"{ENV_PREFIX}{name.upper()}"
             if env.get(var, "") != "":
                 limits[name] = _number(var, env[var])
         if limits:
@@ -234,54 +260,9 @@ class Settings(BaseModel):
         return value
 
 
-#: environment variable -> Settings field
-ENV_VARS: dict[str, str] = {
-    "QSHAPE_DATA_DIR": "data_dir",
-    "QSHAPE_DATABASE_URL": "database_url",
-    "QSHAPE_BROKER_URL": "broker_url",
-    "QSHAPE_STORE_DIR": "store_dir",
-    "QSHAPE_STORE_URL": "store_url",
-    "QSHAPE_SCRATCH_DIR": "scratch_dir",
-    "QSHAPE_S3_ENDPOINT_URL": "s3_endpoint_url",
-    "QSHAPE_S3_REGION": "s3_region",
-    "QSHAPE_S3_ADDRESSING_STYLE": "s3_addressing_style",
-    "QSHAPE_S3_ORPHAN_SECONDS": "s3_orphan_seconds",
-    "QSHAPE_HOST": "host",
-    "QSHAPE_PORT": "port",
-    "QSHAPE_QUEUE": "queue",
-    "QSHAPE_BROKER_KEY_PREFIX": "broker_key_prefix",
-    "QSHAPE_AUTH_CACHE_SECONDS": "auth_cache_seconds",
-    "QSHAPE_MAX_UPLOAD_BYTES": "max_upload_bytes",
-    "QSHAPE_UPLOAD_CONCURRENCY": "upload_concurrency",
-    "QSHAPE_MAX_JSON_BYTES": "max_json_bytes",
-    "QSHAPE_ALLOWED_HOSTS": "allowed_hosts",
-    "QSHAPE_CALLBACK_ALLOW_HOSTS": "callback_allow_hosts",
-    "QSHAPE_CALLBACK_TIMEOUT": "callback_timeout",
-    "QSHAPE_CALLBACK_ATTEMPTS": "callback_attempts",
-    "QSHAPE_METRICS_TOKEN": "metrics_token",
-    "QSHAPE_MAX_HEADER_BYTES": "max_header_bytes",
-    "QSHAPE_MAX_DECODE_BYTES": "max_decode_bytes",
-    "QSHAPE_AUTH_FAILURES_PER_MINUTE": "auth_failures_per_minute",
-    "QSHAPE_MAX_ACTIVE_JOBS": "max_active_jobs",
-    "QSHAPE_TENANT_RUNNING_JOBS": "tenant_running_jobs",
-    "QSHAPE_TENANT_DATASETS": "tenant_datasets",
-    "QSHAPE_TENANT_STORED_BYTES": "tenant_stored_bytes",
-    "QSHAPE_TENANT_UPLOADS_PER_MINUTE": "tenant_uploads_per_minute",
-    "QSHAPE_HEADER_TIMEOUT": "header_timeout",
-    "QSHAPE_BODY_TIMEOUT": "body_timeout",
-    "QSHAPE_MIN_BODY_RATE": "min_body_rate",
-    "QSHAPE_MAX_CONNECTIONS": "max_connections",
-    "QSHAPE_LEASE_SECONDS": "lease_seconds",
-    "QSHAPE_VISIBILITY_TIMEOUT": "visibility_timeout",
-    "QSHAPE_MAX_ATTEMPTS": "max_attempts",
-    "QSHAPE_REDISPATCH_SECONDS": "redispatch_seconds",
-    "QSHAPE_PROGRESS_INTERVAL": "progress_interval",
-    "QSHAPE_WORKER_CONCURRENCY": "worker_concurrency",
-    "QSHAPE_JOB_SOFT_TIME_LIMIT": "job_soft_time_limit",
-    "QSHAPE_JOB_TIME_LIMIT": "job_time_limit",
-    "QSHAPE_LOG_LEVEL": "log_level",
-    "QSHAPE_LOG_FORMAT": "log_format",
-}
+#: environment variable -> Settings field: ``QSHAPE_<FIELD>`` for each but ``read_limits``, whose
+#: fields have variables of their own (:func:`read_limit_env_vars`)
+ENV_VARS: dict[str, str] = {f"{ENV_PREFIX}{name.upper()}": name for name in Settings.model_fields if name != "read_limits"}
 
 
 def _read_limit_fields() -> tuple:
@@ -292,7 +273,7 @@ def _read_limit_fields() -> tuple:
 
 
 def read_limit_env_vars() -> tuple:
-    return tuple(f"QSHAPE_{name.upper()}" for name in _read_limit_fields())
+    return tuple(f"{ENV_PREFIX}{name.upper()}" for name in _read_limit_fields())
 
 
 def _number(var: str, text: str):
