@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import numpy as np
 
-from .params import Estimator, Param, check_value
 from .quaternion import QArray, pure, random_unit_quaternions, rotate, vector_part
 
 __all__ = [
@@ -24,7 +23,6 @@ __all__ = [
     "move",
     "unmove",
     "check_align",
-    "ALIGN",
     "check_motions",
     "node_motion",
     "RigidAlignment",
@@ -86,12 +84,6 @@ def optimal_right_quaternion(vertices, rotated) -> QArray:
 #: the values of the estimators' ``align`` parameter
 ALIGNS = ("none", "rigid")
 
-#: the ``align`` parameter of every estimator
-ALIGN = Param("align", "choice", "none",
-              "'rigid': align every frame to the rest frame (Kabsch: a proper rotation and a translation) before "
-              "fitting, and put the motions back in the reconstructions and the glTF animation (node rotation and "
-              "translation); 'none': fit the frames as given", choices=ALIGNS)
-
 
 def kabsch(frames, reference, weights=None):
     """The proper rigid motion carrying ``reference`` onto each frame, weighted least squares.
@@ -137,8 +129,9 @@ def unmove(frames, rotations, translations) -> np.ndarray:
 
 
 def check_align(value) -> str:
-    """The ``align`` parameter, validated: "none" or "rigid" (:class:`~qcore.params.InvalidParameterError`)."""
-    check_value(ALIGN, value)
+    """The ``align`` parameter, validated: "none" or "rigid"."""
+    if not isinstance(value, str) or value not in ALIGNS:
+        raise ValueError(f"align must be one of {ALIGNS}, got {value!r}")
     return value
 
 
@@ -199,9 +192,8 @@ def node_motion(motions, centroids=None):
     return rotation_quaternions_xyzw(R), trans
 
 
-class RigidAlignment(Estimator):
-    """The ``align`` option shared by every estimator (pca, qpca and the SPLOCS family), and their
-    scikit-learn base (:class:`~qcore.params.Estimator`); its table entry is :data:`ALIGN`.
+class RigidAlignment:
+    """The ``align`` option shared by every estimator (pca, qpca and the SPLOCS family).
 
     ``align="rigid"``: before fitting, every frame is rigidly aligned to the reference frame
     (:meth:`_alignment_reference`: the first frame, or the sparse methods' rest shape) by
@@ -212,6 +204,9 @@ class RigidAlignment(Estimator):
     :meth:`frame_motions`), and ``inverse_transform(..., motions=(R, t))`` puts the motions back.
     ``align="none"`` (the default) changes nothing.
     """
+
+    def _check_align(self):
+        check_align(getattr(self, "align", "none"))
 
     @property
     def motions_(self):

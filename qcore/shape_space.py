@@ -21,37 +21,29 @@ frames' motions: ``encode`` aligns the frames first and returns their motions
 ``encode`` and ``decode`` repeat the estimators' own arithmetic (``transform`` and
 ``inverse_transform``), so they agree with them to rounding.  :meth:`ShapeSpace.save` writes an
 ``.npz`` of float64/int64/bool/unicode arrays that :meth:`ShapeSpace.load` reads back with
-``allow_pickle=False``.
+``allow_pickle=False`` (the format: :mod:`qcore.shape_space_file`).
 """
 
 from __future__ import annotations
 
-import io
 import json
 import numbers
-import zipfile
 from dataclasses import dataclass
 
 import numpy as np
 
 from . import preprocessing as pre
-from .atomic import write_bytes_atomic
+from . import shape_space_file as _file
 from .methods import METHODS, QUATERNION_METHODS, SPARSE_METHODS
 from .metrics import e_rms
 from .quaternion import QArray
 from .rigid import check_align, check_motions, kabsch, move, unmove
+from .shape_space_file import FORMAT, FORMAT_VERSION
 from .sparse_algebra import QuaternionAlgebra, RealAlgebra
 
 __all__ = ["ShapeSpace", "Encoding", "FORMAT", "FORMAT_VERSION"]
 
-FORMAT = "qshape.shape_space"
-FORMAT_VERSION = 1
 _FLOAT32_BYTES = 4
-
-# keys of the .npz: always present / optional (absent means None)
-_REQUIRED = ("format", "version", "method", "quaternion", "components", "n_vertices", "params_json")
-_OPTIONAL = ("faces", "center", "masses", "mean", "rest_shape", "scale", "offset", "std",
-             "eigenvalues", "explained_variance_ratio", "e_sparsity", "reference", "rotations", "translations")
 
 
 @dataclass(frozen=True)
@@ -221,7 +213,8 @@ class ShapeSpace:
         est_cls, fixed = METHODS[method]
         if type(model) is not est_cls:
             raise ValueError(f"method {method} needs a fitted {est_cls.__name__}, got {type(model).__name__}")
-        model._check_fitted()  # sklearn's NotFittedError, a ValueError
+        if not hasattr(model, "n_components_"):
+            raise ValueError(f"the {est_cls.__name__} is not fitted yet")
         params = {k: v for k, v in model.get_params().items() if k != "n_components"}
         if method in SPARSE_METHODS:
             if not isinstance(params["rest_shape"], (str, numbers.Integral)):
@@ -486,98 +479,21 @@ class ShapeSpace:
             out["gltf"]["moved_vertices"] = nnz.tolist()
         return out
 
-    # ------------------------------------------------------------------ persistence
+    # ------------------------------------------------------------------ persistence (qcore.shape_space_file)
     def to_arrays(self) -> dict:
         """The arrays of the ``.npz`` (float64, int64, bool or unicode; optional fields left out)."""
-        arrays = {
-            "format": np.array(FORMAT), "version": np.array(FORMAT_VERSION, dtype=np.int64),
-            "method": np.array(self.method), "quaternion": np.array(self.quaternion),
-            "components": self.components, "n_vertices": np.array(self.n_vertices, dtype=np.int64),
-            "params_json": np.array(json.dumps(self.params, sort_keys=True, allow_nan=False)),
-        }
-        optional = {"faces": self.faces, "center": self.center, "masses": self.masses, "mean": self.mean,
-                    "rest_shape": self.rest_shape, "scale": self.scale, "offset": self.offset, "std": self.std,
-                    "eigenvalues": self.eigenvalues, "explained_variance_ratio": self.explained_variance_ratio,
-                    "e_sparsity": self.e_sparsity, "reference": self.reference, "rotations": self.rotations,
-                    "translations": self.translations}
-        for key, value in optional.items():
-            if value is None:
-                continue
-            if key == "faces":
-                arrays[key] = np.asarray(value, dtype=np.int64)
-            elif key == "center":
-                arrays[key] = np.array(value)
-            else:
-                arrays[key] = np.asarray(value, dtype=np.float64)
-        return arrays
+        return _file.to_arrays(self)
 
     def save(self, path) -> None:
         """Write the space to ``path`` as an uncompressed ``.npz`` (no pickles), atomically."""
-        buf = io.BytesIO()
-        np.savez(buf, **self.to_arrays())
-        write_bytes_atomic(path, buf.getvalue())
+        _file.save(self, path)
 
     @classmethod
     def load(cls, path) -> "ShapeSpace":
         """Read a space written by :meth:`save`; ValueError says what is wrong with a bad file."""
-        try:
-            with np.load(path, allow_pickle=False) as data:
-                arrays = {k: data[k] for k in data.files}
-        except FileNotFoundError:
-            raise
-        except (OSError, ValueError, zipfile.BadZipFile, EOFError) as exc:
-            raise ValueError(f"{path}: not a shape space .npz ({type(exc).__name__}: {exc})") from None
-        return cls.from_arrays(arrays, source=str(path))
+        return _file.load(cls, path)
 
     @classmethod
     def from_arrays(cls, arrays: dict, source: str = "shape space") -> "ShapeSpace":
         """Rebuild from the arrays of :meth:`to_arrays` (validated)."""
-        missing = [k for k in _REQUIRED if k not in arrays]
-        if missing:
-            raise ValueError(f"{source}: not a shape space (missing {', '.join(missing)})")
-        unknown = sorted(set(arrays) - set(_REQUIRED) - set(_OPTIONAL))
-        if unknown:
-            raise ValueError(f"{source}: unknown field(s) {', '.join(unknown)}")
-
-        def text(key):
-            a = arrays[key]
-            if a.ndim != 0 or a.dtype.kind != "U":
-                raise ValueError(f"{source}: {key} must be a string")
-            return str(a)
-
-        def scalar(key, kind):
-            a = arrays[key]
-            if a.ndim != 0 or a.dtype.kind not in kind:
-                raise ValueError(f"{source}: {key} must be a scalar of kind {kind!r}, got {a.dtype} {a.shape}")
-            return a.item()
-
-        if text("format") != FORMAT:
-            raise ValueError(f"{source}: format is {text('format')!r}, not {FORMAT!r}")
-        version = scalar("version", "iu")
-        if version != FORMAT_VERSION:
-            raise ValueError(f"{source}: format version {version} is not supported (this qshape reads {FORMAT_VERSION})")
-        method = text("method")
-        if method not in METHODS:
-            raise ValueError(f"{source}: unknown method {method!r}")
-        if bool(scalar("quaternion", "b")) != (method in QUATERNION_METHODS):
-            raise ValueError(f"{source}: quaternion flag contradicts the method {method}")
-        n = scalar("n_vertices", "iu")
-        components = arrays["components"]
-        if components.ndim != 3 or components.shape[1] != n:
-            raise ValueError(f"{source}: components of shape {components.shape} do not have n_vertices={n} vertices")
-        try:
-            params = json.loads(text("params_json"))
-        except json.JSONDecodeError as exc:
-            raise ValueError(f"{source}: params_json is not JSON ({exc})") from None
-        if not isinstance(params, dict):
-            raise ValueError(f"{source}: params_json must hold an object")
-        kwargs = {k: arrays[k] for k in _OPTIONAL if k in arrays}
-        if "center" in kwargs:
-            kwargs["center"] = text("center")
-        for key in ("faces",):
-            if key in kwargs and kwargs[key].dtype.kind not in "iu":
-                raise ValueError(f"{source}: faces must be integers, got {kwargs[key].dtype}")
-        try:
-            return cls(method, components, params=params, **kwargs)
-        except ValueError as exc:
-            raise ValueError(f"{source}: {exc}") from None
+        return _file.from_arrays(cls, arrays, source)
