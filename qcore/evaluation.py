@@ -30,26 +30,23 @@ from __future__ import annotations
 import numbers
 
 import numpy as np
+from sklearn.base import clone
 
 from .metrics import e_rms
+from .params import InvalidParameterError
 from .quaternion import QArray
 
-__all__ = ["kfold_splits", "clone", "error_curve", "error_curves", "refit_error_curves", "gram_error_curves",
+__all__ = ["kfold_splits", "error_curve", "error_curves", "refit_error_curves", "gram_error_curves",
            "fold_of_frame", "supports_gram_curves"]
-
-
-def clone(estimator):
-    """A fresh, unfitted estimator with the same parameters."""
-    return type(estimator)(**estimator.get_params())
 
 
 def kfold_splits(n_frames: int, folds: int, seed=0):
     """Shuffled k-fold splits of frame indices: a list of (train, test) index arrays."""
     if not isinstance(folds, numbers.Integral) or isinstance(folds, bool):
-        raise ValueError(f"folds must be a whole number, got {folds!r}")
+        raise InvalidParameterError("folds", f"folds must be a whole number, got {folds!r}")
     folds = int(folds)
     if not 2 <= folds <= n_frames:
-        raise ValueError(f"folds must be between 2 and the number of frames ({n_frames}), got {folds}")
+        raise InvalidParameterError("folds", f"folds must be between 2 and the number of frames ({n_frames}), got {folds}")
     order = np.random.default_rng(seed).permutation(n_frames)
     parts = np.array_split(order, folds)
     return [(np.sort(np.concatenate(parts[:i] + parts[i + 1 :])), np.sort(parts[i])) for i in range(folds)]
@@ -92,9 +89,7 @@ def _fixed_masses(estimator, vertices, faces):
         return estimator
     from .preprocessing import vertex_masses
 
-    params = estimator.get_params()
-    params["mass"] = vertex_masses(estimator.mass, np.asarray(vertices), faces)
-    return type(estimator)(**params)
+    return clone(estimator).set_params(mass=vertex_masses(estimator.mass, np.asarray(vertices), faces))
 
 
 def memory_floats(model) -> list[int]:

@@ -15,6 +15,8 @@ from __future__ import annotations
 import os
 import re
 
+from .params import InvalidParameterError
+
 __all__ = ["ENV_VAR", "DEFAULT_FRACTION", "MemoryBudgetError", "memory_budget", "check_memory", "human_bytes",
            "physical_memory"]
 
@@ -25,9 +27,9 @@ DEFAULT_FRACTION = 0.5
 _SUFFIX = {"": 1, "K": 1024, "M": 1024**2, "G": 1024**3, "T": 1024**4}
 
 
-class MemoryBudgetError(ValueError):
-    """A computation's working set would exceed the memory budget; the message names the field,
-    the bytes it would need and the budget."""
+class MemoryBudgetError(InvalidParameterError):
+    """A computation's working set would exceed the memory budget; ``param`` and the start of the
+    message name the field to change, the message the bytes it would need and the budget."""
 
 
 def physical_memory() -> int:
@@ -61,9 +63,9 @@ def human_bytes(n: float) -> str:
 def check_memory(needed: float, what: str, field: str, hint: str = "") -> None:
     """Raise :class:`MemoryBudgetError` when ``needed`` bytes (for ``what``) exceed the budget.
 
-    The message starts with ``field`` (the request field to change) so that the service can name it.
+    ``field`` is the parameter or request field to change: the error's ``param`` and the start of its message.
     """
     budget = memory_budget()
     if needed > budget:
-        raise MemoryBudgetError(f"{field} {what} would need {human_bytes(needed)} ({int(needed)} bytes), more than "
+        raise MemoryBudgetError(field, f"{field} {what} would need {human_bytes(needed)} ({int(needed)} bytes), more than "
                                 f"the memory budget of {human_bytes(budget)} ({ENV_VAR})" + (f"; {hint}" if hint else ""))

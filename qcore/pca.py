@@ -27,10 +27,11 @@ import scipy.linalg
 from scipy.linalg import blas
 
 from . import preprocessing as pre
+from .params import Param
 from .qfactor import qcholesky, qsolve_triangular
 from .qlinalg import qeigh, qeigvalsh
 from .quaternion import QArray
-from .rigid import RigidAlignment
+from .rigid import ALIGN, RigidAlignment
 from .memory import check_memory, human_bytes, memory_budget
 from .threads import fit_threads
 
@@ -60,7 +61,21 @@ class _ShapePCA(RigidAlignment):
     #: eigenvalues below rtol * f * eps * λ_1 are at the Gram matrix's rounding level: numerically zero
     _rank_rtol = 100.0
 
-    def __init__(self, n_components=None, solver="auto", mass=None, center="centroid", subtract_mean=False,
+    _parameters = (
+        Param("n_components", "int", None, "the number of components K, or the fewest explaining this variance "
+              "fraction (4.6); None: as many as the rank allows", low=1, none=True, role="size",
+              accept=lambda v: pre.is_energy_fraction(v), what="None, a count >= 1 or an energy fraction in (0, 1]"),
+        Param("solver", "choice", "auto", "eigen solver: the f x f Gram matrix (snapshots, 4.7/4.13), the covariance "
+              "(4.2/4.11), or the smaller (auto)", choices=SOLVERS),
+        Param("mass", "int", None, "mass weighting (4.10): the mass matrix of the frame 'median' (median area), "
+              "'first' or a frame index, or (n,) masses; None: none", choices=pre.MASS_SAMPLES, none=True, role="top",
+              accept=lambda v: np.ndim(v) == 1, what="None, 'first', 'median', a frame index or an (n,) array"),
+        Param("center", "choice", "centroid", "per-frame centring (4.21-4.23)", choices=pre.CENTERS, role="top"),
+        Param("subtract_mean", "bool", False, "also subtract the mean frame (default: the first component carries it)"),
+        ALIGN,
+    )
+
+    def __init__(self, n_components=None, *, solver="auto", mass=None, center="centroid", subtract_mean=False,
                  align="none"):
         self.n_components = n_components
         self.solver = solver
@@ -68,19 +83,6 @@ class _ShapePCA(RigidAlignment):
         self.center = center
         self.subtract_mean = subtract_mean
         self.align = align
-
-    # ---------------------------------------------------------------- parameters and data
-    def get_params(self) -> dict:
-        return {k: getattr(self, k) for k in ("n_components", "solver", "mass", "center", "subtract_mean", "align")}
-
-    def _check_params(self):
-        if not isinstance(self.subtract_mean, (bool, np.bool_)):
-            raise ValueError(f"subtract_mean must be true or false, got {self.subtract_mean!r}")
-        if self.solver not in SOLVERS:
-            raise ValueError(f"solver must be one of {SOLVERS}, got {self.solver!r}")
-        if self.center not in pre.CENTERS:
-            raise ValueError(f"center must be one of {pre.CENTERS}, got {self.center!r}")
-        self._check_align()
 
     def _prepare(self, vertices, faces, store=True):
         """Validate, compute masses, align (``align="rigid"``: to the first frame, mass-weighted when
@@ -256,10 +258,6 @@ class _ShapePCA(RigidAlignment):
 
     def fit_transform(self, vertices, faces=None) -> np.ndarray:
         return self.fit(vertices, faces).weights_
-
-    def _check_fitted(self):
-        if not hasattr(self, "n_components_"):
-            raise RuntimeError(f"this {type(self).__name__} is not fitted yet; call fit(vertices, faces) first")
 
     # ---------------------------------------------------------------- projection
     def frame_centroids(self, vertices) -> np.ndarray:

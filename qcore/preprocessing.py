@@ -12,6 +12,8 @@ import numbers
 
 import numpy as np
 
+from .params import InvalidParameterError
+
 CENTERS = ("centroid", "mass", "none")
 MASS_SAMPLES = ("first", "median")
 
@@ -57,17 +59,26 @@ def check_faces(faces, n_vertices: int) -> np.ndarray:
     return f.astype(np.int64, copy=False)
 
 
+def is_energy_fraction(value) -> bool:
+    """``value`` is an energy fraction in (0, 1] of (4.6), the other form of ``n_components``."""
+    return (isinstance(value, numbers.Real) and not isinstance(value, (bool, np.bool_))
+            and not isinstance(value, numbers.Integral) and 0.0 < float(value) <= 1.0)
+
+
 def check_n_components(n_components, max_rank: int):
-    """Return ("count", k) or ("energy", fraction) for the estimators' ``n_components``."""
+    """Return ("count", k) or ("energy", fraction) for the estimators' ``n_components``
+    (:class:`~qcore.params.InvalidParameterError` naming it otherwise)."""
     if n_components is None:
         return "count", max_rank
     if isinstance(n_components, numbers.Integral) and not isinstance(n_components, bool):
         if not 1 <= n_components <= max_rank:
-            raise ValueError(f"n_components must be between 1 and {max_rank} (the largest possible rank), got {n_components}")
+            raise InvalidParameterError("n_components", f"n_components must be between 1 and {max_rank} (the largest "
+                                                        f"possible rank), got {n_components}")
         return "count", int(n_components)
-    if isinstance(n_components, numbers.Real) and not isinstance(n_components, bool) and 0.0 < float(n_components) <= 1.0:
+    if is_energy_fraction(n_components):
         return "energy", float(n_components)
-    raise ValueError(f"n_components must be a count >= 1 or an energy fraction in (0, 1], got {n_components!r}")
+    raise InvalidParameterError("n_components", f"n_components must be a count >= 1 or an energy fraction in (0, 1], "
+                                                f"got {n_components!r}")
 
 
 def mass_sample_index(mass, vertices: np.ndarray, faces: np.ndarray) -> int:

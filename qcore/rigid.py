@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from .params import Estimator, Param, check_value
 from .quaternion import QArray, pure, random_unit_quaternions, rotate, vector_part
 
 __all__ = [
@@ -23,6 +24,7 @@ __all__ = [
     "move",
     "unmove",
     "check_align",
+    "ALIGN",
     "check_motions",
     "node_motion",
     "RigidAlignment",
@@ -84,6 +86,12 @@ def optimal_right_quaternion(vertices, rotated) -> QArray:
 #: the values of the estimators' ``align`` parameter
 ALIGNS = ("none", "rigid")
 
+#: the ``align`` parameter of every estimator
+ALIGN = Param("align", "choice", "none",
+              "'rigid': align every frame to the rest frame (Kabsch: a proper rotation and a translation) before "
+              "fitting, and put the motions back in the reconstructions and the glTF animation (node rotation and "
+              "translation); 'none': fit the frames as given", choices=ALIGNS)
+
 
 def kabsch(frames, reference, weights=None):
     """The proper rigid motion carrying ``reference`` onto each frame, weighted least squares.
@@ -129,9 +137,8 @@ def unmove(frames, rotations, translations) -> np.ndarray:
 
 
 def check_align(value) -> str:
-    """The ``align`` parameter, validated: "none" or "rigid"."""
-    if not isinstance(value, str) or value not in ALIGNS:
-        raise ValueError(f"align must be one of {ALIGNS}, got {value!r}")
+    """The ``align`` parameter, validated: "none" or "rigid" (:class:`~qcore.params.InvalidParameterError`)."""
+    check_value(ALIGN, value)
     return value
 
 
@@ -192,8 +199,9 @@ def node_motion(motions, centroids=None):
     return rotation_quaternions_xyzw(R), trans
 
 
-class RigidAlignment:
-    """The ``align`` option shared by every estimator (pca, qpca and the SPLOCS family).
+class RigidAlignment(Estimator):
+    """The ``align`` option shared by every estimator (pca, qpca and the SPLOCS family), and their
+    scikit-learn base (:class:`~qcore.params.Estimator`); its table entry is :data:`ALIGN`.
 
     ``align="rigid"``: before fitting, every frame is rigidly aligned to the reference frame
     (:meth:`_alignment_reference`: the first frame, or the sparse methods' rest shape) by
@@ -204,9 +212,6 @@ class RigidAlignment:
     :meth:`frame_motions`), and ``inverse_transform(..., motions=(R, t))`` puts the motions back.
     ``align="none"`` (the default) changes nothing.
     """
-
-    def _check_align(self):
-        check_align(getattr(self, "align", "none"))
 
     @property
     def motions_(self):

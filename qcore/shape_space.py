@@ -213,8 +213,7 @@ class ShapeSpace:
         est_cls, fixed = METHODS[method]
         if type(model) is not est_cls:
             raise ValueError(f"method {method} needs a fitted {est_cls.__name__}, got {type(model).__name__}")
-        if not hasattr(model, "n_components_"):
-            raise ValueError(f"the {est_cls.__name__} is not fitted yet")
+        model._check_fitted()  # sklearn's NotFittedError, a ValueError
         params = {k: v for k, v in model.get_params().items() if k != "n_components"}
         if method in SPARSE_METHODS:
             if not isinstance(params["rest_shape"], (str, numbers.Integral)):

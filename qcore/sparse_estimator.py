@@ -19,6 +19,7 @@ import numpy as np
 from . import preprocessing as pre
 from .memory import check_memory
 from .operators import vertex_masses
+from .params import InvalidParameterError
 from .rigid import RigidAlignment
 from .sparse_backend import LaplacianStep, SparseBackend
 
@@ -65,18 +66,20 @@ class SparseEstimatorBase(RigidAlignment):
         return 2 * f * n * 3 * 8 + 12 * n * K * d * 8 + 2 * f * K * d * 8 + 512 * n
 
     def check_sizes(self, n_frames: int, n_vertices: int) -> None:
-        """Raise the ValueError that :meth:`fit` would raise about K, the rest shape and memory for
+        """Raise the InvalidParameterError that :meth:`fit` would raise about K, the rest shape and memory for
         frames of these sizes (for a service to reject a request before the data are loaded)."""
         K, rest = int(self.n_components), self.rest_shape
         if K > n_vertices:
-            raise ValueError(f"n_components must be at most the number of vertices ({n_vertices}), got {K}")
+            raise InvalidParameterError("n_components", f"n_components must be at most the number of vertices "
+                                                        f"({n_vertices}), got {K}")
         check_memory(self.memory_bytes(n_frames, n_vertices), f"= {K} on {n_frames} frames x {n_vertices} vertices",
                      "n_components", "use fewer components")
         if isinstance(rest, numbers.Integral) and not -n_frames <= rest < n_frames:
-            raise ValueError(f"rest_shape frame index {rest} is outside {-n_frames}..{n_frames - 1} "
-                             f"({n_frames} frames)")
+            raise InvalidParameterError("rest_shape", f"rest_shape frame index {rest} is outside "
+                                                      f"{-n_frames}..{n_frames - 1} ({n_frames} frames)")
         if not isinstance(rest, (str, numbers.Integral)) and np.shape(rest) != (n_vertices, 3):
-            raise ValueError(f"rest_shape positions have shape {np.shape(rest)}, the frames ({n_vertices}, 3)")
+            raise InvalidParameterError("rest_shape", f"rest_shape positions have shape {np.shape(rest)}, the frames "
+                                                      f"({n_vertices}, 3)")
 
     def _rest(self, v: np.ndarray) -> np.ndarray:
         """The rest shape (n, 3) that the frames ``v`` are taken relative to (5.3); sizes checked

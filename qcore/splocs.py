@@ -30,12 +30,12 @@ objective, and projection of new frames is least squares (5.24-5.28)
 
 from __future__ import annotations
 
-import numbers
-
 import numpy as np
 
 from . import preprocessing as pre
 from .operators import HeatGeodesics
+from .params import STABLE_RANGE, InvalidParameterError, Param
+from .rigid import ALIGN
 from .sparse_algebra import QuaternionAlgebra, RealAlgebra
 from .sparse_backend import NotPositiveDefiniteError, active_backend
 from .sparse_estimator import FitState, SparseEstimatorBase, e_sparsity
@@ -54,15 +54,63 @@ MAX_STRENGTH = 1e8
 RHO_RANGE = (1e-8, 1e8)
 
 
+def _rest_positions(rest) -> bool:
+    """``rest_shape`` given as (n, 3) real, finite positions (their n is checked against the frames')."""
+    try:
+        positions = np.asarray(rest)
+    except ValueError:  # ragged nested lists
+        positions = None
+    if positions is None or positions.ndim != 2 or positions.shape[1] != 3 or positions.dtype.kind not in "iuf":
+        got = ("a ragged list" if positions is None else repr(rest) if positions.ndim == 0
+               else f"an array of shape {positions.shape} and dtype {positions.dtype}")
+        raise InvalidParameterError("rest_shape", "rest_shape must be 'first', 'mean', a frame index or (n, 3) real "
+                                                  f"positions, got {got}")
+    if not np.all(np.isfinite(positions)):
+        raise InvalidParameterError("rest_shape", "rest_shape positions contain non-finite coordinates")
+    return True
+
+
 class _SparseComponents(SparseEstimatorBase):
     """The alternating optimization shared by :class:`SPLOCS` and :class:`QSPLOCS`."""
 
     _algebra = RealAlgebra()
     floats_per_vertex = 3
 
+    _parameters = (
+        Param("n_components", "int", 10, "the number of components K", low=1, role="size"),
+        Param("sparsity", "real", 3.0, "λ of (5.4)/(5.7); λ2 of (5.12)/(5.20) with a Laplacian; for ||X - W C||² "
+              "without ½, so twice the SPLOCS reference's λ (which halves the data term)", low=0, high=MAX_STRENGTH,
+              why=STABLE_RANGE),
+        Param("laplacian", "real", None, "λ1 of the Laplacian term (5.12)/(5.20): a positive number, or 'auto' (n/250)",
+              low=0, low_open=True, high=MAX_STRENGTH, choices=("auto",), none=True,
+              why=STABLE_RANGE, what="None, 'auto' (n/250) or a finite positive number", role="term"),
+        Param("support_maps", "bool", True, "the spatially varying strengths Λ of (5.5) in the objective (they always "
+              "seed the greedy initialization, 5.3.1)", role="fixed"),
+        Param("d_min", "real", 0.2, "support maps (5.5): geodesic distance below which a vertex is free", low=0),
+        Param("d_max", "real", 0.6, "support maps (5.5): distance beyond which the full penalty applies", low=0,
+              low_open=True),
+        Param("rho", "real", 10.0, "ADMM penalty parameter ρ (Algorithms 4-6)", low=0, low_open=True,
+              floor=RHO_RANGE[0], high=RHO_RANGE[1], why=STABLE_RANGE),
+        Param("n_iter", "int", 5, "outer iterations", low=0, flag="--iterations"),
+        Param("n_admm_iter", "int", 20, "ADMM iterations per outer iteration", low=1, flag="--admm-iterations"),
+        Param("rest_shape", "int", "first", "rest shape subtracted (5.3): 'first', 'mean' or a frame index",
+              choices=("first", "mean"), accept=_rest_positions,
+              what="'first', 'mean', a frame index or (n, 3) positions"),
+        Param("init", "choice", "greedy", "initialization (5.3.1)", choices=INITS),
+        Param("random_state", "int", None, "seed of random choices", low=0,
+              none=True, accept=lambda v: isinstance(v, np.random.Generator),
+              what="None, a non-negative integer or a numpy Generator"),
+        Param("scale_to_box", "bool", True, "scale the frames into the unit box first (7.1)"),
+        Param("normalize", "bool", True, "divide the displacements by their standard deviation"),
+        Param("nonnegative_weights", "bool", False, "keep every weight >= 0 (the SPLOCS reference's convention; the "
+              "thesis's (5.2) allows signed weights); real methods only"),
+        ALIGN,
+    )
+
     def __init__(
         self,
         n_components=10,
+        *,
         sparsity=3.0,
         laplacian=None,
         support_maps=True,
@@ -96,72 +144,16 @@ class _SparseComponents(SparseEstimatorBase):
         self.nonnegative_weights = nonnegative_weights
         self.align = align
 
-    _PARAMS = ("n_components", "sparsity", "laplacian", "support_maps", "d_min", "d_max", "rho", "n_iter",
-               "n_admm_iter", "rest_shape", "init", "random_state", "scale_to_box", "normalize", "nonnegative_weights", "align")
-
-    def get_params(self) -> dict:
-        return {k: getattr(self, k) for k in self._PARAMS}
-
     # ------------------------------------------------------------------ validation
-    def _check_params(self):
-        def positive(name, integer=False, allow_zero=False, low=None, high=None):
-            v = getattr(self, name)
-            kind = numbers.Integral if integer else numbers.Real
-            what = f"{'non-negative' if allow_zero else 'positive'} {'integer' if integer else 'number'}"
-            if not isinstance(v, kind) or isinstance(v, bool):
-                raise ValueError(f"{name} must be a {what}, got {v!r}")
-            if not np.isfinite(v):
-                raise ValueError(f"{name} must be a finite {what}, got {v!r}")
-            if not (v >= 0 if allow_zero else v > 0):
-                raise ValueError(f"{name} must be a {what}, got {v!r}")
-            if (low is not None and v < low) or (high is not None and v > high):
-                raise ValueError(f"{name} must be between {low or 0:g} and {high:g} (the range in which the "
-                                 f"iterations' arithmetic stays finite), got {v!r}")
-
-        positive("n_components", integer=True)
-        positive("sparsity", allow_zero=True, high=MAX_STRENGTH)
-        positive("d_max")
-        positive("d_min", allow_zero=True)
-        positive("rho", low=RHO_RANGE[0], high=RHO_RANGE[1])
-        positive("n_iter", integer=True, allow_zero=True)
-        positive("n_admm_iter", integer=True)
+    def _check_cross_params(self):
+        """The rules between parameters; each one alone is checked against :attr:`_parameters`."""
         if not self.d_min < self.d_max:
-            raise ValueError(f"d_min must be smaller than d_max, got d_min={self.d_min}, d_max={self.d_max}")
-        if self.laplacian is not None and self.laplacian != "auto":
-            lap = self.laplacian
-            if not isinstance(lap, numbers.Real) or isinstance(lap, bool) or not lap > 0 or not np.isfinite(lap):
-                raise ValueError(f"laplacian must be None, 'auto' (n/250) or a finite positive number, got {lap!r}")
-            if lap > MAX_STRENGTH:
-                raise ValueError(f"laplacian must be at most {MAX_STRENGTH:g} (the range in which the iterations' "
-                                 f"arithmetic stays finite), got {lap!r}")
-        if self.init not in INITS:
-            raise ValueError(f"init must be one of {INITS}, got {self.init!r}")
-        for name in ("support_maps", "scale_to_box", "normalize", "nonnegative_weights"):
-            if not isinstance(getattr(self, name), (bool, np.bool_)):
-                raise ValueError(f"{name} must be true or false, got {getattr(self, name)!r}")
+            raise InvalidParameterError("d_min", f"d_min must be smaller than d_max, got d_min={self.d_min}, "
+                                                 f"d_max={self.d_max}")
         if self.nonnegative_weights and self.floats_per_vertex == 4:
-            raise ValueError("nonnegative_weights applies to real weights (splocs and its variants); a quaternion "
-                             "weight has no sign")
-        self._check_align()
-        rs = self.random_state
-        if not (rs is None or isinstance(rs, np.random.Generator) or (isinstance(rs, numbers.Integral) and not isinstance(rs, bool) and rs >= 0)):
-            raise ValueError(f"random_state must be None, a non-negative integer or a numpy Generator, got {rs!r}")
-        rest = self.rest_shape
-        if isinstance(rest, bool) or (isinstance(rest, str) and rest not in ("first", "mean")):
-            raise ValueError(f"rest_shape must be 'first', 'mean', a frame index or (n, 3) positions, got {rest!r}")
-        if not isinstance(rest, (str, numbers.Integral)):  # positions
-            try:
-                positions = np.asarray(rest)
-            except ValueError:  # ragged nested lists
-                positions = None
-            if positions is None or positions.ndim != 2 or positions.shape[1] != 3 or positions.dtype.kind not in "iuf":
-                got = ("a ragged list" if positions is None else repr(rest) if positions.ndim == 0
-                       else f"an array of shape {positions.shape} and dtype {positions.dtype}")
-                raise ValueError(f"rest_shape must be 'first', 'mean', a frame index or (n, 3) real positions, got {got}")
-            if not np.all(np.isfinite(positions)):
-                raise ValueError("rest_shape positions contain non-finite coordinates")
+            raise InvalidParameterError("nonnegative_weights", "nonnegative_weights applies to real weights (splocs and "
+                                        "its variants); a quaternion weight has no sign")
 
-    # ------------------------------------------------------------------ the phases
     def _optimize(self, Y, geo, state, n, K, rng):
         """The alternating optimization: Algorithm 3 (or a random start), then ``n_iter`` rounds of the
         weight update (5.2), the support maps (5.5) and ADMM on the components (Algorithms 4-6), then
@@ -366,10 +358,6 @@ class _SparseComponents(SparseEstimatorBase):
         self.components_ = A.components_array(self._U)
         self.weights_ = A.weights_array(W)
         return self
-
-    def _check_fitted(self):
-        if not hasattr(self, "components_"):
-            raise RuntimeError(f"this {type(self).__name__} is not fitted yet; call fit(vertices, faces) first")
 
 
 class SPLOCS(_SparseComponents):

@@ -84,14 +84,49 @@ _limit_value = _word_or(_checked(int, lambda v: v >= 0, "a limit is a non-negati
 _rest_shape_value = _word_or(int, ("first", "mean"), "--rest-shape takes 'first', 'mean' or a frame index")
 
 
-_SPARSE_FLAGS = ("sparsity", "laplacian", "d_min", "d_max", "rho", "n_iter", "n_admm_iter", "rest_shape", "init", "scale_to_box",
-                 "normalize", "nonnegative_weights")
-_FLAG_NAMES = {"n_iter": "--iterations", "n_admm_iter": "--admm-iterations", "scale_to_box": "--no-scale-to-box",
-               "normalize": "--no-normalize"}
+def _flag_params() -> list:
+    """Every method parameter with a flag, once, in table order (pca's, then the sparse methods'):
+    the entries of :func:`qcore.methods.method_table`, and the methods that take each."""
+    from qcore.methods import method_table
+
+    params, takers = {}, {}
+    for method in METHODS:
+        for p in method_table(method):
+            params.setdefault(p.name, p)
+            takers.setdefault(p.name, set()).add(method)
+    return [(p, takers[p.name]) for p in params.values() if p.name not in _OWN_FLAGS]
+
+
+#: parameters whose flags are written out: --mass (a flag with an optional value), and random_state,
+#: which --seed sets (it also shuffles the folds)
+_OWN_FLAGS = ("mass", "random_state")
+
+
+def _flag_type(p):
+    """The argparse type of a number flag (with its words: --laplacian auto, --rest-shape mean)."""
+    kind = float if p.kind == "real" else int
+    if not p.choices:
+        return kind
+    words = ", ".join(repr(w) for w in p.choices)
+    return _word_or(kind, p.choices, f"{p.cli_flag} takes {words} or {'a number' if p.kind == 'real' else 'an integer'}")
+
+
+def _add_flag(group, p) -> None:
+    """The flag of a table entry, unset (None) unless given: the estimator's default applies."""
+    if p.kind == "bool":
+        group.add_argument(p.cli_flag, dest=p.name, action="store_false" if p.default else "store_true", default=None,
+                           help=f"turn off (on by default): {p.doc}" if p.default else p.doc)
+    elif p.kind == "choice":
+        group.add_argument(p.cli_flag, dest=p.name, choices=p.choices, help=f"{p.doc} (default {p.default})")
+    else:
+        group.add_argument(p.cli_flag, dest=p.name, type=_flag_type(p), help=f"{p.doc} (default {p.default})")
 
 
 def _method_options(p) -> None:
-    """The method flags of `qshape decompose`, shared with `qshape submit`."""
+    """The method flags of `qshape decompose`, shared with `qshape submit`: the size flags, then one
+    flag per parameter of the estimators' tables (:mod:`qcore.params`)."""
+    from qcore.methods import SPARSE_METHODS
+
     p.add_argument("--method", required=True, choices=sorted(METHODS), help="decomposition method")
     size = p.add_mutually_exclusive_group(required=True)
     size.add_argument("-k", "--components", type=_positive_int, dest="n_components", help="number of components K")
@@ -103,50 +138,44 @@ def _method_options(p) -> None:
                       help="pca/qpca: the largest K whose basis.compact.glb fits in B bytes")
     p.add_argument("--folds", type=_positive_int, help="k-fold cross-validation for the test error curve")
     p.add_argument("--seed", type=int, default=0, help="seed for the fold shuffling and random initializations")
-    p.add_argument("--mass", nargs="?", const="median", type=_mass_value, default=None, metavar="SAMPLE",
-                   help="mass-weighted (4.10): mass matrix of the frame 'median' (default), 'first' or an index")
-    p.add_argument("--center", choices=["centroid", "mass", "none"], default="centroid", help="per-frame centring (4.21-4.23)")
-    p.add_argument("--solver", choices=["auto", "snapshots", "covariance"], default="auto", help="pca/qpca eigen solver")
-    p.add_argument("--subtract-mean", action="store_true", help="also subtract the mean frame (default: the first component carries it)")
-    p.add_argument("--align", choices=["none", "rigid"], default=None,
-                   help="every method: 'rigid' aligns every frame to the rest frame (Kabsch rotation and translation) "
-                        "before fitting and puts the motions back in reconstructions and the glTF animation; default 'none'")
-    sp = p.add_argument_group("sparse methods (splocs, qsplocs and their _lap/_combined variants); unset: qcore's defaults")
-    sp.add_argument("--sparsity", type=float, help="λ of (5.4)/(5.7), λ2 of (5.12)/(5.20)")
-    sp.add_argument("--laplacian", type=_laplacian_value, help="λ1 of the *_lap/*_combined methods: a positive number or 'auto'")
-    sp.add_argument("--d-min", type=float, dest="d_min", help="support maps (5.5): distance below which a vertex is free")
-    sp.add_argument("--d-max", type=float, dest="d_max", help="support maps (5.5): distance beyond which the full penalty applies")
-    sp.add_argument("--rho", type=float, help="ADMM penalty parameter")
-    sp.add_argument("--iterations", type=int, dest="n_iter", help="outer iterations (n_iter)")
-    sp.add_argument("--admm-iterations", type=int, dest="n_admm_iter", help="ADMM iterations per outer iteration (n_admm_iter)")
-    sp.add_argument("--rest-shape", type=_rest_shape_value, dest="rest_shape", help="'first', 'mean' or a frame index")
-    sp.add_argument("--init", choices=["greedy", "random"], help="initialization (5.3.1)")
-    sp.add_argument("--no-scale-to-box", action="store_false", dest="scale_to_box", default=None, help="do not scale into the unit box")
-    sp.add_argument("--nonnegative-weights", action="store_true", dest="nonnegative_weights", default=None,
-                    help="keep every weight >= 0 (the SPLOCS reference's convention; real methods)")
-    sp.add_argument("--no-normalize", action="store_false", dest="normalize", default=None, help="do not normalize the displacements")
+    dense = p.add_argument_group("pca and qpca")
+    dense.add_argument("--mass", nargs="?", const="median", type=_mass_value, default=None, metavar="SAMPLE",
+                       help="mass-weighted (4.10): mass matrix of the frame 'median' (default), 'first' or an index")
+    sparse = p.add_argument_group("sparse methods (splocs, qsplocs and their _lap/_combined variants); unset: qcore's "
+                                  "defaults")
+    for param, takers in _flag_params():
+        if takers == set(METHODS):
+            _add_flag(p, param)
+        else:
+            _add_flag(sparse if takers <= SPARSE_METHODS else dense, param)
 
 
 def _method_params(args) -> tuple[dict, dict]:
-    """(the method's own parameters, the top-level ``mass``/``center``) of the method flags.
+    """(the method's own parameters, the top-level ``mass``/``center``) of the method flags given.
 
-    ValueError when a flag belongs to the other family.  `qshape decompose` passes both to the
-    estimator; `qshape submit` sends the first as the job's ``params`` and the second as fields.
+    ValueError when a flag is not a parameter of the method (one set to its default is ignored).
+    `qshape decompose` passes both to the estimator; `qshape submit` sends the first as the job's
+    ``params`` and the second as fields.
     """
-    from qcore.methods import SPARSE_METHODS
+    from qcore.methods import SPARSE_METHODS, method_table
 
-    sparse = {k: getattr(args, k) for k in _SPARSE_FLAGS if getattr(args, k) is not None}
-    common = {} if args.align is None else {"align": args.align}
-    if args.method in SPARSE_METHODS:
-        dense = [f for f, given in (("--solver", args.solver != "auto"), ("--mass", args.mass is not None),
-                                    ("--center", args.center != "centroid"), ("--subtract-mean", args.subtract_mean)) if given]
-        if dense:
-            raise ValueError(f"{', '.join(dense)}: not parameters of {args.method}")
-        return {**sparse, **common}, {}
-    if sparse:
-        flags = ", ".join(_FLAG_NAMES.get(k, "--" + k.replace("_", "-")) for k in sparse)
-        raise ValueError(f"{flags}: parameters of the sparse methods, not of {args.method}")
-    return {"solver": args.solver, "subtract_mean": args.subtract_mean, **common}, {"mass": args.mass, "center": args.center}
+    table = {p.name: p for p in method_table(args.method)}
+    given, foreign = {}, []
+    for p, takers in _flag_params() + [(METHODS["pca"][0].parameter("mass"), set(METHODS) - SPARSE_METHODS)]:
+        value = getattr(args, p.name)
+        if value is None:
+            continue
+        if p.name in table:
+            given[p.name] = value
+        elif value != p.default:
+            foreign.append((p.cli_flag, takers))
+    if foreign:
+        flags = ", ".join(flag for flag, _ in foreign)
+        if args.method not in SPARSE_METHODS and all(takers <= SPARSE_METHODS for _, takers in foreign):
+            raise ValueError(f"{flags}: parameters of the sparse methods, not of {args.method}")
+        raise ValueError(f"{flags}: not parameters of {args.method}")
+    top = {name: given.pop(name, p.default) for name, p in table.items() if p.role == "top"}
+    return given, top
 
 
 _nonnegative_int = _checked(int, lambda v: v >= 0, "expected an integer >= 0")

@@ -1,22 +1,23 @@
-"""Request and response models of the HTTP API, and the table of per-method parameter models.
+"""Request and response models of the HTTP API, and the per-method parameter models.
 
-Adding a method to the API is one line in :data:`METHOD_PARAMS`: its name and the pydantic
-model of its own parameters (those of :func:`qcore.methods.method_parameters`
-except ``mass`` and ``center``, which are top-level fields of every job request, as in
-``qshape decompose``).  ``tests/api/test_jobs.py`` fails while the table and ``qcore.methods``
-disagree.
+The parameter models are generated from the estimators' parameter tables
+(:mod:`qcore.params`, :func:`qcore.methods.method_table`): types, bounds, defaults and
+descriptions are qcore's, plus the limits a job may run (:data:`API_LIMITS`).  ``mass`` and
+``center`` are top-level fields of every job request, as in ``qshape decompose``.  Adding a method
+to the API is one line in :data:`METHOD_PARAMS`; ``tests/api/test_jobs.py`` fails while the table
+and ``qcore.methods`` disagree.
 """
 
 from __future__ import annotations
 
-import inspect
 from datetime import datetime
 from typing import Annotated, Any, Literal, Optional, Union
 
 from pydantic import BaseModel, ConfigDict, Field, PlainValidator, StrictInt, create_model
 
+from qcore.methods import method_table
+from qcore.params import Param
 from qcore.pca import PCA
-from qcore.splocs import MAX_STRENGTH, RHO_RANGE, SPLOCS
 
 from .states import State
 
@@ -55,58 +56,46 @@ MAX_TOTAL_ITERATIONS = 100_000
 # ----------------------------------------------------------------------------------------------
 
 
-def _default(cls, name: str):
-    """The estimator's own default: qcore stays the one place that defines it."""
-    return inspect.signature(cls.__init__).parameters[name].default
+#: what a job may ask for beyond what the estimator accepts: parameter -> extra bounds
+API_LIMITS = {"n_iter": {"le": MAX_ITERATIONS}, "n_admm_iter": {"le": MAX_ITERATIONS}}
+#: what the service adds to a parameter's description
+API_NOTES = {"random_state": " (default: the request's seed)",
+             "n_admm_iter": f"; n_iter x n_admm_iter x (1 + folds) <= {MAX_TOTAL_ITERATIONS}"}
 
 
-def _align_field():
-    return Field(_default(PCA, "align"),
-                 description="'rigid': align every frame to the rest frame (Kabsch: a proper rotation and a translation) "
-                             "before fitting, and put the motions back in the reconstructions and the glTF animation "
-                             "(node rotation and translation); 'none': fit the frames as given")
+def _field_type(p: Param):
+    """The strict pydantic type of a table entry: its kind and bounds, its words, None if it defaults to None."""
+    bounds = {**p.bounds, **API_LIMITS.get(p.name, {})}
+    if p.kind == "bool":
+        kind = bool
+    elif p.kind == "choice":
+        kind = Literal[p.choices]
+    elif p.kind == "real":
+        kind = Annotated[float, Field(allow_inf_nan=False, **bounds)]
+    else:
+        kind = Annotated[StrictInt, Field(**bounds)] if bounds else StrictInt
+    if p.kind in ("int", "real") and p.choices:
+        kind = Union[Literal[p.choices], kind]
+    return Optional[kind] if p.default is None else kind
 
 
-class PCAParams(Strict):
-    """Parameters of ``pca`` and ``qpca`` (qcore.PCA / qcore.QPCA) besides ``mass`` and ``center``."""
-
-    solver: Literal["auto", "snapshots", "covariance"] = Field(
-        _default(PCA, "solver"), description="eigen solver: the f x f Gram matrix (snapshots), the covariance, or the smaller (auto)")
-    subtract_mean: bool = Field(_default(PCA, "subtract_mean"),
-                                description="also subtract the mean frame (default: the first component carries it)")
-    align: Literal["none", "rigid"] = _align_field()
-
-
-class SparseParams(Strict):
-    """Parameters of ``splocs`` and ``qsplocs`` (qcore.SPLOCS / qcore.QSPLOCS, thesis chapter 5)."""
-
-    sparsity: Finite = Field(_default(SPLOCS, "sparsity"), ge=0, le=MAX_STRENGTH,
-                             description="λ of (5.4)/(5.7); λ2 of (5.12)/(5.20) with a Laplacian; for ||X - W C||² "
-                                         "without ½, so twice the SPLOCS reference's λ (which halves the data term)")
-    d_min: Finite = Field(_default(SPLOCS, "d_min"), ge=0, description="support maps (5.5): geodesic distance below which a vertex is free")
-    d_max: Finite = Field(_default(SPLOCS, "d_max"), gt=0, description="support maps (5.5): distance beyond which the full penalty applies")
-    rho: Finite = Field(_default(SPLOCS, "rho"), ge=RHO_RANGE[0], le=RHO_RANGE[1], description="ADMM penalty parameter")
-    n_iter: int = Field(_default(SPLOCS, "n_iter"), ge=0, le=MAX_ITERATIONS, description="outer iterations")
-    n_admm_iter: int = Field(_default(SPLOCS, "n_admm_iter"), ge=1, le=MAX_ITERATIONS,
-                             description=f"ADMM iterations per outer iteration; n_iter x n_admm_iter x (1 + folds) <= "
-                                         f"{MAX_TOTAL_ITERATIONS}")
-    rest_shape: Union[Literal["first", "mean"], StrictInt] = Field(_default(SPLOCS, "rest_shape"),
-                                                                   description="rest shape subtracted (5.3): 'first', 'mean' or a frame index")
-    init: Literal["greedy", "random"] = Field(_default(SPLOCS, "init"), description="initialization (5.3.1)")
-    random_state: Optional[StrictInt] = Field(None, description="seed of random choices (default: the request's seed)")
-    scale_to_box: bool = Field(_default(SPLOCS, "scale_to_box"), description="scale the frames into the unit box first (7.1)")
-    normalize: bool = Field(_default(SPLOCS, "normalize"), description="divide the displacements by their standard deviation")
-    nonnegative_weights: bool = Field(_default(SPLOCS, "nonnegative_weights"),
-                                      description="keep every weight >= 0 (the SPLOCS reference's convention; the "
-                                                  "thesis's (5.2) allows signed weights); real methods only")
-    align: Literal["none", "rigid"] = _align_field()
+def params_model(name: str, method: str, doc: str) -> type[BaseModel]:
+    """The request model of ``method``'s own parameters (all but the size and the top-level ones),
+    from its table: a field per entry with the estimator's default (or the one the name fixes)."""
+    fields = {}
+    for p in method_table(method):
+        if p.role == "top":
+            continue
+        fields[p.name] = (_field_type(p), Field(p.default, description=p.doc + API_NOTES.get(p.name, "")))
+    return create_model(name, __base__=Strict, __doc__=doc, __module__=__name__, **fields)
 
 
-class SparseLaplacianParams(SparseParams):
-    """Parameters of the ``*_lap`` and ``*_combined`` variants: those of ``splocs`` plus λ1."""
-
-    laplacian: Union[Literal["auto"], Annotated[Finite, Field(gt=0, le=MAX_STRENGTH)]] = Field(
-        "auto", description="λ1 of the Laplacian term (5.12)/(5.20): a positive number, or 'auto' (n/250)")
+PCAParams = params_model("PCAParams", "pca",
+                         "Parameters of ``pca`` and ``qpca`` (qcore.PCA / qcore.QPCA) besides ``mass`` and ``center``.")
+SparseParams = params_model("SparseParams", "splocs",
+                            "Parameters of ``splocs`` and ``qsplocs`` (qcore.SPLOCS / qcore.QSPLOCS, thesis chapter 5).")
+SparseLaplacianParams = params_model("SparseLaplacianParams", "splocs_lap",
+                                     "Parameters of the ``*_lap`` and ``*_combined`` variants: those of ``splocs`` plus λ1.")
 
 
 #: method name -> model of its own parameters; one entry per method of qcore.methods.METHODS.
@@ -141,6 +130,9 @@ MassSample = Annotated[
 ]
 
 
+_CENTER = PCA.parameter("center")
+
+
 class JobCreateBase(Strict):
     dataset_id: str = Field(..., pattern=ID_PATTERN["ds"], description="id of an uploaded dataset")
     n_components: Optional[int] = Field(None, ge=1, le=1_000_000,
@@ -158,7 +150,7 @@ class JobCreateBase(Strict):
     seed: int = Field(0, ge=0, le=2**63 - 1, description="seed of the fold shuffling and of random initializations")
     mass: MassSample = Field(
         None, description="mass weighting (4.10): true or 'median' (frame of median area), 'first', a frame index; null/false: none")
-    center: Literal["centroid", "mass", "none"] = Field("centroid", description="per-frame centring (4.21-4.23)")
+    center: Literal[_CENTER.choices] = Field(_CENTER.default, description=_CENTER.doc)
     reuse: bool = Field(False, description="answer with a succeeded job of this tenant that ran exactly this (same "
                                            "dataset, method and parameters) instead of running it again (200)")
     expires_in: Optional[int] = Field(None, ge=60, le=10 * 365 * 24 * 3600,

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from sklearn.exceptions import NotFittedError
 
 from qcore import PCA, QPCA, QArray
 from qcore.evaluation import error_curve
@@ -190,7 +191,7 @@ def test_bad_parameters_are_rejected(rng):
         model.transform(v[:, :10])
     with pytest.raises(ValueError, match="weights"):
         model.inverse_transform(np.zeros((3, 2)))
-    with pytest.raises(RuntimeError, match="not fitted"):
+    with pytest.raises(NotFittedError, match="not fitted"):
         QPCA(2).transform(v)
 
 

@@ -28,6 +28,7 @@ from qcore.methods import QUATERNION_METHODS, SPARSE_METHODS, make_estimator
 from qcore.plots import write_plots
 from qcore.rate_distortion import choose_k, encode_forms, rate_distortion, smallest_compact_bytes
 from qcore.memory import check_memory
+from qcore.params import InvalidParameterError
 from qcore.shape_space import ShapeSpace
 from qcore.threads import fit_threads
 
@@ -58,22 +59,27 @@ class DecompositionSpec:
     max_bytes: Optional[int] = None
 
     def check(self) -> None:
-        """The request's own consistency (ValueError naming the field); sizes are checked against the data later."""
+        """The request's own consistency (:class:`~qcore.params.InvalidParameterError` naming the field);
+        sizes are checked against the data later."""
         given = [name for name in SIZE_FIELDS if getattr(self, name) is not None]
         if len(given) != 1:
-            raise ValueError("give exactly one of n_components (K), energy, target_error and max_bytes"
-                             + (f", not {' and '.join(given)} together" if given else ""))
+            raise InvalidParameterError((given or ["n_components"])[-1],
+                                        "give exactly one of n_components (K), energy, target_error and max_bytes"
+                                        + (f", not {' and '.join(given)} together" if given else ""))
         if self.energy is not None and not 0.0 < float(self.energy) <= 1.0:
-            raise ValueError(f"energy must be a fraction in (0, 1], got {self.energy}")
+            raise InvalidParameterError("energy", f"energy must be a fraction in (0, 1], got {self.energy}")
         if self.target_error is not None:
             if isinstance(self.target_error, bool) or not (math.isfinite(float(self.target_error)) and self.target_error > 0):
-                raise ValueError(f"target_error must be a positive E_RMS in input units, got {self.target_error}")
+                raise InvalidParameterError("target_error", f"target_error must be a positive E_RMS in input units, got "
+                                                            f"{self.target_error}")
         if self.max_bytes is not None:
             if isinstance(self.max_bytes, bool) or int(self.max_bytes) != self.max_bytes or self.max_bytes < 1:
-                raise ValueError(f"max_bytes must be a positive whole number of bytes, got {self.max_bytes}")
+                raise InvalidParameterError("max_bytes", f"max_bytes must be a positive whole number of bytes, got "
+                                                         f"{self.max_bytes}")
         if self.chooses_k and self.method in SPARSE_METHODS:
-            raise ValueError(f"target_error and max_bytes choose K among nested components (pca, qpca); {self.method}'s "
-                             "components change with K, so give n_components")
+            raise InvalidParameterError("target_error" if self.target_error is not None else "max_bytes",
+                                        f"target_error and max_bytes choose K among nested components (pca, qpca); "
+                                        f"{self.method}'s components change with K, so give n_components")
 
     @property
     def chooses_k(self) -> bool:
@@ -129,8 +135,9 @@ def check_folds(spec: DecompositionSpec, n_frames: int) -> None:
         return
     smallest_train = min(len(train) for train, _ in kfold_splits(n_frames, spec.folds, spec.seed))
     if spec.n_components is not None and spec.method not in SPARSE_METHODS and spec.n_components > smallest_train:
-        raise ValueError(f"n_components = {spec.n_components} is more than the {smallest_train} training frames of a fold "
-                         f"with folds = {spec.folds}; use at most {smallest_train} components or fewer folds")
+        raise InvalidParameterError("n_components", f"n_components = {spec.n_components} is more than the "
+                                    f"{smallest_train} training frames of a fold with folds = {spec.folds}; use at most "
+                                    f"{smallest_train} components or fewer folds")
 
 
 def check_max_bytes(spec: DecompositionSpec, faces, n_vertices: int) -> None:
@@ -139,8 +146,9 @@ def check_max_bytes(spec: DecompositionSpec, faces, n_vertices: int) -> None:
         return
     floor = smallest_compact_bytes(faces, n_vertices)
     if spec.max_bytes < floor:
-        raise ValueError(f"max_bytes = {spec.max_bytes} is less than the {floor} bytes that the mesh's triangles take "
-                         "in any basis.compact.glb (meshopt-compressed), before any component")
+        raise InvalidParameterError("max_bytes", f"max_bytes = {spec.max_bytes} is less than the {floor} bytes that "
+                                    "the mesh's triangles take in any basis.compact.glb (meshopt-compressed), before "
+                                    "any component")
 
 
 def job_memory_bytes(spec: DecompositionSpec, n_frames: int, n_vertices: int) -> int:

@@ -115,7 +115,7 @@ def job_spec(body: JobCreateBase, dataset: Dataset, svc: Services) -> dict:
         if decomposition.max_bytes is not None:
             check_max_bytes(decomposition, svc.store.dataset_faces(dataset.path), dataset.n_vertices)
     except ValueError as exc:
-        raise ApiError.fields([field(_field_of(str(exc), body), str(exc))]) from None
+        raise ApiError.fields([field(_field_of(exc, body), str(exc))]) from None
     return spec
 
 
@@ -130,14 +130,17 @@ def _iteration_problems(params: dict, folds) -> list:
                                         f"a job runs at most {MAX_TOTAL_ITERATIONS} ADMM iterations")]
 
 
-def _field_of(message: str, body: JobCreateBase) -> str:
-    """The request field a qcore parameter error is about (its messages start with or name it)."""
-    for name in ("energy", "n_components", "target_error", "max_bytes", *TOP_LEVEL_PARAMS):
-        if message.startswith(name) or f" {name} " in message or f"({name})" in message:
-            return name
-    for name in type(body.params).model_fields:
-        if message.startswith(name) or f" {name} " in message:
-            return f"params.{name}"
+def _field_of(exc: ValueError, body: JobCreateBase) -> str:
+    """The request field a qcore error is about: the parameter its ``param`` names
+    (:class:`qcore.params.InvalidParameterError`), a top-level field or one of ``params``; the
+    estimator's ``n_components`` is whichever of the size fields the request gave."""
+    name = getattr(exc, "param", None)
+    if name == "n_components":
+        return next((size for size in SIZE_FIELDS if getattr(body, size) is not None), name)
+    if name in JobCreateBase.model_fields:
+        return name
+    if name in type(body.params).model_fields:
+        return f"params.{name}"
     return "params"
 
 
