@@ -9,7 +9,7 @@ import scipy.sparse as sp
 
 import igl
 
-from .mesh_checks import _check_faces, _check_vertices, check_mesh
+from .mesh_checks import _check_vertices, check_faces, check_mesh
 
 _MASS_TYPES = {
     "barycentric": igl.MASSMATRIX_TYPE_BARYCENTRIC,
@@ -29,7 +29,7 @@ def triangle_areas(V, F) -> np.ndarray:
     ``(frames, m)``, computed for all frames at once).  Equals ``igl.doublearea(V, F) / 2``.
     """
     V = _check_vertices(V, frames=None)
-    F = _check_faces(F, V.shape[-2])
+    F = check_faces(F, V.shape[-2])
     a = V[..., F[:, 0], :]
     e1 = V[..., F[:, 1], :] - a
     e2 = V[..., F[:, 2], :] - a

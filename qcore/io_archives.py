@@ -28,7 +28,7 @@ from .io_sequence import (
     _vertex_dtype,
     natural_key,
 )
-from .preprocessing import check_faces
+from .mesh_checks import check_faces
 
 _CHUNK = 1 << 20
 
@@ -188,10 +188,7 @@ def _npz_from_archive(archive: zipfile.ZipFile, path: Path, limits: ReadLimits) 
     arrays = {k: _read_npy(archive, members[k], k, source, limits) for k in wanted}
     vertices = arrays["vertices"]
     vertices = vertices.astype(_vertex_dtype(vertices.dtype), copy=False)
-    try:
-        faces = check_faces(arrays["faces"], vertices.shape[1])
-    except ValueError as exc:
-        raise MeshSequenceError(f"{source}: {exc}") from None
+    faces = check_faces(arrays["faces"], vertices.shape[1], where=source, error=MeshSequenceError)
     return _check_stacked(vertices, faces, arrays.get("names"), source)
 
 

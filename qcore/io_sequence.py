@@ -11,6 +11,8 @@ from dataclasses import dataclass, fields
 
 import numpy as np
 
+from .mesh_checks import check_face_range
+
 # --------------------------------------------------------------------------------------------
 # errors, limits, the sequence type
 
@@ -130,14 +132,7 @@ def _check_frame(vertices: np.ndarray, faces: np.ndarray, where: str, limits: Re
     if not finite.all():
         j = int(np.argmin(finite))
         raise MeshSequenceError(f"{where}: non-finite coordinate at vertex {j} ({vertices[j].tolist()})")
-    _check_face_range(faces, len(vertices), where)
-
-
-def _check_face_range(faces: np.ndarray, n: int, where: str) -> None:
-    bad = ((faces < 0) | (faces >= n)).any(axis=1)
-    if bad.any():
-        i = int(np.argmax(bad))
-        raise MeshSequenceError(f"{where}: triangle {i} {faces[i].tolist()} references a missing vertex (the mesh has {n} vertices, 0..{n - 1})")
+    check_face_range(faces, len(vertices), where=where, error=MeshSequenceError)
 
 
 def _check_stacked(vertices: np.ndarray, faces: np.ndarray, names, source: str) -> MeshSequence:
@@ -154,7 +149,7 @@ def _check_stacked(vertices: np.ndarray, faces: np.ndarray, names, source: str) 
             j = int(np.argmin(finite))
             where = _frame_where(source, k, names[k] if names else None)
             raise MeshSequenceError(f"{where}: non-finite coordinate at vertex {j} ({vertices[k, j].tolist()})")
-    _check_face_range(faces, n, source)
+    check_face_range(faces, n, where=source, error=MeshSequenceError)
     return MeshSequence(vertices, faces, names)
 
 

@@ -12,51 +12,11 @@ import numbers
 
 import numpy as np
 
+from .mesh_checks import MAX_COORDINATE, check_faces, check_vertices  # noqa: F401  (the estimators' checks)
 from .params import InvalidParameterError
 
 CENTERS = ("centroid", "mass", "none")
 MASS_SAMPLES = ("first", "median")
-
-
-#: the largest coordinate magnitude a fit accepts: beyond it the weights and files, stored in
-#: single precision (largest 3.4e38), could overflow to infinity
-MAX_COORDINATE = 1e30
-
-
-def check_vertices(vertices, *, last_axis=(3,), name="vertices") -> np.ndarray:
-    """Validate a (frames, n, 3) array of finite vertex positions (``last_axis`` may allow 4) of
-    magnitude at most :data:`MAX_COORDINATE`."""
-    v = np.asarray(vertices)
-    if v.ndim != 3 or v.shape[-1] not in last_axis:
-        want = " or ".join(f"(frames, n, {d})" for d in last_axis)
-        raise ValueError(f"{name} must have shape {want}, got {v.shape}")
-    if v.shape[0] < 1 or v.shape[1] < 1:
-        raise ValueError(f"{name} must hold at least one frame and one vertex, got shape {v.shape}")
-    if not np.issubdtype(v.dtype, np.number) or np.iscomplexobj(v):
-        raise ValueError(f"{name} must be real numbers, got dtype {v.dtype}")
-    if not np.isfinite(v).all():
-        frame = int(np.flatnonzero(~np.isfinite(v).reshape(v.shape[0], -1).all(axis=1))[0])
-        raise ValueError(f"{name} contain non-finite coordinates (first in frame {frame})")
-    largest = float(np.abs(v).max())
-    if largest > MAX_COORDINATE:
-        raise ValueError(f"{name} contain a coordinate of magnitude {largest:.3g}, beyond {MAX_COORDINATE:.0e}: "
-                         "the weights and files (single precision) would overflow; scale the input")
-    return v
-
-
-def check_faces(faces, n_vertices: int) -> np.ndarray:
-    """Validate an (m, 3) integer array of triangles indexing ``n_vertices`` vertices."""
-    f = np.asarray(faces)
-    if f.ndim != 2 or f.shape[1] != 3 or f.shape[0] < 1:
-        raise ValueError(f"faces must have shape (m, 3) with m >= 1, got {f.shape}")
-    if not np.issubdtype(f.dtype, np.integer):
-        if np.issubdtype(f.dtype, np.floating) and np.all(f == np.round(f)):
-            f = f.astype(np.int64)
-        else:
-            raise ValueError(f"faces must be integers, got dtype {f.dtype}")
-    if f.min() < 0 or f.max() >= n_vertices:
-        raise ValueError(f"faces index vertices outside 0..{n_vertices - 1} (found {int(f.min())}..{int(f.max())})")
-    return f.astype(np.int64, copy=False)
 
 
 def is_energy_fraction(value) -> bool:

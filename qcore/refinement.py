@@ -7,7 +7,7 @@ from __future__ import annotations
 import numpy as np
 import scipy.sparse as sp
 
-from .mesh_checks import _check_faces, _check_vertices, check_mesh
+from .mesh_checks import _check_vertices, check_faces, check_mesh
 
 
 # ----------------------------------------------------------------------------------------------
@@ -186,7 +186,7 @@ def refine_half(vertices, faces, axis: int = 0, side: str = "negative", levels: 
     ``(n_new, 3)``.  Original vertices keep indices ``0..n-1``.
     """
     X = _check_vertices(vertices, name="vertices", frames=None)
-    F = _check_faces(faces, X.shape[-2], allow_degenerate=False)
+    F = check_faces(faces, X.shape[-2], allow_degenerate=False)
     if axis not in (0, 1, 2):
         raise ValueError(f"axis must be 0, 1 or 2, got {axis!r}")
     if side not in ("negative", "positive"):
