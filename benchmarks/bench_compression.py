@@ -12,7 +12,7 @@ glTF with one morph target per frame, packed by gltfpack.  For each dataset this
    keyframes are at 30 Hz anyway, which is gltfpack's default rate); no ``-si``: no simplification
    (the default ratio is 1).  Its weights are stored as normalized 8-bit values, which hold 0 and
    1 exactly; the script checks that the output still has f keyframes and f targets;
-3. decodes gltfpack's output with :func:`qcore.gltf_write.read_basis_frames` (pygltflib, the
+3. decodes gltfpack's output with :func:`qcore.gltf_read.read_basis_frames` (pygltflib, the
    meshopt decoder, node transforms, KHR_mesh_quantization), maps every input vertex to the output
    vertex with the nearest full trajectory (a k-d tree on the (3f)-vectors; gltfpack reorders
    vertices), and measures E_RMS = sqrt(mean over frames and vertices of the squared distance),
@@ -65,7 +65,7 @@ from scipy.spatial import cKDTree
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from qcore.gltf_write import read_basis_frames  # noqa: E402
+from qcore.gltf_read import read_basis_frames  # noqa: E402
 from qcore.io import load_sequence  # noqa: E402
 from worker.pipeline import DecompositionSpec, decompose  # noqa: E402
 

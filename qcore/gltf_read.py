@@ -43,6 +43,10 @@ vertices and for frames x vertices.  ``max_archive_ratio`` bounds the decoded by
 targets and animation data) over the file size, so a 4 kB file cannot become a huge dataset.
 
 The accessors are read by :mod:`qcore.gltf_accessors`, animations by :mod:`qcore.gltf_animation`.
+
+:func:`read_basis_frames` and :func:`read_basis_extras` read qshape's own ``basis.glb`` files
+(any compaction, EXT_meshopt_compression included) with pygltflib through :class:`qcore.glb.Reader`,
+independently of the writer: every keyframe rebuilt from the file's accessors, and ``mesh.extras``.
 """
 
 from __future__ import annotations
@@ -65,7 +69,7 @@ from .gltf_accessors import (
 from .gltf_animation import _TIME_PREFIX, _find_animation, _read_animated
 from .io_sequence import MeshSequenceError, ReadLimits
 
-__all__ = ["frames_from", "read_gltf"]
+__all__ = ["frames_from", "read_gltf", "read_basis_frames", "read_basis_extras"]
 
 
 def frames_from(names) -> str | None:
@@ -248,3 +252,70 @@ def _names(mesh, n_targets: int) -> list[str]:
     if isinstance(given, list) and len(given) == n_targets:
         return ["base", *(str(name) for name in given)]
     return ["base", *(f"target{k}" for k in range(n_targets))]
+
+
+# --------------------------------------------------------------------------------------------
+# qshape's own basis.glb, read back with pygltflib (the tests' independent check of the writer)
+
+
+def read_basis_frames(path) -> np.ndarray:
+    """Every keyframe of the file's first animation rebuilt from its own accessors: (frames, n, 3).
+
+    Frame i is ``base + Σ_m weight_im target_m`` of the first mesh node's first primitive, mapped
+    by the node transforms from the root down, with the animated translations of frame i.  Without
+    an animation the one frame uses ``mesh.weights``.  Reads with pygltflib (and the meshopt
+    decoder for EXT_meshopt_compression, :class:`qcore.glb.Reader`) and nothing from qcore's writer:
+    the independent check of a written ``basis.glb`` / ``basis.compact.glb``.
+    """
+    from . import glb as G
+
+    r = G.Reader(path)
+    g = r.gltf
+    nodes = g.nodes or []
+    mesh_node = r.mesh_node()
+    mesh = g.meshes[G.get(nodes[mesh_node], "mesh")]
+    prim = mesh.primitives[0]
+    base = r.accessor(G.get(G.get(prim, "attributes"), "POSITION"))
+    targets = [r.accessor(G.get(t, "POSITION")) for t in (G.get(prim, "targets") or [])]
+    M, n = len(targets), len(base)
+    chain = r.node_chain(mesh_node)
+
+    weights, moves, times = None, {}, None
+    if g.animations:
+        anim = g.animations[0]
+        for ch in anim.channels:
+            sampler = anim.samplers[G.get(ch, "sampler")]
+            if (G.get(sampler, "interpolation") or "LINEAR") == "CUBICSPLINE":
+                raise ValueError(f"{path}: CUBICSPLINE samplers are not supported")
+            t = r.accessor(G.get(sampler, "input"))[:, 0]
+            if times is None:
+                times = t
+            elif len(t) != len(times) or not np.array_equal(t, times):
+                raise ValueError(f"{path}: the animation's samplers do not share keyframes")
+            target = G.get(ch, "target")
+            node, prop = G.get(target, "node"), G.get(target, "path")
+            out = r.accessor(G.get(sampler, "output"))
+            if prop == "weights" and node == mesh_node:
+                weights = out.reshape(len(times), M)
+            elif prop in ("translation", "rotation") and node in chain:
+                moves.setdefault(node, {})[prop] = out
+            elif node in chain:
+                raise ValueError(f"{path}: animated {prop} of node {node} is not supported")
+    f = 1 if times is None else len(times)
+    if weights is None:
+        default = G.get(mesh, "weights") or [0.0] * M
+        weights = np.tile(np.asarray(default, dtype=float), (f, 1))
+    local = base[None] + (weights @ np.asarray(targets).reshape(M, -1)).reshape(f, n, 3) if M else np.repeat(base[None], f, 0)
+    world = np.broadcast_to(np.eye(4), (f, 4, 4))
+    for i in chain:
+        world = world @ G.node_matrix(nodes[i], **moves.get(i, {}))
+    return np.einsum("fij,fnj->fni", world[:, :3, :3], local) + world[:, None, :3, 3]
+
+
+def read_basis_extras(path) -> dict:
+    """``mesh.extras`` of the first mesh of a GLB (``targetNames`` and ``qshape``)."""
+    from . import glb as G
+
+    r = G.Reader(path)
+    extras = G.get(r.gltf.meshes[0], "extras") or {}
+    return dict(extras)

@@ -46,7 +46,7 @@ preprocessing (rest shape -- the base accessor --, box scale and offset, standar
 centroids).  No normals are written: morph targets would have to carry normal deltas for them to
 stay right while animating, and renderers (three.js) shade a mesh without normals flat.
 
-:func:`read_basis_frames` rebuilds every keyframe from the file's own accessors with pygltflib
+:func:`qcore.gltf_read.read_basis_frames` rebuilds every keyframe from the file's own accessors with pygltflib
 (base + Σ weight × target, then the node transforms with the animated translation) -- the
 independent check of a written file.
 """
@@ -67,7 +67,7 @@ from .metrics import e_rms
 from .rigid import node_motion, unmove
 from .shape_space import ShapeSpace
 
-__all__ = ["write_basis_glb", "encode_basis_glb", "read_basis_frames", "read_basis_extras", "basis_targets",
+__all__ = ["write_basis_glb", "encode_basis_glb", "basis_targets",
            "GlbInfo", "COMPACT", "check_file_args", "budget_of"]
 
 COMPACT = (None, "quantized", "meshopt")
@@ -514,61 +514,3 @@ def _version() -> str:
     from . import __version__
 
     return __version__
-
-
-def read_basis_frames(path) -> np.ndarray:
-    """Every keyframe of the file's first animation rebuilt from its own accessors: (frames, n, 3).
-
-    Frame i is ``base + Σ_m weight_im target_m`` of the first mesh node's first primitive, mapped
-    by the node transforms from the root down, with the animated translations of frame i.  Without
-    an animation the one frame uses ``mesh.weights``.  Reads with pygltflib (and the meshopt
-    decoder for EXT_meshopt_compression) and nothing from qcore's writer.
-    """
-    r = G.Reader(path)
-    g = r.gltf
-    nodes = g.nodes or []
-    mesh_node = r.mesh_node()
-    mesh = g.meshes[G.get(nodes[mesh_node], "mesh")]
-    prim = mesh.primitives[0]
-    base = r.accessor(G.get(G.get(prim, "attributes"), "POSITION"))
-    targets = [r.accessor(G.get(t, "POSITION")) for t in (G.get(prim, "targets") or [])]
-    M, n = len(targets), len(base)
-    chain = r.node_chain(mesh_node)
-
-    weights, moves, times = None, {}, None
-    if g.animations:
-        anim = g.animations[0]
-        for ch in anim.channels:
-            sampler = anim.samplers[G.get(ch, "sampler")]
-            if (G.get(sampler, "interpolation") or "LINEAR") == "CUBICSPLINE":
-                raise ValueError(f"{path}: CUBICSPLINE samplers are not supported")
-            t = r.accessor(G.get(sampler, "input"))[:, 0]
-            if times is None:
-                times = t
-            elif len(t) != len(times) or not np.array_equal(t, times):
-                raise ValueError(f"{path}: the animation's samplers do not share keyframes")
-            target = G.get(ch, "target")
-            node, prop = G.get(target, "node"), G.get(target, "path")
-            out = r.accessor(G.get(sampler, "output"))
-            if prop == "weights" and node == mesh_node:
-                weights = out.reshape(len(times), M)
-            elif prop in ("translation", "rotation") and node in chain:
-                moves.setdefault(node, {})[prop] = out
-            elif node in chain:
-                raise ValueError(f"{path}: animated {prop} of node {node} is not supported")
-    f = 1 if times is None else len(times)
-    if weights is None:
-        default = G.get(mesh, "weights") or [0.0] * M
-        weights = np.tile(np.asarray(default, dtype=float), (f, 1))
-    local = base[None] + (weights @ np.asarray(targets).reshape(M, -1)).reshape(f, n, 3) if M else np.repeat(base[None], f, 0)
-    world = np.broadcast_to(np.eye(4), (f, 4, 4))
-    for i in chain:
-        world = world @ G.node_matrix(nodes[i], **moves.get(i, {}))
-    return np.einsum("fij,fnj->fni", world[:, :3, :3], local) + world[:, None, :3, 3]
-
-
-def read_basis_extras(path) -> dict:
-    """``mesh.extras`` of the first mesh of a GLB (``targetNames`` and ``qshape``)."""
-    r = G.Reader(path)
-    extras = G.get(r.gltf.meshes[0], "extras") or {}
-    return dict(extras)

@@ -17,8 +17,8 @@ from scipy.spatial.transform import Rotation
 
 from qcore import synthetic as S
 from qcore.gltf_quaternion import decode_quaternion_frames
-from qcore.gltf_read import read_gltf
-from qcore.gltf_write import read_basis_frames, write_basis_glb
+from qcore.gltf_read import read_basis_frames, read_gltf
+from qcore.gltf_write import write_basis_glb
 from qcore.io import ReadLimits
 from qcore.methods import METHODS, SPARSE_METHODS, make_estimator, method_parameters
 from qcore.rigid import kabsch, move, rotation_quaternions_xyzw, unmove

@@ -22,7 +22,7 @@ import time
 import numpy as np
 import pytest
 
-from qcore.gltf_write import read_basis_frames
+from qcore.gltf_read import read_basis_frames
 from qcore.metrics import e_rms
 from qcore.shape_space import ShapeSpace
 from service.client import ClientError, ProgressBar, QShapeClient

@@ -19,7 +19,8 @@ from conftest import require
 from qcore import PCA, QPCA
 from qcore.gltf_quaternion import (EXTENSION, decode_quaternion_frames, encode_quaternion_glb, im_products,
                                    read_quaternion_basis, write_quaternion_glb)
-from qcore.gltf_write import encode_basis_glb, read_basis_extras, read_basis_frames, write_basis_glb
+from qcore.gltf_read import read_basis_extras, read_basis_frames
+from qcore.gltf_write import encode_basis_glb, write_basis_glb
 from qcore.io import MeshSequence
 from qcore.metrics import e_rms
 from qcore.quaternion import QArray

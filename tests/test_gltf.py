@@ -22,7 +22,8 @@ import numpy as np
 import pytest
 
 from conftest import REPO, require
-from qcore.gltf_write import basis_targets, read_basis_extras, read_basis_frames, write_basis_glb
+from qcore.gltf_read import read_basis_extras, read_basis_frames
+from qcore.gltf_write import basis_targets, write_basis_glb
 from qcore.methods import QUATERNION_METHODS, SPARSE_METHODS
 from qcore.metrics import e_rms
 from qcore.quaternion import QArray

@@ -85,7 +85,7 @@ def test_encode_reports_centroids_and_compression_and_needs_no_dataset(client, s
 
 
 def test_decode_round_trip_npz_and_glb(client, coded, seq, tmp_path):
-    from qcore.gltf_write import read_basis_frames
+    from qcore.gltf_read import read_basis_frames
     from qcore.metrics import e_rms
 
     job_id, space = coded
