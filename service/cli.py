@@ -561,14 +561,15 @@ def _keys_on(db, args) -> int:
 
 def _warn_local_data(db, args) -> None:
     """After the first active key: the datasets and jobs made without a key (tenant ``local``), now out of sight."""
-    from sqlalchemy import func, select
+    from sqlalchemy import select
 
+    from service import repository
     from service.auth import LOCAL_TENANT
-    from service.db import Dataset, Job, Tenant
+    from service.db import Tenant
 
     with db.session() as s:
         tid = s.execute(select(Tenant.id).where(Tenant.name == LOCAL_TENANT)).scalar_one_or_none()
-        n_ds, n_jobs = (s.scalar(select(func.count()).select_from(t).where(t.tenant_id == tid)) for t in (Dataset, Job))
+    n_ds, n_jobs = repository.holdings(db, tid)
     if not (n_ds or n_jobs):
         return
     again = "qshape keys create --tenant local" + (f" --data-dir {args.data_dir}" if args.data_dir else "")

@@ -32,6 +32,7 @@ from typing import Optional
 from sqlalchemy import and_, func, or_, select, update
 from sqlalchemy.orm import aliased
 
+from . import repository
 from .db import ACTIVE_STATES, Database, Job, TenantQuota, utcnow
 
 __all__ = ["Claim", "claim", "next_queued", "queued_of", "heartbeat", "report_progress", "finish", "release", "cancel", "mark_dispatched", "reap", "state_of",
@@ -107,9 +108,7 @@ def next_queued(db: Database, max_running: int = 0) -> Optional[tuple[str, int]]
 
 def queued_of(db: Database, tenant_id: str) -> Optional[str]:
     """The oldest queued job of a tenant, if any."""
-    with db.session() as s:
-        return s.execute(select(Job.id).where(Job.tenant_id == tenant_id, Job.state == "queued")
-                         .order_by(Job.created_at, Job.id).limit(1)).scalar_one_or_none()
+    return repository.oldest_queued_job(db, tenant_id)
 
 
 def _start(db: Database, job_id: str, state: str, attempt: int, worker: str) -> Optional[Claim]:
@@ -201,13 +200,12 @@ def release(db: Database, c: Claim) -> bool:
 
 def cancel(db: Database, job_id: str, tenant_id: str) -> tuple[bool, Optional[str]]:
     """Cancel a queued or running job: (done, state before). A running attempt stops at its next progress call."""
-    with db.session() as s:
-        state = s.execute(select(Job.state).where(Job.id == job_id, Job.tenant_id == tenant_id)).scalar_one_or_none()
+    state = repository.job_state(db, tenant_id, job_id)
     if state is None:
         return False, None
     if state not in ACTIVE_STATES:
         return False, state
-    ok = _cas(db, job_id, [Job.tenant_id == tenant_id, Job.state.in_(tuple(ACTIVE_STATES))],
+    ok = _cas(db, job_id, [repository.owned(Job, tenant_id), Job.state.in_(tuple(ACTIVE_STATES))],
               {"state": "cancelled", "finished_at": utcnow()})
     if ok:
         return True, state

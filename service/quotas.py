@@ -15,9 +15,8 @@ from dataclasses import dataclass
 from datetime import timedelta
 from typing import Optional
 
-from sqlalchemy import func, select
-
-from .db import ACTIVE_STATES, Database, Dataset, Job, TenantQuota, utcnow
+from . import repository
+from .db import Database, TenantQuota, utcnow
 from .errors import ApiError, field
 from .limits import TENANT_LIMITS
 from .settings import ENV_VARS, Settings
@@ -90,9 +89,7 @@ def check_active_jobs(db: Database, settings: Settings, tenant_id: str) -> None:
     cap = limits.active_jobs
     if not cap:
         return
-    with db.session() as s:
-        active = s.execute(select(func.count()).select_from(Job).where(
-            Job.tenant_id == tenant_id, Job.state.in_(ACTIVE_STATES))).scalar_one()
+    active = repository.count_active_jobs(db, tenant_id)
     if active >= cap:
         raise ApiError(429, f"jobs: this tenant has {active} jobs queued or running, the most it may have "
                             f"({limits.source('active_jobs')}); retry when one has ended",
@@ -107,9 +104,7 @@ def check_upload_rate(db: Database, settings: Settings, tenant_id: str) -> None:
     if not cap:
         return
     since = utcnow() - timedelta(seconds=60)
-    with db.session() as s:
-        recent = s.execute(select(Dataset.created_at).where(Dataset.tenant_id == tenant_id, Dataset.created_at >= since)
-                           .order_by(Dataset.created_at)).scalars().all()
+    recent = repository.dataset_upload_times(db, tenant_id, since)
     if len(recent) >= cap:
         wait = max(1, int((recent[0] - since).total_seconds()) + 1)
         raise ApiError(429, f"file: this tenant created {len(recent)} datasets in the last minute, the most it may "
@@ -123,9 +118,7 @@ def check_storage(db: Database, settings: Settings, tenant_id: str, incoming_byt
     limits = limits_of(db, settings, tenant_id)
     if not (limits.datasets or limits.stored_bytes):
         return
-    with db.session() as s:
-        count, stored = s.execute(select(func.count(), func.coalesce(func.sum(Dataset.size_bytes), 0))
-                                  .where(Dataset.tenant_id == tenant_id)).one()
+    count, stored = repository.dataset_storage(db, tenant_id)
     if limits.datasets and count + 1 > limits.datasets:
         raise ApiError(413, f"file: this tenant stores {count} datasets, the most it may ({limits.source('datasets')}); "
                             f"delete one first",
@@ -138,14 +131,9 @@ def check_storage(db: Database, settings: Settings, tenant_id: str, incoming_byt
 
 def usage_of(db: Database, tenant_id: str) -> dict:
     """What the tenant holds and runs now, beside its limits (``qshape tenants list``)."""
-    with db.session() as s:
-        count, stored = s.execute(select(func.count(), func.coalesce(func.sum(Dataset.size_bytes), 0))
-                                  .where(Dataset.tenant_id == tenant_id)).one()
-        states = dict(s.execute(select(Job.state, func.count()).where(Job.tenant_id == tenant_id,
-                                                                      Job.state.in_(ACTIVE_STATES))
-                                .group_by(Job.state)).all())
-        recent = s.execute(select(func.count()).select_from(Dataset).where(
-            Dataset.tenant_id == tenant_id, Dataset.created_at >= utcnow() - timedelta(seconds=60))).scalar_one()
+    count, stored = repository.dataset_storage(db, tenant_id)
+    states = repository.active_job_counts(db, tenant_id)
+    recent = repository.count_datasets_since(db, tenant_id, utcnow() - timedelta(seconds=60))
     return {"active_jobs": sum(states.values()), "running_jobs": states.get("running", 0), "datasets": count,
             "stored_bytes": int(stored), "uploads_per_minute": recent}
 

@@ -6,14 +6,13 @@ import logging
 from typing import Optional
 
 from fastapi import APIRouter, Depends, Query, Request, Response
-from sqlalchemy import select
 from starlette.concurrency import run_in_threadpool
 
 from qcore.gltf_read import frames_from as gltf_frames_from
 from qcore.io import input_format
 from worker.pipeline import sequence_digest
 
-from .. import quotas, retention
+from .. import quotas, repository, retention
 from ..auth import Principal
 from ..db import Dataset, new_id
 from ..deps import Services, principal, services
@@ -40,19 +39,11 @@ def dataset_out(d: Dataset, svc: Services) -> DatasetOut:
 
 
 def get_dataset(svc: Services, who: Principal, dataset_id: str) -> Dataset | None:
-    with svc.db.session() as s:
-        return s.execute(select(Dataset).where(Dataset.id == dataset_id, Dataset.tenant_id == who.tenant_id)).scalar_one_or_none()
+    return repository.get_dataset(svc.db, who.tenant_id, dataset_id)
 
 
 def _not_found(dataset_id: str) -> ApiError:
     return ApiError(404, f"dataset {dataset_id} not found")
-
-
-def _same_upload(svc: Services, who: Principal, sha256: str) -> Dataset | None:
-    """The tenant's dataset uploaded from the same bytes, if any (the oldest)."""
-    with svc.db.session() as s:
-        return s.execute(select(Dataset).where(Dataset.tenant_id == who.tenant_id, Dataset.sha256 == sha256)
-                         .order_by(Dataset.created_at, Dataset.id).limit(1)).scalar_one_or_none()
 
 
 @router.post("", status_code=201, response_model=DatasetOut, responses={
@@ -73,7 +64,7 @@ async def create_dataset(request: Request, response: Response, who: Principal = 
     await run_in_threadpool(quotas.check_upload_rate, svc.db, svc.settings, who.tenant_id)  # before the body
     await run_in_threadpool(quotas.check_storage, svc.db, svc.settings, who.tenant_id)
     upload = await receive_upload(request, svc.store, svc.settings.max_upload_bytes)
-    earlier = await run_in_threadpool(_same_upload, svc, who, upload.sha256)
+    earlier = await run_in_threadpool(repository.dataset_by_sha256, svc.db, who.tenant_id, upload.sha256)
     if earlier is not None:
         upload.remove()
         response.status_code = 200
@@ -128,12 +119,8 @@ async def create_dataset(request: Request, response: Response, who: Principal = 
 @router.get("", response_model=DatasetList, responses=errors(401, 422), summary="List datasets")
 def list_datasets(limit: Limit = 100, offset: Offset = 0,
                   who: Principal = Depends(principal), svc: Services = Depends(services)):
-    with svc.db.session() as s:
-        rows = s.execute(
-            select(Dataset).where(Dataset.tenant_id == who.tenant_id).order_by(Dataset.created_at.desc(), Dataset.id)
-            .limit(limit + 1).offset(offset)
-        ).scalars().all()
-    items, nxt = page(list(rows), limit, offset)
+    rows = repository.list_datasets(svc.db, who.tenant_id, limit=limit + 1, offset=offset)
+    items, nxt = page(rows, limit, offset)
     return DatasetList(items=[dataset_out(d, svc) for d in items], next_offset=nxt)
 
 
@@ -148,10 +135,8 @@ def read_dataset(dataset_id: DatasetId, who: Principal = Depends(principal), svc
 @router.delete("/{dataset_id}", status_code=204, responses=errors(401, 404, 409), summary="Delete a dataset")
 def delete_dataset(dataset_id: DatasetId, who: Principal = Depends(principal), svc: Services = Depends(services)):
     """Refused (409) while a job on it is queued or running; finished jobs keep their artifacts."""
-    with svc.db.session() as s:
-        d = s.execute(select(Dataset).where(Dataset.id == dataset_id, Dataset.tenant_id == who.tenant_id)).scalar_one_or_none()
-        if d is None:
-            raise _not_found(dataset_id)
+    if get_dataset(svc, who, dataset_id) is None:
+        raise _not_found(dataset_id)
     active = retention.active_jobs_of(svc.db, dataset_id)
     if active:
         raise ApiError(409, f"dataset {dataset_id} has queued or running jobs ({', '.join(active)}); cancel them first")

@@ -10,7 +10,6 @@ from typing import Annotated, Literal, Optional
 from fastapi import APIRouter, Body, Depends, Header, Query, Request, Response
 from fastapi import Path as FastAPIPath
 from fastapi.responses import FileResponse, PlainTextResponse, StreamingResponse
-from sqlalchemy import select
 from sqlalchemy.exc import IntegrityError
 from starlette.concurrency import run_in_threadpool
 
@@ -18,7 +17,7 @@ from qcore.methods import SPARSE_METHODS, method_parameters
 from qcore.shape_space import ShapeSpace
 from worker.pipeline import SIZE_FIELDS, DecompositionSpec, check_folds, check_job_memory, check_max_bytes
 
-from .. import callbacks, codec, lifecycle, quotas, retention
+from .. import callbacks, codec, lifecycle, quotas, repository, retention
 from ..auth import Principal
 from ..db import ACTIVE_STATES, Callback, Dataset, IdempotencyKey, Job, new_id
 from ..deps import Services, principal, services
@@ -65,8 +64,7 @@ def _callback_out(svc, job_id: str) -> Optional[CallbackOut]:
 
 
 def _get_job(svc: Services, who: Principal, job_id: str) -> Job:
-    with svc.db.session() as s:
-        job = s.execute(select(Job).where(Job.id == job_id, Job.tenant_id == who.tenant_id)).scalar_one_or_none()
+    job = repository.get_job(svc.db, who.tenant_id, job_id)
     if job is None:
         raise ApiError(404, f"job {job_id} not found")
     return job
@@ -157,9 +155,7 @@ def _body_digest(body: JobCreateBase) -> str:
 
 def _keyed_job(svc: Services, who: Principal, key: str, digest: str) -> Optional[Job]:
     """The job an earlier request with this Idempotency-Key created (409 if its body differed)."""
-    with svc.db.session() as s:
-        row = s.get(IdempotencyKey, (who.tenant_id, key))
-        job = None if row is None else s.get(Job, row.job_id)
+    row, job = repository.keyed_job(svc.db, who.tenant_id, key)
     if row is None or job is None:
         return None
     if row.body_sha256 != digest:
@@ -170,10 +166,7 @@ def _keyed_job(svc: Services, who: Principal, key: str, digest: str) -> Optional
 
 def _same_succeeded_job(svc: Services, who: Principal, dataset: Dataset, spec: dict) -> Optional[Job]:
     """A succeeded job of this tenant that ran exactly ``spec`` on ``dataset`` (the newest)."""
-    with svc.db.session() as s:
-        rows = s.execute(select(Job).where(Job.tenant_id == who.tenant_id, Job.dataset_id == dataset.id,
-                                           Job.method == spec["method"], Job.state == "succeeded")
-                         .order_by(Job.created_at.desc())).scalars().all()
+    rows = repository.succeeded_jobs(svc.db, who.tenant_id, dataset.id, spec["method"])
     return next((job for job in rows if job.spec == spec), None)
 
 
@@ -257,16 +250,9 @@ def list_jobs(state: Optional[list[State]] = Query(None, description="only these
               method: Optional[str] = Query(None, pattern=r"^[a-z_]{1,40}$"),
               limit: Limit = 100, offset: Offset = 0,
               who: Principal = Depends(principal), svc: Services = Depends(services)):
-    q = select(Job).where(Job.tenant_id == who.tenant_id)
-    if state:
-        q = q.where(Job.state.in_(state))
-    if dataset_id:
-        q = q.where(Job.dataset_id == dataset_id)
-    if method:
-        q = q.where(Job.method == method)
-    with svc.db.session() as s:
-        rows = s.execute(q.order_by(Job.created_at.desc(), Job.id).limit(limit + 1).offset(offset)).scalars().all()
-    items, nxt = page(list(rows), limit, offset)
+    rows = repository.list_jobs(svc.db, who.tenant_id, states=state, dataset_id=dataset_id, method=method,
+                                limit=limit + 1, offset=offset)
+    items, nxt = page(rows, limit, offset)
     return JobList(items=[job_out(j, svc) for j in items], next_offset=nxt)
 
 

@@ -24,9 +24,9 @@ from typing import Annotated
 from fastapi import APIRouter, Depends, Query, Request, Response
 from fastapi.openapi.docs import get_redoc_html, get_swagger_ui_html
 from fastapi.responses import HTMLResponse
-from sqlalchemy import select
 from starlette.concurrency import run_in_threadpool
 
+from .. import repository
 from ..auth import Principal
 from ..db import Job
 from ..deps import SESSION_COOKIE, Services, bearer_token, principal, services
@@ -126,9 +126,7 @@ def close_session(_: Principal = Depends(principal)) -> Response:
 
 
 def _visible_jobs(svc: Services, who: Principal, job_ids: list[str]) -> dict[str, Job]:
-    with svc.db.session() as s:
-        rows = s.execute(select(Job).where(Job.id.in_(job_ids), Job.tenant_id == who.tenant_id)).scalars().all()
-    return {job.id: job for job in rows}
+    return repository.jobs_by_id(svc.db, who.tenant_id, job_ids)
 
 
 @router.get("/v1/jobs/{job_id}/view", response_class=HTMLResponse, responses=errors(401, 404),
@@ -157,8 +155,6 @@ async def compare_jobs(dataset_id: DatasetId,
     and against memory), the same frame reconstructed by each, the same component of each."""
     import re
 
-    from .datasets import get_dataset
-
     ids = [j.strip() for j in jobs.split(",") if j.strip()]
     if not ids:
         raise ApiError(422, "jobs: give 1 to 8 job ids, separated by commas")
@@ -166,7 +162,7 @@ async def compare_jobs(dataset_id: DatasetId,
         raise ApiError(422, f"jobs: {len(ids)} jobs; a comparison holds at most {MAX_COMPARED}")
     if len(set(ids)) != len(ids):
         raise ApiError(422, "jobs: a job is listed twice")
-    if await run_in_threadpool(get_dataset, svc, who, dataset_id) is None:
+    if await run_in_threadpool(repository.get_dataset, svc.db, who.tenant_id, dataset_id) is None:
         raise ApiError(404, f"dataset {dataset_id} not found")
     found = await run_in_threadpool(_visible_jobs, svc, who, [j for j in ids if re.fullmatch(_JOB_ID, j)])
     for job_id in ids:
