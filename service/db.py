@@ -86,7 +86,7 @@ class Dataset(Base):
 
 
 class Job(Base):
-    """One decomposition.  ``spec`` holds the fields of ``worker.pipeline.DecompositionSpec``.
+    """One decomposition.  ``spec`` holds the fields of ``service.jobspec.DecompositionSpec``.
 
     Delivery bookkeeping: ``attempt`` counts claims, ``worker`` and ``heartbeat_at`` are the lease
     of the current attempt, ``dispatched_at`` is when a message for the job was last published.

@@ -8,7 +8,7 @@ from qcore import memory, threads
 from qcore.pca import PCA, QPCA
 from qcore.splocs import SPLOCS
 from service.cli import main as cli
-from worker.pipeline import DecompositionSpec, check_job_memory, job_memory_bytes
+from service.jobspec import DecompositionSpec, check_job_memory, job_memory_bytes
 
 from service_helpers import small_sequence
 

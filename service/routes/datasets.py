@@ -10,13 +10,13 @@ from starlette.concurrency import run_in_threadpool
 
 from qcore.gltf_read import frames_from as gltf_frames_from
 from qcore.io import input_format
-from worker.pipeline import sequence_digest
 
 from .. import quotas, repository, retention
 from ..auth import Principal
 from ..db import Dataset, new_id
 from ..deps import Services, principal, services
 from ..errors import ApiError
+from ..jobspec import sequence_digest
 from ..logs import log_event
 from ..schemas import DatasetList, DatasetOut
 from ..uploads import UPLOAD_OPENAPI, load_upload, receive_upload

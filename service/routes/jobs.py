@@ -15,13 +15,15 @@ from starlette.concurrency import run_in_threadpool
 
 from qcore.methods import SPARSE_METHODS, method_parameters
 from qcore.shape_space import ShapeSpace
-from worker.pipeline import SIZE_FIELDS, DecompositionSpec, check_folds, check_job_memory, check_max_bytes
 
 from .. import callbacks, codec, lifecycle, quotas, repository, retention
 from ..auth import Principal
 from ..db import ACTIVE_STATES, Callback, Dataset, IdempotencyKey, Job, new_id
 from ..deps import Services, principal, services
 from ..errors import ApiError, field
+from ..jobspec import (
+    SIZE_FIELDS, DecompositionSpec, check_against_dataset, given_sizes, nested_only_message, size_count_message,
+)
 from ..logs import bind, log_event
 from ..schemas import (
     ID_PATTERN, MAX_TOTAL_ITERATIONS, TOP_LEVEL_PARAMS, ArtifactList, ArtifactOut, CallbackAttemptOut, CallbackOut, EncodeOut,
@@ -73,14 +75,12 @@ def _get_job(svc: Services, who: Principal, job_id: str) -> Job:
 def job_spec(body: JobCreateBase, dataset: Dataset, svc: Services) -> dict:
     """The ``DecompositionSpec`` fields of a request, checked against its dataset (422 naming the field)."""
     problems = []
-    given = [name for name in SIZE_FIELDS if getattr(body, name) is not None]
-    if len(given) != 1:
-        message = ("give exactly one of n_components (K), energy, target_error and max_bytes"
-                   + (f", not {' and '.join(given)} together" if given else ""))
+    given = given_sizes(body)
+    message = size_count_message(given)
+    if message is not None:
         problems += [field(name, message) for name in (given or ["n_components"])]
     if body.method in SPARSE_METHODS:
-        problems += [field(name, f"{name} chooses K among nested components (pca, qpca); {body.method}'s components "
-                                 "change with K, so give n_components") for name in ("target_error", "max_bytes")
+        problems += [field(name, nested_only_message(body.method, [name])) for name in ("target_error", "max_bytes")
                      if getattr(body, name) is not None]
     if body.folds is not None and body.folds > dataset.n_frames:
         problems.append(field("folds", f"must be between 2 and the dataset's number of frames ({dataset.n_frames}), got {body.folds}"))
@@ -107,11 +107,8 @@ def job_spec(body: JobCreateBase, dataset: Dataset, svc: Services) -> dict:
     spec = {"method": body.method, "n_components": body.n_components, "energy": body.energy, "folds": body.folds,
             "seed": body.seed, "params": params, "target_error": body.target_error, "max_bytes": body.max_bytes}
     try:  # what the fit would reject about these parameters and the dataset's sizes, before queueing
-        decomposition = DecompositionSpec(**spec)
-        check_job_memory(decomposition, dataset.n_frames, dataset.n_vertices)  # K, the solver's and the job's memory
-        check_folds(decomposition, dataset.n_frames)
-        if decomposition.max_bytes is not None:
-            check_max_bytes(decomposition, svc.store.dataset_faces(dataset.path), dataset.n_vertices)
+        check_against_dataset(DecompositionSpec(**spec), dataset.n_frames, dataset.n_vertices,
+                              lambda: svc.store.dataset_faces(dataset.path))
     except ValueError as exc:
         raise ApiError.fields([field(_field_of(exc, body), str(exc))]) from None
     return spec

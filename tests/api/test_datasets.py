@@ -22,11 +22,11 @@ from service_helpers import (
     zip_bytes,
 )
 
-from qcore.io import encode_frame
+from qcore.io import MeshSequence, encode_frame
 from service.app import create_app
 from service.auth import create_key
+from service.jobspec import sequence_digest
 from service.settings import Settings
-from worker.pipeline import MeshSequence, sequence_digest
 
 from .api_support import MiB, _settings, counts, error_fields, upload
 
