@@ -29,7 +29,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["Builder", "Reader", "apply_meshopt", "glb", "choose_steps", "integer_type", "exp_filter",
+__all__ = ["Builder", "Reader", "apply_meshopt", "glb", "choose_steps", "integer_type", "bounds_of", "exp_filter",
            "weight_bits", "to_float32", "bound", "meshopt_module",
            "FLOAT", "BYTE", "SHORT", "USHORT", "UINT", "ARRAY_BUFFER", "ELEMENT_ARRAY_BUFFER", "QMAX"]
 
@@ -61,6 +61,15 @@ def bound(values, integer: bool) -> list:
     if integer:
         return [int(v) for v in values]
     return [float(np.float32(v)) for v in values]
+
+
+def bounds_of(values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per-coordinate min and max of each vector of ``values`` (M, count, width): (M, width) each.
+
+    The same numbers as ``values.min(axis=1)``, an order of magnitude faster: reduced along
+    contiguous rows (a reduction over the middle axis steps by ``width`` elements)."""
+    rows = np.ascontiguousarray(np.asarray(values).transpose(0, 2, 1))
+    return rows.min(axis=2), rows.max(axis=2)
 
 
 def integer_type(q: np.ndarray) -> tuple[int, str, int]:
@@ -168,15 +177,16 @@ class Builder:
         self.accessors.append({k: v for k, v in fields.items() if v is not None})
         return len(self.accessors) - 1
 
-    def attributes(self, values: np.ndarray, *, integer: bool, vertex: bool = True) -> list[int]:
+    def attributes(self, values: np.ndarray, *, integer: bool, vertex: bool = True, bounds=None) -> list[int]:
         """Dense VEC3/VEC4 attributes, one accessor and view per ``values[m]`` ((M, count, 3|4)).
 
         ``integer``: the values are integers, stored in the smallest of int8 and int16 that holds
         each (rows padded to 4 bytes, as vertex attributes must be); else float32.  Each row
-        stride and min/max is computed once for the whole stack.
+        stride and min/max is computed once for the whole stack; ``bounds`` = (lo, hi) (M, width),
+        each vector's per-coordinate min and max when the caller knows them (see :func:`bounds_of`).
         """
         M, count, width = values.shape
-        lo, hi = values.min(axis=1), values.max(axis=1)  # (M, width)
+        lo, hi = bounds_of(values) if bounds is None else bounds  # (M, width)
         if integer:
             small = np.maximum(-lo, hi).max(axis=1) <= 127
             kinds = [(BYTE, "<i1", 1) if s else (SHORT, "<i2", 2) for s in small]

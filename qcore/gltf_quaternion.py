@@ -48,9 +48,8 @@ import numpy as np
 
 from . import glb as G
 from .atomic import write_bytes_atomic
-from .gltf_write import (GlbInfo, _extras, _version, base_and_animation, budget_of, check_file_args,
-                         frame_errors, quantize_frames, write_indices)
-from .metrics import e_rms
+from .gltf_write import (GlbInfo, NestedWork, _extras, _prefix, _version, base_and_animation, budget_of,
+                         check_file_args, frame_errors, input_errors, quantize_frames, write_indices)
 from .rigid import node_motion, unmove
 from .shape_space import ShapeSpace
 
@@ -76,19 +75,23 @@ def im_products(u: np.ndarray, w: np.ndarray) -> np.ndarray:
 
 
 def encode_quaternion_glb(space: ShapeSpace, weights, centroids=None, *, error_budget=None, extras=None,
-                          fps: float = 24.0, reference=None, exact=None, motions=None) -> tuple[bytes, GlbInfo]:
+                          fps: float = 24.0, reference=None, exact=None, motions=None,
+                          nested: NestedWork | None = None) -> tuple[bytes, GlbInfo]:
     """The ``basis.quaternion.glb`` of a quaternion ``space`` and its training ``weights``, in memory.
 
     ``error_budget``: the E_RMS (6.1) the file may add to ``space.decode(weights, centroids)``
     (None: 16-bit integers).  ``extras``: more JSON values for ``mesh.extras.qshape``;
     ``reference``: the input frames, to measure the file against them (``GlbInfo.input_e_rms``);
     ``exact``: ``space.decode(weights, centroids)`` when the caller already has it; ``motions``:
-    align="rigid", the frames' (rotations, translations), written as ``rotations``/``translations``.
+    align="rigid", the frames' (rotations, translations), written as ``rotations``/``translations``;
+    ``nested``: the :class:`qcore.gltf_write.NestedWork` of a larger model that ``space`` truncates
+    (the same file, sooner).
     """
+    K_nested = None if nested is None else nested.check(space, reference, motions)
     w, c = check_file_args(space, weights, centroids, fps, extras)
     motions = space.check_motions(motions, len(w))
     if motions is not None and reference is not None:
-        reference = unmove(reference, *motions)
+        reference = nested.unmoved if nested is not None else unmove(reference, *motions)
     if not space.quaternion:
         raise ValueError(f"{space.method} is a real method: basis.quaternion.glb holds quaternion components")
     budget = budget_of(error_budget)
@@ -98,10 +101,14 @@ def encode_quaternion_glb(space: ShapeSpace, weights, centroids=None, *, error_b
     base, anim, base_weights, base_kind = base_and_animation(space, w, flat, exact, c)
     anim = anim.reshape(f, K, 4)
     trans32 = None if c is None else G.to_float32(c)
+    stats = None if nested is None else _prefix(nested.component_stats, K_nested)
     Q = quantize_frames(base, space.components, anim, exact, trans32, space.masses, budget,
-                        lambda a, u: im_products(u, a), True, fold_steps=False, reference=reference)
+                        lambda a, u: im_products(u, a), True, fold_steps=False, reference=reference, stats=stats,
+                        residual=None if nested is None else nested.residual(exact, space.masses))
+    bounds = None if stats is None else (Q["lo_q"], Q["hi_q"])
     if not Q["within_budget"]:  # more exact than 16-bit integers: float32 numbers, still meshopt-compressed
         Q = _float_numbers(base, space.components, anim, exact, trans32, space.masses, reference)
+        bounds = None if stats is None else (stats["lo"].astype(np.float32), stats["hi"].astype(np.float32))
 
     b = G.Builder()
     attribute = b.integer_attribute if Q["integer"] else b.float_attribute
@@ -109,7 +116,7 @@ def encode_quaternion_glb(space: ShapeSpace, weights, centroids=None, *, error_b
                  "mode": 4 if space.faces is not None else 0}
     if space.faces is not None:
         primitive["indices"] = write_indices(b, space.faces, n, True)
-    components = b.attributes(Q["q"], integer=Q["integer"], vertex=False)
+    components = b.attributes(Q["q"], integer=Q["integer"], vertex=False, bounds=bounds)
     w_acc, _ = b.filtered_floats(Q["anim_local"].reshape(-1, 4), Q["weight_bits"], "SharedVector", True)
     times = (np.arange(f) / float(fps)).astype(np.float32)
     t_view = b.view(times.tobytes(), meshopt=("ATTRIBUTES", 4, f, None))
@@ -184,7 +191,7 @@ def _float_numbers(base, u, anim, exact, translations, masses, reference) -> dic
     return {"offset": np.zeros(3), "step": 1.0, "base_q": base32, "q": u32, "steps": np.ones(len(u)),
             "anim_local": w32, "weight_bits": 23, "bits": None, "integer": False, "e_rms": err, "within_budget": False,
             "max_error": max_error,
-            "input_e_rms": None if reference is None else e_rms(reference, predicted, masses)}
+            "input_e_rms": None if reference is None else input_errors(reference, predicted, masses)}
 
 
 # --------------------------------------------------------------------------------------------

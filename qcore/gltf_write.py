@@ -53,9 +53,11 @@ independent check of a written file.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
 import numbers
+import threading
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -63,12 +65,11 @@ import numpy as np
 
 from . import glb as G
 from .atomic import write_bytes_atomic
-from .metrics import e_rms
 from .rigid import node_motion, unmove
 from .shape_space import ShapeSpace
 
 __all__ = ["write_basis_glb", "encode_basis_glb", "basis_targets",
-           "GlbInfo", "COMPACT", "check_file_args", "budget_of"]
+           "GlbInfo", "COMPACT", "check_file_args", "budget_of", "NestedWork"]
 
 COMPACT = (None, "quantized", "meshopt")
 _POINTS, _TRIANGLES = 0, 4
@@ -178,16 +179,118 @@ def _bits(peaks) -> list:
     return [int(math.ceil(math.log2(p + 1))) + 1 if p > 0 else 0 for p in peaks]
 
 
+def _squares(a, b, masses) -> float:
+    """The (mass-weighted) sum of squares of ``a - b`` (frames, n, 3): one subtraction, one
+    multiplication and one BLAS product (a sum over the last axis of a (frames, n, 3) array is
+    several times slower)."""
+    d = np.subtract(a, b).reshape(len(a), -1)
+    np.multiply(d, d, out=d)
+    return float(d.sum()) if masses is None else float((d @ np.repeat(np.asarray(masses, dtype=float), 3)).sum())
+
+
 def frame_errors(exact, predicted, masses) -> tuple[float, float]:
-    """E_RMS (6.1) of a file's frames against the exact ones, and the largest vertex error."""
-    d = exact - predicted
+    """E_RMS (6.1) of a file's frames against the exact ones, and the largest vertex error.
+
+    Both are written into the quantized files' JSON (``extras.qshape.quantization``), so their
+    bytes depend on these exact numbers: keep the arithmetic as it is."""
+    return _errors(exact - predicted, masses)[:2]
+
+
+def _errors(d, masses) -> tuple[float, float, float]:
+    """:func:`frame_errors` of the differences ``d`` (frames, n, 3), and their (mass-weighted) sum
+    of squares ``Σ_t Σ_v m_v |d_tv|²``."""
     d2 = np.einsum("fvc,fvc->fv", d, d)
-    total = d2.sum() if masses is None else float((d2 @ masses).sum()) / float(np.mean(masses))
-    return float(np.sqrt(total / d2.size)), float(np.sqrt(d2.max()))
+    raw = d2.sum() if masses is None else float((d2 @ masses).sum())
+    total = raw if masses is None else raw / float(np.mean(masses))
+    return float(np.sqrt(total / d2.size)), float(np.sqrt(d2.max())), float(raw)
+
+
+class Residual:
+    """The model's residual ``R = reference - exact`` (frames, n, 3) of one K, for the files'
+    errors against the input by inner products: ``|R + d|² = |R|² + 2 <R, d> + |d|²`` (mass-
+    weighted), with ``d = exact - predicted`` the file's own error, already measured."""
+
+    def __init__(self, reference, exact, masses):
+        R = np.subtract(reference, exact).reshape(len(exact), -1)
+        self.weighted = R if masses is None else R * np.repeat(np.asarray(masses, dtype=float), 3)[None]
+        self.squares = float(np.dot(R.ravel(), self.weighted.ravel()))
+        self.exact = exact
+        self.denominator = len(exact) * (exact.shape[1] if masses is None else float(np.sum(masses)))
+
+    def input_e_rms(self, d, d_squares: float) -> float:
+        """E_RMS (6.1) of ``exact - d`` against the reference; ``d_squares``: ``d``'s weighted sum of squares."""
+        total = self.squares + 2.0 * float(np.dot(self.weighted.ravel(), d.ravel())) + d_squares
+        return float(np.sqrt(max(total, 0.0) / self.denominator))
+
+
+def input_errors(reference, predicted, masses) -> float:
+    """E_RMS (6.1) of a file's frames against the input ``reference`` (as :func:`qcore.metrics.e_rms`)."""
+    total = _squares(reference, predicted, masses)
+    f, n = reference.shape[:2]
+    return float(np.sqrt(total / (f * (n if masses is None else float(np.sum(masses))))))
+
+
+def vector_stats(vectors: np.ndarray) -> dict:
+    """What quantizing the stored ``vectors`` (M, n, d) needs of each, whatever the budget: its
+    largest |coordinate| (``amp``), mean square (``mean_squares``) and per-coordinate min/max
+    (``lo``, ``hi``, for the accessors' bounds).  Rows are independent, so the statistics of the
+    first M' vectors are the first M' rows."""
+    M = len(vectors)
+    flat = vectors.reshape(M, -1)
+    lo, hi = G.bounds_of(vectors) if M else (np.zeros((0, vectors.shape[-1])),) * 2
+    return {"amp": np.abs(flat).max(axis=1) if M else np.zeros(0),
+            "mean_squares": np.einsum("mi,mi->m", flat, flat) / max(flat.shape[1], 1), "lo": lo, "hi": hi}
+
+
+def _prefix(stats: dict | None, M: int) -> dict | None:
+    return None if stats is None else {k: v[:M] for k, v in stats.items()}
+
+
+class NestedWork:
+    """What the files of nested models share: pca/qpca at K = 1..K_max (rate_distortion).
+
+    The model at K is the first K components of the largest, so its morph targets (and its
+    quaternion components) are the first rows of the largest model's, and their statistics
+    (:func:`vector_stats`) are the first rows of its statistics; the input frames need unmoving
+    (align="rigid") once, and the triangles reordering once.  Pass it as ``nested=`` to
+    :func:`encode_basis_glb` / :func:`qcore.gltf_quaternion.encode_quaternion_glb` for any
+    ``space.truncated(K)`` of ``space`` and the same ``reference`` and ``motions``: the files are
+    byte for byte those written without it.
+    """
+
+    def __init__(self, space: ShapeSpace, reference=None, motions=None):
+        if space.sparse:
+            raise ValueError(f"{space.method}'s components are not nested")
+        self.components = space.components
+        self.targets, self.names = basis_targets(space)
+        self.target_stats = vector_stats(self.targets)
+        self.component_stats = vector_stats(self.components) if space.quaternion else None
+        self.reference, self.motions = reference, motions
+        self.unmoved = None if motions is None or reference is None else unmove(reference, *motions)
+        self._residual = None
+
+    def residual(self, exact, masses) -> Residual | None:
+        """The :class:`Residual` of the (unmoved) reference and ``exact``, kept for the next file
+        of the same K (the compact and the quaternion files share it)."""
+        if self.reference is None:
+            return None
+        if self._residual is None or self._residual.exact is not exact:
+            self._residual = Residual(self.reference if self.unmoved is None else self.unmoved, exact, masses)
+        return self._residual
+
+    def check(self, space: ShapeSpace, reference, motions) -> int:
+        """The K of ``space``, after checking that it is a truncation of the nested model."""
+        K = space.n_components
+        if space.quaternion != (self.component_stats is not None) or K > len(self.components) or \
+                not np.array_equal(space.components, self.components[:K]):
+            raise ValueError("nested: the space is not a truncation of the model the shared work was made for")
+        if reference is not self.reference or motions is not self.motions:
+            raise ValueError("nested: give the reference frames and motions the shared work was made with")
+        return K
 
 
 def quantize_frames(base, vectors, anim, exact, translations, masses, budget, reconstruct, compress, fold_steps=True,
-                    reference=None):
+                    reference=None, stats=None, residual: Residual | None = None):
     """Quantize a base shape and the stored ``vectors`` (M, n, d) to ``budget``; see :mod:`qcore.glb`.
 
     ``anim`` (f, M) or (f, M, 4): each vector's real or quaternion weight per frame, in input
@@ -203,14 +306,21 @@ def quantize_frames(base, vectors, anim, exact, translations, masses, budget, re
     them), ``weight_bits``, ``e_rms`` and ``max_error`` of the file's frames against ``exact``;
     ``base_q`` and ``q`` are whole numbers held as floats, ``bits`` their signed widths.
     Measured, not estimated: when the first steps exceed the budget they are refined once more.
+    ``stats``: :func:`vector_stats` of ``vectors`` when the caller has them; with it ``lo_q`` and
+    ``hi_q`` are the per-vector bounds of ``q`` (rounding is monotonic, so ``min rint(x / d) =
+    rint(min x / d)``).  ``residual``: the :class:`Residual` of ``reference`` and ``exact``, to
+    measure the input error from inner products.
     """
     M = len(vectors)
     lo, hi = base.min(axis=0), base.max(axis=0)
     offset = (lo + hi) / 2
     half = float(((hi - lo) / 2).max())
-    flat_vectors = vectors.reshape(M, -1)
-    amp = np.abs(flat_vectors).max(axis=1) if M else np.zeros(0)
-    mean_squares = np.einsum("mi,mi->m", flat_vectors, flat_vectors) / max(flat_vectors.shape[1], 1)
+    if stats is None:
+        flat_vectors = vectors.reshape(M, -1)
+        amp = np.abs(flat_vectors).max(axis=1) if M else np.zeros(0)
+        mean_squares = np.einsum("mi,mi->m", flat_vectors, flat_vectors) / max(flat_vectors.shape[1], 1)
+    else:
+        amp, mean_squares = stats["amp"], stats["mean_squares"]
     parts = anim.reshape(len(anim), M, -1)
     rms = np.sqrt(np.mean(np.sum(parts ** 2, axis=-1), axis=0)) if M else np.zeros(0)  # RMS of |w| per vector
     width = parts.shape[-1]
@@ -220,7 +330,8 @@ def quantize_frames(base, vectors, anim, exact, translations, masses, budget, re
         steps = G.choose_steps(half, amp, rms, target)
         s = steps.base
         base_q = np.rint((base - offset) / s)
-        q = np.rint(vectors / steps.vectors[:, None, None])  # integers, kept as floats for the GEMM
+        q = np.divide(vectors, steps.vectors[:, None, None])
+        np.rint(q, out=q)  # integers, kept as floats for the GEMM
         bits = G.weight_bits(signal / s, None if budget is None else target / s)
         ratio = steps.vectors / s
         w_acc = parts * ratio[None, :, None] if fold_steps else parts
@@ -231,19 +342,25 @@ def quantize_frames(base, vectors, anim, exact, translations, masses, budget, re
         predicted += base_q[None]  # in place: the frames are the largest arrays here
         predicted *= s
         predicted += offset[None, None] if translations is None else (offset[None] + translations)[:, None, :]
-        err, max_error = frame_errors(exact, predicted, masses)
+        d = np.subtract(exact, predicted, out=predicted)  # the frames are not needed again, their errors are
+        err, worst, d_squares = _errors(d, masses)
         if budget is None or err <= budget or err == 0:
             break
         target = target * 0.95 * budget / err
-    return {"offset": offset, "step": s, "base_q": base_q, "q": q, "integer": True,
-            "steps": steps.vectors, "anim_local": w_dec, "bits": _bits(np.rint(amp / steps.vectors)),
-            "weight_bits": bits, "e_rms": err, "within_budget": budget is None or err <= budget, "max_error": max_error,
-            "input_e_rms": None if reference is None else e_rms(reference, predicted, masses)}
+    out = {"offset": offset, "step": s, "base_q": base_q, "q": q, "integer": True,
+           "steps": steps.vectors, "anim_local": w_dec, "bits": _bits(np.rint(amp / steps.vectors)),
+           "weight_bits": bits, "e_rms": err, "within_budget": budget is None or err <= budget, "max_error": worst,
+           "input_e_rms": None if reference is None else (
+               residual or Residual(reference, exact, masses)).input_e_rms(d, d_squares)}
+    if stats is not None:
+        d = steps.vectors[:, None]
+        out["lo_q"], out["hi_q"] = np.rint(stats["lo"] / d), np.rint(stats["hi"] / d)
+    return out
 
 
 def encode_basis_glb(space: ShapeSpace, weights, centroids=None, *, compact=None, error_budget=None, extras=None,
                      fps: float = 24.0, reference=None, exact=None, measure: bool = True,
-                     motions=None) -> tuple[bytes, GlbInfo]:
+                     motions=None, nested: NestedWork | None = None) -> tuple[bytes, GlbInfo]:
     """The GLB of ``space`` with the training ``weights`` (and pca/qpca ``centroids``), in memory.
 
     See the module docstring for the layout.  ``compact``: None (float32), ``"quantized"``
@@ -259,18 +376,27 @@ def encode_basis_glb(space: ShapeSpace, weights, centroids=None, *, compact=None
     ``motions``: align="rigid" spaces, the frames' (rotations, translations) (``space.motions`` for
     the training weights); the root node's animated rotation and translation then put every frame
     back in its pose (``reference`` is the input in its own pose; ``exact`` stays the aligned decode).
+    ``nested``: the :class:`NestedWork` of a larger model that ``space`` truncates (the same file,
+    sooner).
     """
+    K_nested = None if nested is None else nested.check(space, reference, motions)
     w, c = check_file_args(space, weights, centroids, fps, extras)
     motions = space.check_motions(motions, len(w))
     if motions is not None and reference is not None:
-        reference = unmove(reference, *motions)  # measured where the mesh node's frames are: a rigid motion keeps E_RMS
+        # measured where the mesh node's frames are: a rigid motion keeps E_RMS
+        reference = nested.unmoved if nested is not None else unmove(reference, *motions)
     if compact not in COMPACT:
         raise ValueError(f"compact must be one of {COMPACT}, got {compact!r}")
     budget = budget_of(error_budget)
     if compact == "meshopt":
         G.meshopt_module()
     f, n = len(w), space.n_vertices
-    T, names = basis_targets(space)
+    if nested is None:
+        T, names = basis_targets(space)
+        stats = None
+    else:
+        M = K_nested * (4 if space.quaternion else 1)
+        T, names, stats = nested.targets[:M], nested.names[:M], _prefix(nested.target_stats, M)
     M = len(T)
     flat = w.reshape(f, M)
     exact = space.decode(w, c) if exact is None else exact
@@ -283,7 +409,8 @@ def encode_basis_glb(space: ShapeSpace, weights, centroids=None, *, compact=None
     quant_info, bits = None, None
     if quantized:
         Q = quantize_frames(base, T, anim, exact, trans32, space.masses, budget,
-                            lambda a, q: (a @ q.reshape(M, -1)).reshape(f, n, 3), compress, reference=reference)
+                            lambda a, q: (a @ q.reshape(M, -1)).reshape(f, n, 3), compress, reference=reference,
+                            stats=stats, residual=None if nested is None else nested.residual(exact, space.masses))
         # a model more exact than 16-bit integers can hold keeps float32 numbers (meshopt still applies)
         quantized = Q["within_budget"]
     if quantized:
@@ -300,15 +427,18 @@ def encode_basis_glb(space: ShapeSpace, weights, centroids=None, *, compact=None
             if trans32 is not None:
                 predicted += trans32.astype(float)[:, None, :]
             file_erms, max_error = frame_errors(exact, predicted, space.masses)
-            input_erms = None if reference is None else e_rms(reference, predicted, space.masses)
+            input_erms = None if reference is None else input_errors(reference, predicted, space.masses)
         base_store, targets_store = base32, T32
+    bounds = None  # the targets' accessor bounds, known without a pass over them
+    if stats is not None:
+        bounds = (Q["lo_q"], Q["hi_q"]) if quantized else (stats["lo"].astype(np.float32), stats["hi"].astype(np.float32))
 
     # ---- geometry
     position = b.integer_attribute(base_store) if quantized else b.float_attribute(base_store)
     primitive = {"attributes": {"POSITION": position}, "mode": _TRIANGLES if space.faces is not None else _POINTS}
     if space.faces is not None:
         primitive["indices"] = write_indices(b, space.faces, n, compress)
-    target_accessors, n_sparse = _write_targets(b, space, targets_store, quantized)
+    target_accessors, n_sparse = _write_targets(b, space, targets_store, quantized, bounds)
     primitive["targets"] = [{"POSITION": a} for a in target_accessors]
 
     # ---- animation
@@ -399,17 +529,39 @@ def write_basis_glb(path, space: ShapeSpace, weights, centroids=None, *, compact
     return GlbInfo(**{**info.__dict__, "path": Path(path)})
 
 
+#: the last few meshes' triangles in vertex-cache order: digest of the faces -> indices
+_REORDERED: dict = {}
+_REORDERED_LOCK = threading.Lock()
+
+
+def _cache_order(faces: np.ndarray, meshopt) -> np.ndarray:
+    """meshoptimizer's vertex-cache order of ``faces`` (the triangles reordered, the vertices kept),
+    remembered for the last few meshes: every K of a rate-distortion table writes the same triangles."""
+    idx = np.ascontiguousarray(faces.reshape(-1), dtype=np.uint32)
+    key = hashlib.blake2b(idx.tobytes(), digest_size=16).digest()
+    with _REORDERED_LOCK:
+        found = _REORDERED.get(key)
+    if found is None:
+        renumbered, remap, _ = meshopt.reorder_mesh(idx, True, False)
+        original = np.empty(int(remap.max()) + 1 if len(remap) else 0, dtype=np.uint32)
+        used = remap < len(original)
+        original[remap[used]] = np.flatnonzero(used)
+        found = original[renumbered]
+        found.flags.writeable = False
+        with _REORDERED_LOCK:
+            while len(_REORDERED) >= 4:
+                _REORDERED.pop(next(iter(_REORDERED)))
+            _REORDERED[key] = found
+    return found
+
+
 def write_indices(b: G.Builder, faces: np.ndarray, n: int, compress: bool) -> int:
     """The triangle indices (16-bit when n allows); for meshopt in the vertex cache's order
     (meshoptimizer's optimizeVertexCache, the triangles reordered, the vertices kept)."""
     meshopt = G.meshopt_module() if compress else None
     idx = faces.reshape(-1).astype(np.uint32)
     if meshopt is not None and len(idx):
-        renumbered, remap, _ = meshopt.reorder_mesh(idx, True, False)
-        original = np.empty(int(remap.max()) + 1 if len(remap) else 0, dtype=np.uint32)
-        used = remap < len(original)
-        original[remap[used]] = np.flatnonzero(used)
-        idx = original[renumbered]
+        idx = _cache_order(faces, meshopt)
     small = n <= 65535  # the largest index value is reserved for primitive restart
     idx = idx.astype("<u2" if small else "<u4")
     view = b.view(idx.tobytes(), target=G.ELEMENT_ARRAY_BUFFER, meshopt=("TRIANGLES", idx.itemsize, idx.size, None))
@@ -424,22 +576,33 @@ def write_times(b: G.Builder, f: int, fps: float) -> int:
                       min=[float(times[0])], max=[float(times[-1])])
 
 
-def _write_targets(b: G.Builder, space: ShapeSpace, T: np.ndarray, quantized: bool) -> tuple[list[int], int]:
-    """One POSITION accessor per target: dense, sparse (SPLOCS family, when smaller) or empty (zeros)."""
+def _write_targets(b: G.Builder, space: ShapeSpace, T: np.ndarray, quantized: bool,
+                   bounds=None) -> tuple[list[int], int]:
+    """One POSITION accessor per target: dense, sparse (SPLOCS family, when smaller) or empty (zeros).
+
+    ``bounds``: (lo, hi) (M, 3), the targets' per-coordinate min and max as stored (dense spaces)."""
     M, n = T.shape[:2]
     q = M // space.n_components
     small = n <= 65536
     out, n_sparse = [], 0
     for k in range(space.n_components):
         block = T[q * k: q * (k + 1)]  # the q targets of component k
-        kind, dtype, size = G.integer_type(block) if quantized else (G.FLOAT, "<f4", 4)
-        if not block.any():
+        if bounds is None:
+            kind, dtype, size = G.integer_type(block) if quantized else (G.FLOAT, "<f4", 4)
+            moves = block.any()
+        else:
+            lo, hi = bounds[0][q * k: q * (k + 1)], bounds[1][q * k: q * (k + 1)]
+            peak = max(float(-lo.min()), float(hi.max()))
+            kind, dtype, size = ((G.BYTE, "<i1", 1) if peak <= 127 else (G.SHORT, "<i2", 2)) if quantized \
+                else (G.FLOAT, "<f4", 4)
+            moves = bool(lo.any() or hi.any())
+        if not moves:
             for _ in range(q):  # no bufferView: all zeros
                 out.append(b.accessor(componentType=kind, count=n, type="VEC3", min=[0] * 3 if quantized else [0.0] * 3,
                                       max=[0] * 3 if quantized else [0.0] * 3))
             continue
         if not space.sparse:
-            out.extend(b.attributes(block, integer=quantized))
+            out.extend(b.attributes(block, integer=quantized, bounds=None if bounds is None else (lo, hi)))
             continue
         moved = np.flatnonzero(np.any(block != 0, axis=(0, 2)))
         dense_row = -(-3 * size // 4) * 4

@@ -14,6 +14,18 @@ with the exact byte count of each encoded file, and (``file_erms``) the E_RMS of
 file's frames, as its numbers give them, against the input frames.  The quantization of a file at K may add ``QUANTIZATION_SHARE`` of the
 model's own training E_RMS at K: quantization noise is nearly orthogonal to the model's residual,
 so the file's error is about ``sqrt(1 + 0.4²) = 1.08`` times the model's, inside the 1.1 promised.
+
+**Why every K is encoded.**  The files at K cannot be assembled from components encoded once:
+the quantization steps of every stored vector (and the base's, and the weights' mantissa bits)
+follow the budget at K and the number of vectors sharing it (:func:`qcore.glb.choose_steps`), and
+the file's JSON holds its measured E_RMS and largest error, whose decimal length moves the byte
+count.  So each K is quantized, measured (one reconstruction of all frames from the quantized
+numbers, as a reader would decode them) and meshopt-encoded for real.  What does not depend on K
+is done once (:class:`qcore.gltf_write.NestedWork`): the morph targets of the largest model, whose
+first rows are every smaller model's, their amplitudes, mean squares and per-coordinate bounds
+(the accessors' min/max of the quantized integers follow by monotonic rounding), the input frames
+unmoved (align="rigid") and the triangles' vertex-cache order.  A test writes every K's files
+with the plain writers and compares bytes and read-back errors.
 """
 
 from __future__ import annotations
@@ -24,7 +36,7 @@ import numpy as np
 
 from . import glb as G
 from .gltf_quaternion import encode_quaternion_glb
-from .gltf_write import encode_basis_glb, write_indices
+from .gltf_write import NestedWork, encode_basis_glb, write_indices
 from .shape_space import ShapeSpace
 
 __all__ = ["QUANTIZATION_SHARE", "rate_distortion", "encode_forms", "error_budget", "choose_k", "smallest_compact_bytes"]
@@ -39,13 +51,15 @@ def error_budget(model_erms: float) -> float:
 
 
 def encode_forms(space: ShapeSpace, weights, centroids, model_erms: float, vertices=None, extras=None,
-                 measure_plain: bool = True, motions=None) -> dict:
+                 measure_plain: bool = True, motions=None, nested: NestedWork | None = None) -> dict:
     """Every shippable file of ``space``: name -> (bytes, GlbInfo, seconds to encode); ``vertices``
     (the input frames) to measure the files against; ``measure_plain=False`` leaves the float32
     file's rounding error unmeasured (the table needs only its bytes); ``motions``: align="rigid",
-    the frames' (rotations, translations), animated on the files' root node."""
+    the frames' (rotations, translations), animated on the files' root node; ``nested``: the
+    :class:`NestedWork` of the model that ``space`` truncates (the same files, sooner)."""
     budget = error_budget(model_erms)
-    shared = {"extras": extras, "reference": vertices, "exact": space.decode(weights, centroids), "motions": motions}
+    shared = {"extras": extras, "reference": vertices, "exact": space.decode(weights, centroids), "motions": motions,
+              "nested": nested}
     encoders = {"basis.glb": lambda: encode_basis_glb(space, weights, centroids, measure=measure_plain, **shared),
                 "basis.compact.glb": lambda: encode_basis_glb(space, weights, centroids, compact="meshopt",
                                                               error_budget=budget, **shared)}
@@ -85,12 +99,15 @@ def rate_distortion(space: ShapeSpace, vertices, weights, centroids, train_erms,
     K_max = space.n_components
     keep = K_max if keep is None else int(keep)
     ks = [K_max] if space.sparse else range(1, K_max + 1)
+    # every K's files are encoded for real (the quantization steps follow each K's own error);
+    # what does not depend on K is done once: the targets, their statistics, the unmoved input
+    nested = None if space.sparse else NestedWork(space, v, motions)
     entries, kept = [], {}
     for K in ks:
         sub = space if K == K_max else space.truncated(K)
         w = weights[:, :K]
         files = encode_forms(sub, w, centroids, train_erms[K - 1], vertices=v, extras=extras, measure_plain=K == keep,
-                             motions=motions)
+                             motions=motions, nested=nested)
         entries.append(_entry(sub, w, train_erms[K - 1], None if test_erms is None else test_erms[K - 1], files))
         if K == keep:
             kept = files

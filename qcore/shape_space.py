@@ -417,10 +417,10 @@ class ShapeSpace:
             frames = np.stack([Y.x.T, Y.y.T, Y.z.T], axis=-1)
         else:
             frames = (w @ self.components.reshape(K, -1)).reshape(len(w), n, 3)
-        if self.mean is not None:
-            frames = frames + self.mean
+        if self.mean is not None:  # in place: the frames are the largest array here (same numbers)
+            frames += self.mean
         if c is not None:
-            frames = frames + c[:, None, :]
+            frames += c[:, None, :]
         return frames
 
     # ------------------------------------------------------------------ sizes and compression

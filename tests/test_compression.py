@@ -24,7 +24,9 @@ from qcore.gltf_write import encode_basis_glb, write_basis_glb
 from qcore.io import MeshSequence
 from qcore.metrics import e_rms
 from qcore.quaternion import QArray
-from qcore.rate_distortion import QUANTIZATION_SHARE, choose_k, error_budget, smallest_compact_bytes
+from qcore.methods import make_estimator
+from qcore.rate_distortion import QUANTIZATION_SHARE, choose_k, error_budget, rate_distortion, smallest_compact_bytes
+from qcore.rigid import move
 from qcore.shape_space import ShapeSpace
 from qcore.synthetic import articulated_tube
 from service.cli import main as cli
@@ -238,6 +240,75 @@ def test_rate_distortion_lists_every_k_with_the_bytes_of_real_files(qpca_result,
     assert [e["bytes"]["compact_glb"] for e in table] == sorted(e["bytes"]["compact_glb"] for e in table)
     np.testing.assert_allclose([e["test_erms"] for e in table], result["error_curves"]["test_erms"])
     assert (out / "rate_distortion.png").stat().st_size > 0
+
+
+@pytest.mark.parametrize("method, params", [("pca", {}), ("qpca", {}), ("pca", {"align": "rigid", "mass": "median"}),
+                                            ("qpca", {"align": "rigid"})])
+def test_rate_distortion_entries_are_the_files_written_at_every_k(tmp_path, tube, method, params):
+    """Every K's bytes are the size of the file the writers produce for the truncated model (each
+    form, real and quaternion, mass-weighted, align="rigid" with its animated root rotation), and
+    each quantized file's E_RMS is that of its read-back frames against the input."""
+    v, f = tube
+    if params.get("align"):
+        from scipy.spatial.transform import Rotation
+        R = Rotation.random(len(v), random_state=5).as_matrix()
+        v = move(v, R, 3.0 * np.random.default_rng(5).standard_normal((len(v), 3)))
+    model = make_estimator(method, 5, params).fit(v, f)
+    space = ShapeSpace.from_model(method, model, faces=f)
+    w, c, motions = model.weights_, model.centroids_, space.motions
+    assert (motions is not None) == bool(params.get("align"))
+    K_max = space.n_components
+    subs = [space.truncated(K) for K in range(1, K_max + 1)]
+    train = [e_rms(v, sub.decode(w[:, :K], c, motions), space.masses) for K, sub in enumerate(subs, 1)]
+    extras = {"input_sha256": "0" * 64}
+    table, files = rate_distortion(space, v, w, c, train, extras=extras, motions=motions)
+    assert [e["components"] for e in table] == list(range(1, K_max + 1))
+    forms = [("glb", "basis.glb", None), ("compact_glb", "basis.compact.glb", "meshopt")]
+    if space.quaternion:
+        forms.append(("quaternion_glb", "basis.quaternion.glb", "quaternion"))
+    for K, (e, sub) in enumerate(zip(table, subs), 1):
+        assert e["train_erms"] == train[K - 1] and e["test_erms"] is None
+        assert e["bytes"]["native"] == sub.compression(len(v))["basis"]["bytes"]
+        for key, name, compact in forms:
+            path = tmp_path / f"k{K}.{name}"
+            kw = dict(extras=extras, reference=v, motions=motions)
+            if compact == "quaternion":
+                info = write_quaternion_glb(path, sub, w[:, :K], c, error_budget=error_budget(train[K - 1]), **kw)
+                frames = decode_quaternion_frames(path)
+            else:
+                info = write_basis_glb(path, sub, w[:, :K], c, compact=compact,
+                                       error_budget=None if compact is None else error_budget(train[K - 1]), **kw)
+                frames = read_basis_frames(path)
+            assert e["bytes"][key] == path.stat().st_size == info.bytes, (K, name)
+            if K == K_max:
+                assert files[name][0] == path.read_bytes(), name
+            if compact is not None:
+                assert e["file_erms"][key] == pytest.approx(info.input_e_rms, rel=1e-12), (K, name)
+                read_back = e_rms(v, frames, space.masses)
+                assert e["file_erms"][key] == pytest.approx(read_back, rel=1e-9 if motions is None else 1e-4), (K, name)
+    assert set(files) == {name for _, name, _ in forms}
+
+
+def test_nested_work_is_for_truncations_of_its_own_model(tube):
+    from qcore.glb import bounds_of
+    from qcore.gltf_write import NestedWork
+
+    v, f = tube
+    model, space = fit("qpca", 4, v, f)
+    nested = NestedWork(space, v)
+    lo, hi = bounds_of(space.components)
+    assert np.array_equal(lo, space.components.min(axis=1)) and np.array_equal(hi, space.components.max(axis=1))
+    data, _ = encode_quaternion_glb(space.truncated(2), model.weights_[:, :2], model.centroids_, error_budget=1e-3,
+                                    reference=v, nested=nested)
+    assert data == encode_quaternion_glb(space.truncated(2), model.weights_[:, :2], model.centroids_, error_budget=1e-3,
+                                         reference=v)[0]
+    _, other = fit("qpca", 3, v[::-1].copy(), f)
+    with pytest.raises(ValueError, match="not a truncation"):
+        encode_basis_glb(other, model.weights_[:, :3], model.centroids_, reference=v, nested=nested)
+    with pytest.raises(ValueError, match="reference frames"):
+        encode_basis_glb(space, model.weights_, model.centroids_, reference=v.copy(), nested=nested)
+    with pytest.raises(ValueError, match="not nested"):
+        NestedWork(ShapeSpace("splocs", space.components[..., 1:], faces=f, rest_shape=v[0]), v)
 
 
 def test_choose_k_rules():
