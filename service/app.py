@@ -18,7 +18,7 @@ from fastapi.staticfiles import StaticFiles
 from starlette.concurrency import run_in_threadpool
 
 import qcore
-from worker.celery_app import make_celery
+from worker import make_celery, start_embedded
 
 from .db import redact_url
 from .deps import Services
@@ -87,10 +87,7 @@ def _start(svc: Services) -> None:
     svc.store.ensure()
     svc.store.clean_tmp(everything=svc.settings.embedded)  # embedded: this process is the store's only writer
     if svc.settings.embedded:
-        from worker.embedded import EmbeddedWorker
-
-        svc.embedded_worker = EmbeddedWorker(svc.celery, svc.settings.queue)
-        svc.embedded_worker.start()
+        svc.embedded_worker = start_embedded(svc.celery, svc.settings.queue)
     log_event(log, "api_started", mode="embedded" if svc.settings.embedded else "distributed",
               database=redact_url(svc.settings.resolved_database_url), store=svc.store.describe())
 

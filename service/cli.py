@@ -404,7 +404,7 @@ def _worker(args) -> int:
 
     from service import logs
     from service.db import Database
-    from worker.celery_app import make_celery
+    from worker import make_celery
 
     settings = _settings(args, worker_concurrency=args.concurrency)
     if settings.embedded:
@@ -607,7 +607,8 @@ def _schema(args) -> int:
 
 
 def _decompose(args) -> int:
-    from worker.pipeline import DecompositionSpec, dataset_name, decompose
+    from service.jobspec import DecompositionSpec
+    from worker import dataset_name, decompose
 
     own, top = _method_params(args)
     params = {**own, **top}

@@ -26,11 +26,13 @@ from qcore.io import load_sequence
 from service import lifecycle, quotas, retention
 from service.callbacks import Deliverer
 from service.db import Database, Dataset
+from service.jobspec import DecompositionSpec
 from service.logs import bind, log_event
 from service.settings import Settings
 from service.store import open_store
+from service.views import job_out
 
-from .pipeline import DecompositionSpec, dataset_name, decompose
+from .pipeline import dataset_name, decompose
 
 __all__ = ["Runtime", "TASK_NAME", "JobStopped", "JobCancelled", "LeaseLost", "WorkerShutdown", "JobTimedOut", "Reporter"]
 
@@ -164,8 +166,6 @@ class Runtime:
 
     def _job_json(self, job) -> dict:
         """A job as GET /v1/jobs/{id} answers it: the body of its callback."""
-        from service.routes.jobs import job_out
-
         return job_out(job, self).model_dump(mode="json")
 
     # ------------------------------------------------------------------ publishing

@@ -26,43 +26,21 @@ from ..jobspec import (
 )
 from ..logs import bind, log_event
 from ..schemas import (
-    ID_PATTERN, MAX_TOTAL_ITERATIONS, TOP_LEVEL_PARAMS, ArtifactList, ArtifactOut, CallbackAttemptOut, CallbackOut, EncodeOut,
+    ID_PATTERN, MAX_TOTAL_ITERATIONS, TOP_LEVEL_PARAMS, ArtifactList, ArtifactOut, EncodeOut,
     JobCreate, JobCreateBase, JobList, JobOut,
-    Progress, Timings,
 )
 from ..codec import CodecError
 from ..states import State
 from ..store import ArtifactInfo, media_type as _media_type
 from ..uploads import UPLOAD_OPENAPI, multipart_openapi, read_sequence, receive_parts, receive_upload
-from .common import JobId, Limit, Offset, aware, errors, page
+from ..views import job_out
+from .common import JobId, Limit, Offset, errors, page
 from .datasets import get_dataset
 
 router = APIRouter(prefix="/v1/jobs", tags=["jobs"], responses=errors(400, 401, 403, 408, 413, 422, 429))
 
 log = logging.getLogger("qshape.api")
 
-
-
-def job_out(job: Job, svc: Services) -> JobOut:
-    artifacts = svc.store.artifact_names(job.artifacts_path) if job.state == "succeeded" and job.artifacts_path else []
-    return JobOut(
-        id=job.id, dataset_id=job.dataset_id, method=job.method, state=job.state,
-        progress=Progress(fraction=min(max(job.progress_fraction or 0.0, 0.0), 1.0), stage=job.progress_stage,
-                          iteration=job.progress_iteration),
-        error=job.error,
-        timings=Timings(created_at=aware(job.created_at), started_at=aware(job.started_at), finished_at=aware(job.finished_at),
-                        queue_seconds=job.queue_seconds, run_seconds=job.run_seconds),
-        attempts=job.attempt, spec=job.spec, n_components=job.n_components, artifacts=artifacts,
-        callback=_callback_out(svc, job.id), expires_at=aware(retention.expiry_of(svc.db, "job", job.id)),
-    )
-
-
-def _callback_out(svc, job_id: str) -> Optional[CallbackOut]:
-    callback, attempts = callbacks.attempts_of(svc.db, job_id)
-    if callback is None:
-        return None
-    return CallbackOut(url=callback.url, state=callback.state, attempts=[
-        CallbackAttemptOut(at=aware(a.at), status=a.status, error=a.error, seconds=a.seconds) for a in attempts])
 
 
 def _get_job(svc: Services, who: Principal, job_id: str) -> Job:
