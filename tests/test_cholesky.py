@@ -163,8 +163,12 @@ def test_factor_on_a_pattern_that_does_not_hold_the_matrix_starts_afresh():
     assert fill_only.nnz > 0
     i, j = int(fill_only.row[0]), int(fill_only.col[0])
     broken = SparseCholesky(A)
-    keep_l = sp.csr_matrix(broken._L.copy()); keep_l[i, j] = 0.0; keep_l.eliminate_zeros()
-    keep_u = sp.csr_matrix(broken._U.copy()); keep_u[j, i] = 0.0; keep_u.eliminate_zeros()
+    keep_l = sp.csr_matrix(broken._L.copy())
+    keep_l[i, j] = 0.0
+    keep_l.eliminate_zeros()
+    keep_u = sp.csr_matrix(broken._U.copy())
+    keep_u[j, i] = 0.0
+    keep_u.eliminate_zeros()
     broken._L, broken._U = sparse_kernels.csr64(keep_l), sparse_kernels.csr64(keep_u)
     chol = SparseCholesky(A, pattern_of=broken)
     assert not chol.reused_pattern

@@ -15,7 +15,6 @@ distributed tests need Redis and PostgreSQL as tests/test_integration.py does.
 
 from __future__ import annotations
 
-import io
 import secrets
 import subprocess
 import sys
@@ -28,7 +27,7 @@ import pytest
 
 from conftest import require
 from service_helpers import (
-    REPO, Stack, clean_env, decompose_locally, free_port, heavy_sequence, local_client, npz_bytes, small_sequence,
+    Stack, clean_env, decompose_locally, free_port, heavy_sequence, local_client, npz_bytes, small_sequence,
     wait_for_job, without_timings,
 )
 
@@ -64,7 +63,7 @@ def s3_endpoint(tmp_path_factory):
             break
         except httpx.HTTPError:
             if proc.poll() is not None or time.monotonic() > deadline:
-                raise AssertionError(f"moto server did not start: {log.read_text()[-2000:]}")
+                raise AssertionError(f"moto server did not start: {log.read_text()[-2000:]}") from None
             time.sleep(0.1)
     yield url
     proc.terminate()
