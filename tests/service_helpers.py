@@ -103,6 +103,13 @@ def decompose_locally(tmp: Path, data: bytes, filename: str, args: list[str]) ->
     return json.loads((out / "result.json").read_text()), (out / "weights.npy").read_bytes()
 
 
+def mid_job(job: dict) -> bool:
+    """A job well inside its run: past the fit, before its artifacts are written (the evaluation,
+    or the rate-distortion table, which takes longest; progress writes are throttled, so a short
+    stage may never be seen)."""
+    return job["state"] == "running" and job["progress"]["stage"] in ("evaluation", "rate_distortion")
+
+
 def wait_for_job(get, job_id: str, states=TERMINAL, timeout: float = 60.0, interval: float = 0.05, where=None) -> dict:
     """Poll ``get(url) -> response`` until the job is in ``states`` (or ``where(job)`` holds)."""
     deadline = time.monotonic() + timeout

@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 
 from service_helpers import (
-    REPO, Server, clean_env, free_port, heavy_sequence, npz_bytes, qshape_command, small_sequence, wait_for_job, without_timings,
+    REPO, Server, clean_env, free_port, heavy_sequence, mid_job, npz_bytes, qshape_command, small_sequence, wait_for_job, without_timings,
 )
 
 
@@ -77,7 +77,7 @@ def test_jobs_survive_a_killed_server_and_a_graceful_stop(tmp_path, servers):
     small = server.http.post("/v1/datasets", files={"file": ("small.npz", npz_bytes(*small_sequence(8)))}).json()
     a = server.http.post("/v1/jobs", json={"dataset_id": heavy["id"], "method": "qpca", "n_components": 8, "folds": 12}).json()
     b = server.http.post("/v1/jobs", json={"dataset_id": small["id"], "method": "pca", "n_components": 3}).json()
-    wait_for_job(server.get, a["id"], where=lambda j: j["progress"]["stage"] == "evaluation", timeout=60, interval=0.02)
+    wait_for_job(server.get, a["id"], where=mid_job, timeout=60, interval=0.02)
     assert server.get(f"/v1/jobs/{b['id']}").json()["state"] == "queued"
     server.stop(signal.SIGKILL)  # a running and a queued job, and no chance to clean up
 
@@ -89,7 +89,7 @@ def test_jobs_survive_a_killed_server_and_a_graceful_stop(tmp_path, servers):
 
     # a graceful stop hands the running job back to the queue at its next progress report
     c = server.http.post("/v1/jobs", json={"dataset_id": heavy["id"], "method": "qpca", "n_components": 8, "folds": 12}).json()
-    wait_for_job(server.get, c["id"], where=lambda j: j["progress"]["stage"] == "evaluation", timeout=60, interval=0.02)
+    wait_for_job(server.get, c["id"], where=mid_job, timeout=60, interval=0.02)
     assert server.stop(signal.SIGTERM) < 25
     assert '"job_requeued"' in server.text()
     server = servers(data_dir, env=env).wait()

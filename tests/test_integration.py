@@ -22,7 +22,7 @@ import numpy as np
 import pytest
 
 from service_helpers import (
-    REPO, Stack, clean_env, decompose_locally, heavy_sequence, npz_bytes, small_sequence, wait_for_job, without_timings,
+    REPO, Stack, clean_env, decompose_locally, heavy_sequence, mid_job, npz_bytes, small_sequence, wait_for_job, without_timings,
 )
 
 LEASE = 2.0
@@ -96,7 +96,7 @@ def test_worker_killed_mid_job_is_redelivered_and_finishes_once(stack):
     with stack.client() as c:
         d = c.post("/v1/datasets", files={"file": ("heavy.npz", npz_bytes(v, f))}).json()
         job = c.post("/v1/jobs", json={"dataset_id": d["id"], "method": "qpca", "n_components": 8, "folds": 12}).json()
-        wait_for_job(c.get, job["id"], where=lambda j: j["progress"]["stage"] == "evaluation", timeout=60, interval=0.02)
+        wait_for_job(c.get, job["id"], where=mid_job, timeout=60, interval=0.02)
         victims = [w for w in stack.workers if w.poll() is None]
         for w in victims:
             stack.kill(w)  # SIGKILL: no warm shutdown, no ack, no chance to clean up

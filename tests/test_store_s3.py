@@ -27,7 +27,7 @@ import pytest
 
 from conftest import require
 from service_helpers import (
-    Stack, clean_env, decompose_locally, free_port, heavy_sequence, local_client, npz_bytes, small_sequence,
+    Stack, clean_env, decompose_locally, free_port, heavy_sequence, local_client, mid_job, npz_bytes, small_sequence,
     wait_for_job, without_timings,
 )
 
@@ -425,7 +425,7 @@ def test_distributed_worker_killed_mid_job_on_s3(s3_stack, s3_endpoint, aws_env)
     with stack.client(data_dir=stack.api_dir) as c:
         d = c.post("/v1/datasets", files={"file": ("heavy.npz", npz_bytes(v, f))}).json()
         job = c.post("/v1/jobs", json={"dataset_id": d["id"], "method": "qpca", "n_components": 8, "folds": 12}).json()
-        wait_for_job(c.get, job["id"], where=lambda j: j["progress"]["stage"] == "evaluation", timeout=90, interval=0.02)
+        wait_for_job(c.get, job["id"], where=mid_job, timeout=90, interval=0.02)
         for w in [w for w in stack.workers if w.poll() is None]:
             stack.kill(w)  # SIGKILL: no warm shutdown, no ack, no chance to clean up
         mid = c.get(f"/v1/jobs/{job['id']}").json()
