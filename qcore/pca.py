@@ -27,6 +27,7 @@ import scipy.linalg
 from scipy.linalg import blas
 
 from . import preprocessing as pre
+from . import projection
 from .params import Param
 from .qfactor import qcholesky, qsolve_triangular
 from .qlinalg import qeigh, qeigvalsh
@@ -522,9 +523,7 @@ class PCA(_ShapePCA):
         W = np.zeros((f, self.n_components_))
         m = self.masses_
         for sl, block in blocks:
-            if m is not None:
-                block = block * m[sl, None]
-            W += block.reshape(f, -1) @ self.components_[:, sl].reshape(self.n_components_, -1).T
+            W += projection.real_weights(block, self.components_[:, sl], None if m is None else m[sl])
         return W
 
     def _check_weights(self, weights):
@@ -537,8 +536,7 @@ class PCA(_ShapePCA):
         return w[:, j, None, None] * self.components_[j][None]
 
     def _reconstruct(self, w):
-        K, n = self.components_.shape[:2]
-        return (w @ self.components_.reshape(K, -1)).reshape(len(w), n, 3)
+        return projection.real_frames(w, self.components_)
 
     def projector(self) -> np.ndarray:
         self._check_fitted()
@@ -609,12 +607,7 @@ class QPCA(_ShapePCA):
             block -= mean[sl].T[:, None, :]
         return block
 
-    @staticmethod
-    def _as_quaternions(block) -> QArray:
-        """(3|4, frames, b) coordinate-major block -> (b, frames) quaternion matrix."""
-        if block.shape[0] == 3:
-            return QArray(1j * block[0].T, block[1].T + 1j * block[2].T)
-        return QArray(block[0].T + 1j * block[1].T, block[2].T + 1j * block[3].T)
+    _as_quaternions = staticmethod(projection.pure_quaternions)
 
     def _gram(self, blocks, f, sqrt_m):
         """The Gram matrix of the frames over vertex blocks: for pure frames the real 3f x 3f
@@ -754,9 +747,7 @@ class QPCA(_ShapePCA):
         W = QArray(np.zeros((K, f), complex), np.zeros((K, f), complex))
         m = self.masses_
         for sl, block in blocks:
-            if m is not None:
-                block = block * m[sl]
-            W = W + self.basis_[sl].H @ self._as_quaternions(block)
+            W = W + projection.quaternion_weights(block, self.basis_[sl], None if m is None else m[sl])
         return W.T.to_array()
 
     def _check_weights(self, weights):
@@ -773,8 +764,7 @@ class QPCA(_ShapePCA):
         return np.stack([p.z1.imag, p.z2.real, p.z2.imag], axis=-1)
 
     def _reconstruct(self, w):
-        Y = self.basis @ QArray.from_array(w).T  # (n, frames)
-        return np.stack([Y.x.T, Y.y.T, Y.z.T], axis=-1)
+        return projection.quaternion_frames(w, self.basis)
 
     def projector(self) -> QArray:
         self._check_fitted()

@@ -18,8 +18,8 @@ frames' motions: ``encode`` aligns the frames first and returns their motions
 (:attr:`Encoding.motions`), and ``decode(weights, ..., motions=(R, t))`` puts them back,
 ``frame @ R.T + t``.
 
-``encode`` and ``decode`` repeat the estimators' own arithmetic (``transform`` and
-``inverse_transform``), so they agree with them to rounding.  :meth:`ShapeSpace.save` writes an
+``encode`` and ``decode`` call the functions the estimators' ``transform`` and
+``inverse_transform`` call (:mod:`qcore.projection`), so the two agree by construction.  :meth:`ShapeSpace.save` writes an
 ``.npz`` of float64/int64/bool/unicode arrays that :meth:`ShapeSpace.load` reads back with
 ``allow_pickle=False`` (the format: :mod:`qcore.shape_space_file`).
 """
@@ -33,6 +33,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from . import preprocessing as pre
+from . import projection
 from . import shape_space_file as _file
 from .methods import METHODS, QUATERNION_METHODS, SPARSE_METHODS
 from .metrics import e_rms
@@ -369,26 +370,20 @@ class ShapeSpace:
         of the aligned frames) and ``motions`` holds what puts them back; ``e_rms`` is against the input.
         """
         v, motions = self.align_frames(vertices)
-        f, n = v.shape[:2]
-        K = self.n_components
         c = None
         if self.sparse:
             A = self._algebra()
-            U = self._sparse_matrix()
             Y = A.data(v - self.rest_shape[None])
-            W = A.weights_array(self._sparse_projector() @ A.gram(U, Y))
+            W = A.weights_array(projection.sparse_weights(A, self._sparse_matrix(), Y, self._sparse_projector()))
         else:
             c = pre.centroids(v, self.center, self.masses)
             Y = v - c[:, None, :]
             if self.mean is not None:
                 Y -= self.mean
-            if self.masses is not None:
-                Y = Y * self.masses[None, :, None]
             if self.quaternion:
-                Yt = Y.transpose(2, 1, 0)  # (3, n, f)
-                W = (self._basis().H @ QArray(1j * Yt[0], Yt[1] + 1j * Yt[2])).T.to_array()
+                W = projection.quaternion_weights(Y.transpose(2, 0, 1), self._basis(), self.masses).T.to_array()
             else:
-                W = Y.reshape(f, -1) @ self.components.reshape(K, -1).T
+                W = projection.real_weights(Y, self.components, self.masses)
         rec = self.decode(W, c)  # in the aligned pose, where ``v`` is too: a rigid motion keeps the error
         return Encoding(weights=W, centroids=c, e_rms=e_rms(v, rec, self.masses), motions=motions)
 
@@ -407,16 +402,14 @@ class ShapeSpace:
         return frames if m is None else move(frames, *m)
 
     def _decode(self, w, c) -> np.ndarray:
-        n, K = self.n_vertices, self.n_components
+        K = self.n_components
         if self.sparse:
             A = self._algebra()
-            W = A.from_weights_array(w, K)
-            return A.frames(A.rmul(self._sparse_matrix(), W)) + self.rest_shape[None]
+            return projection.sparse_frames(A, self._sparse_matrix(), A.from_weights_array(w, K), self.rest_shape)
         if self.quaternion:
-            Y = self._basis() @ QArray.from_array(w).T  # (n, frames)
-            frames = np.stack([Y.x.T, Y.y.T, Y.z.T], axis=-1)
+            frames = projection.quaternion_frames(w, self._basis())
         else:
-            frames = (w @ self.components.reshape(K, -1)).reshape(len(w), n, 3)
+            frames = projection.real_frames(w, self.components)
         if self.mean is not None:  # in place: the frames are the largest array here (same numbers)
             frames += self.mean
         if c is not None:

@@ -17,6 +17,7 @@ from typing import Callable
 import numpy as np
 
 from . import preprocessing as pre
+from . import projection
 from .memory import check_memory
 from .operators import vertex_masses
 from .params import InvalidParameterError
@@ -289,7 +290,7 @@ class SparseEstimatorBase(RigidAlignment):
         A = self._algebra
         U = self._U if k is None else A.take_columns(self._U, np.arange(k))
         Y = A.data(v - self.rest_shape_[None])
-        return A.pinvh(A.gram(U)) @ A.gram(U, Y), U
+        return projection.sparse_weights(A, U, Y), U
 
     def transform(self, vertices) -> np.ndarray:
         """Least-squares weights of frames (5.24-5.26): (frames, K) or (frames, K, 4); with
@@ -306,7 +307,7 @@ class SparseEstimatorBase(RigidAlignment):
         self._check_fitted()
         A = self._algebra
         W = A.from_weights_array(weights, self.n_components_)
-        return self._restore(A.frames(A.rmul(self._U, W)) + self.rest_shape_[None], motions)
+        return self._restore(projection.sparse_frames(A, self._U, W, self.rest_shape_), motions)
 
     def reconstructions_by_rank(self, vertices):
         """Yield the least-squares reconstructions of frames with the first 1, 2, ..., K components."""
@@ -315,7 +316,7 @@ class SparseEstimatorBase(RigidAlignment):
         A = self._algebra
         for k in range(1, self.n_components_ + 1):
             W, U = self._least_squares(v, k)
-            yield self._restore(A.frames(A.rmul(U, W)) + self.rest_shape_[None], motions)
+            yield self._restore(projection.sparse_frames(A, U, W, self.rest_shape_), motions)
 
     def squared_errors_by_rank(self, vertices) -> np.ndarray:
         """Σ_i ||y_i - y_i^proj||^2 for the first 1..K components, from K x K matrices only.
