@@ -167,7 +167,7 @@ def _frames_text(indices) -> str:
 
 def supports_gram_curves(estimator, vertices) -> bool:
     """Whether :func:`gram_error_curves` applies: pca or qpca on (frames, n, 3) frames."""
-    from .pca import _ShapePCA
+    from .pca_base import _ShapePCA
 
     return isinstance(estimator, _ShapePCA) and np.ndim(vertices) == 3 and np.shape(vertices)[-1] == 3
 
@@ -230,7 +230,7 @@ def _real_part_norms(Ctt, C: QArray, W: QArray) -> np.ndarray:
 def _fold_sums(estimator, C4, n_vertices, train, test, subtract_mean):
     """Squared-error sums (M-norm) of one fold's training frames and (``test`` not None) held-out
     frames for K = 1..k, from the Gram matrix ``C4`` (d, f, d, f) alone; k is what a fit of the
-    training frames keeps (:meth:`qcore.pca._ShapePCA._kept`)."""
+    training frames keeps (:meth:`qcore.pca_base._ShapePCA._kept`)."""
     from . import preprocessing as pre
     from .pca import QPCA, quaternion_gram_block
 
