@@ -1,6 +1,6 @@
 """The parts of a glTF file both writers share that are not quantization: the triangle indices, in
 meshoptimizer's vertex-cache order when the file is meshopt-compressed (remembered per mesh, as a
-rate-distortion table writes the same triangles at every K), and the animation's keyframe times.
+rate-distortion table writes the same triangles at every K), and the animation's keyframe times, and the caller's extras beside qshape's own.
 """
 
 from __future__ import annotations
@@ -12,7 +12,7 @@ import numpy as np
 
 from . import glb as G
 
-__all__ = ["write_indices", "write_times"]
+__all__ = ["write_indices", "write_times", "merge_extras"]
 
 _REORDERED: dict = {}
 _REORDERED_LOCK = threading.Lock()
@@ -58,3 +58,12 @@ def write_times(b: G.Builder, f: int, fps: float) -> int:
     t_view = b.view(times.astype("<f4").tobytes(), meshopt=("ATTRIBUTES", 4, f, None))
     return b.accessor(bufferView=t_view, componentType=G.FLOAT, count=f, type="SCALAR",
                       min=[float(times[0])], max=[float(times[-1])])
+
+
+def merge_extras(qshape: dict, extras) -> None:
+    """Add the caller's ``extras`` to a file's ``extras.qshape``; they may not replace its own keys."""
+    if extras:
+        clash = sorted(set(extras) & set(qshape))
+        if clash:
+            raise ValueError(f"extras may not replace {', '.join(clash)}")
+        qshape.update(extras)

@@ -50,6 +50,7 @@ from . import glb as G
 from .atomic import write_bytes_atomic
 from .gltf_write import (GlbInfo, NestedWork, _extras, _prefix, _version, base_and_animation, budget_of,
                          check_file_args, frame_errors, input_errors, quantize_frames, write_indices)
+from .gltf_mesh import merge_extras
 from .rigid import node_motion, unmove
 from .shape_space import ShapeSpace
 
@@ -151,11 +152,7 @@ def encode_quaternion_glb(space: ShapeSpace, weights, centroids=None, *, error_b
                          "component_bits": bits, "weight_mantissa_bits": int(Q["weight_bits"]),
                          "error_budget": budget, "e_rms": Q["e_rms"], "max_error": Q["max_error"]},
     })
-    if extras:
-        clash = sorted(set(extras) & set(qshape))
-        if clash:
-            raise ValueError(f"extras may not replace {', '.join(clash)}")
-        qshape.update(extras)
+    merge_extras(qshape, extras)
     doc = {
         "asset": {"version": "2.0", "generator": f"qshape {_version()} (qcore.gltf_quaternion)"},
         "scene": 0,

@@ -63,7 +63,7 @@ import numpy as np
 
 from . import glb as G
 from .atomic import write_bytes_atomic
-from .gltf_mesh import write_indices, write_times  # noqa: F401  (re-exported)
+from .gltf_mesh import merge_extras, write_indices, write_times  # noqa: F401  (re-exported)
 from .gltf_quantize import (  # noqa: F401  (re-exported for gltf_quaternion and the tests)
     Residual, _bits, _prefix, frame_errors, input_errors, quantize_frames, vector_stats,
 )
@@ -336,11 +336,7 @@ def encode_basis_glb(space: ShapeSpace, weights, centroids=None, *, compact=None
                     "rotation R_i and translation put frame i back in its pose: frame i = R_i (mesh frame i) + "
                     "translation_i",
         }
-    if extras:
-        clash = sorted(set(extras) & set(qshape))
-        if clash:
-            raise ValueError(f"extras may not replace {', '.join(clash)}")
-        qshape.update(extras)
+    merge_extras(qshape, extras)
     doc = {
         "asset": {"version": "2.0", "generator": f"qshape {_version()} (qcore.gltf_write)"},
         "scene": 0,

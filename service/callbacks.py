@@ -36,6 +36,7 @@ from urllib.parse import urlsplit
 
 from sqlalchemy import and_, or_, select, update
 
+from . import repository
 from .db import TERMINAL_STATES, Callback, CallbackAttempt, CallbackSecret, Database, Job, utcnow
 from .settings import Settings, host_name
 
@@ -93,9 +94,8 @@ def new_secret(db: Database, tenant_id: str) -> str:
 
 
 def secret_of(db: Database, tenant_id: str) -> Optional[str]:
-    with db.session() as s:
-        row = s.get(CallbackSecret, tenant_id)
-        return None if row is None else row.secret
+    row = repository.callback_secret(db, tenant_id)
+    return None if row is None else row.secret
 
 
 def sign(secret: str, timestamp: int, body: bytes) -> str:

@@ -50,8 +50,7 @@ class Limits:
 
 def limits_of(db: Database, settings: Settings, tenant_id: str) -> Limits:
     """The limits that hold for ``tenant_id``: its own where set, else the settings'."""
-    with db.session() as s:
-        row = s.get(TenantQuota, tenant_id)
+    row = repository.tenant_quota(db, tenant_id)
     values, own = {}, set()
     for name, setting in LIMIT_SETTINGS.items():
         mine = None if row is None else getattr(row, name)

@@ -17,11 +17,11 @@ from typing import Iterable, Optional
 
 from sqlalchemy import func, select
 
-from .db import ACTIVE_STATES, Database, Dataset, IdempotencyKey, Job
+from .db import ACTIVE_STATES, CallbackSecret, Database, Dataset, IdempotencyKey, Job, TenantQuota
 
 __all__ = ["owned", "get_job", "job_state", "jobs_by_id", "list_jobs", "succeeded_jobs", "oldest_queued_job",
            "count_active_jobs", "active_job_counts", "keyed_job", "get_dataset", "dataset_by_sha256", "list_datasets",
-           "dataset_upload_times", "count_datasets_since", "dataset_storage", "holdings"]
+           "dataset_upload_times", "count_datasets_since", "dataset_storage", "holdings", "tenant_quota", "callback_secret"]
 
 
 def owned(model, tenant_id: str):
@@ -152,3 +152,18 @@ def holdings(db: Database, tenant_id: Optional[str]) -> tuple[int, int]:
     """(datasets, jobs) of the tenant (0, 0 for None)."""
     with db.session() as s:
         return tuple(s.scalar(select(func.count()).select_from(t).where(owned(t, tenant_id))) for t in (Dataset, Job))
+
+
+# ------------------------------------------------------------------ the tenant's own settings
+
+
+def tenant_quota(db: Database, tenant_id: str) -> Optional[TenantQuota]:
+    """The tenant's own limits (``qshape tenants quota``), or None where the settings' hold."""
+    with db.session() as s:
+        return s.get(TenantQuota, tenant_id)
+
+
+def callback_secret(db: Database, tenant_id: str) -> Optional[CallbackSecret]:
+    """The tenant's callback secret, or None before ``POST /v1/callbacks/secret``."""
+    with db.session() as s:
+        return s.get(CallbackSecret, tenant_id)
