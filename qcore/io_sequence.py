@@ -11,7 +11,7 @@ from dataclasses import dataclass, fields
 
 import numpy as np
 
-from .mesh_checks import check_face_range
+from .mesh_checks import check_face_range, first_non_finite, non_finite_message
 
 # --------------------------------------------------------------------------------------------
 # errors, limits, the sequence type
@@ -128,10 +128,9 @@ def _check_frame(vertices: np.ndarray, faces: np.ndarray, where: str, limits: Re
     if faces.ndim != 2 or faces.shape[1] != 3 or len(faces) == 0:
         raise MeshSequenceError(f"{where}: no triangles (a point cloud or an empty mesh)" if faces.size == 0 else f"{where}: faces have shape {faces.shape}, expected (m, 3)")
     limits.check("max_faces", len(faces), where, "triangle count")
-    finite = np.isfinite(vertices).all(axis=1)
-    if not finite.all():
-        j = int(np.argmin(finite))
-        raise MeshSequenceError(f"{where}: non-finite coordinate at vertex {j} ({vertices[j].tolist()})")
+    bad = first_non_finite(vertices)
+    if bad is not None:
+        raise MeshSequenceError(f"{where}: {non_finite_message(bad)} ({vertices[bad].tolist()})")
     check_face_range(faces, len(vertices), where=where, error=MeshSequenceError)
 
 
@@ -143,12 +142,11 @@ def _check_stacked(vertices: np.ndarray, faces: np.ndarray, names, source: str) 
     if names is not None and len(names) and len(names) != frames:
         raise MeshSequenceError(f"{source}: 'names' has {len(names)} entries for {frames} frames")
     names = tuple(_text(s) for s in names) if names is not None and len(names) else ()
-    for k in range(frames):
-        finite = np.isfinite(vertices[k]).all(axis=1)
-        if not finite.all():
-            j = int(np.argmin(finite))
-            where = _frame_where(source, k, names[k] if names else None)
-            raise MeshSequenceError(f"{where}: non-finite coordinate at vertex {j} ({vertices[k, j].tolist()})")
+    bad = first_non_finite(vertices)
+    if bad is not None:
+        k, j = bad
+        where = _frame_where(source, k, names[k] if names else None)
+        raise MeshSequenceError(f"{where}: {non_finite_message((j,))} ({vertices[k, j].tolist()})")
     check_face_range(faces, n, where=source, error=MeshSequenceError)
     return MeshSequence(vertices, faces, names)
 

@@ -17,7 +17,8 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["MAX_COORDINATE", "check_face_range", "check_faces", "check_mesh", "check_vertices"]
+__all__ = ["MAX_COORDINATE", "check_face_range", "check_faces", "check_mesh", "check_vertices", "first_non_finite",
+           "non_finite_message"]
 
 #: the largest coordinate magnitude a fit accepts: beyond it the weights and files, stored in
 #: single precision (largest 3.4e38), could overflow to infinity
@@ -67,6 +68,19 @@ def check_face_range(faces: np.ndarray, n_vertices: int, *, where: str | None = 
         )
 
 
+def first_non_finite(V: np.ndarray) -> tuple | None:
+    """The index of the first vertex of ``V`` ((n, d), or (frames, n, d): its frame first) with a
+    NaN or infinite coordinate, or None."""
+    bad = ~np.isfinite(V).all(axis=-1)
+    return tuple(int(i) for i in np.argwhere(bad)[0]) if bad.any() else None
+
+
+def non_finite_message(index: tuple) -> str:
+    """The one wording of a non-finite vertex, from :func:`first_non_finite`'s index."""
+    *frame, vertex = index
+    return f"non-finite coordinate at {f'frame {frame[0]}, ' if frame else ''}vertex {vertex}"
+
+
 def check_vertices(vertices, *, last_axis=(3,), name="vertices") -> np.ndarray:
     """Validate a (frames, n, 3) array of finite vertex positions (``last_axis`` may allow 4) of
     magnitude at most :data:`MAX_COORDINATE`."""
@@ -78,9 +92,9 @@ def check_vertices(vertices, *, last_axis=(3,), name="vertices") -> np.ndarray:
         raise ValueError(f"{name} must hold at least one frame and one vertex, got shape {v.shape}")
     if not np.issubdtype(v.dtype, np.number) or np.iscomplexobj(v):
         raise ValueError(f"{name} must be real numbers, got dtype {v.dtype}")
-    if not np.isfinite(v).all():
-        frame = int(np.flatnonzero(~np.isfinite(v).reshape(v.shape[0], -1).all(axis=1))[0])
-        raise ValueError(f"{name} contain non-finite coordinates (first in frame {frame})")
+    bad = first_non_finite(v)
+    if bad is not None:
+        raise ValueError(f"{name}: {non_finite_message(bad)}")
     largest = float(np.abs(v).max())
     if largest > MAX_COORDINATE:
         raise ValueError(f"{name} contain a coordinate of magnitude {largest:.3g}, beyond {MAX_COORDINATE:.0e}: "
@@ -100,11 +114,9 @@ def _check_vertices(V, *, name: str = "V", frames: bool | None = False) -> np.nd
     if V.shape[-2] == 0 or (V.ndim == 3 and V.shape[0] == 0):
         raise ValueError(f"{name} is empty: shape {V.shape}")
     V = np.ascontiguousarray(V, dtype=np.float64)
-    finite = np.isfinite(V).all(axis=-1)
-    if not finite.all():
-        idx = np.argwhere(~finite)[0]
-        where = f"frame {idx[0]}, vertex {idx[1]}" if V.ndim == 3 else f"vertex {idx[0]}"
-        raise ValueError(f"{name} has a non-finite coordinate (NaN or inf) at {where}")
+    bad = first_non_finite(V)
+    if bad is not None:
+        raise ValueError(f"{name}: {non_finite_message(bad)}")
     return V
 
 

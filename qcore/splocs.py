@@ -33,6 +33,7 @@ from __future__ import annotations
 import numpy as np
 
 from . import preprocessing as pre
+from .mesh_checks import first_non_finite, non_finite_message
 from .operators import HeatGeodesics
 from .params import STABLE_RANGE, InvalidParameterError, Param
 from .rigid import ALIGN
@@ -65,8 +66,9 @@ def _rest_positions(rest) -> bool:
                else f"an array of shape {positions.shape} and dtype {positions.dtype}")
         raise InvalidParameterError("rest_shape", "rest_shape must be 'first', 'mean', a frame index or (n, 3) real "
                                                   f"positions, got {got}")
-    if not np.all(np.isfinite(positions)):
-        raise InvalidParameterError("rest_shape", "rest_shape positions contain non-finite coordinates")
+    bad = first_non_finite(positions)
+    if bad is not None:
+        raise InvalidParameterError("rest_shape", f"rest_shape positions: {non_finite_message(bad)}")
     return True
 
 

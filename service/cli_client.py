@@ -72,8 +72,7 @@ def upload(args) -> int:
     with _client(args) as qs:
         d = qs.upload(args.file)
     _say(args, f"uploaded {args.file}: {_describe_dataset(d)}")
-    _print_json(d) if args.json else print(d["id"])
-    return 0
+    return _answer(args, d)
 
 
 def _size(job: dict) -> str:
@@ -100,8 +99,14 @@ def _follow(qs: "QShapeClient", job: dict, args) -> int:
     return _finish(job, args)
 
 
+def _answer(args, record: dict) -> int:
+    """What a command prints on stdout: the record's id, or with --json the record."""
+    _print_json(record) if args.json else print(record["id"])
+    return 0
+
+
 def _finish(job: dict, args) -> int:
-    _print_json(job) if args.json else print(job["id"])
+    _answer(args, job)
     t = job.get("timings") or {}
     if job["state"] == "succeeded":
         run = t.get("run_seconds")
@@ -133,8 +138,7 @@ def submit(args) -> int:
                         target_error=args.target_error, max_bytes=args.max_bytes)
         _say(args, f"job {job['id']} {job['state']} ({args.method}, {_size(job)}, dataset {dataset})")
         if not args.wait:
-            _print_json(job) if args.json else print(job["id"])
-            return 0
+            return _answer(args, job)
         return _follow(qs, job, args)
 
 
@@ -208,8 +212,7 @@ def cancel(args) -> int:
     with _client(args) as qs:
         job = qs.cancel(args.job)
     _say(args, f"job {job['id']} cancelled")
-    _print_json(job) if args.json else print(job["id"])
-    return 0
+    return _answer(args, job)
 
 
 _KINDS = {"job_": "job", "ds_": "dataset"}

@@ -199,7 +199,7 @@ def test_laplacian_variants_are_smoother(planted):
     ({"rest_shape": np.zeros((5, 2))}, r"rest_shape must be .* \(n, 3\) real positions, got an array of shape \(5, 2\)"),
     ({"rest_shape": np.zeros((625, 3), complex)}, "real positions, got an array of shape .* and dtype complex128"),
     ({"rest_shape": [[1, 2, 3], [1, 2]]}, "real positions, got a ragged list"),
-    ({"rest_shape": np.full((625, 3), np.nan)}, "rest_shape positions contain non-finite"),
+    ({"rest_shape": np.full((625, 3), np.nan)}, "rest_shape positions: non-finite coordinate"),
     ({"rest_shape": np.zeros((7, 3))}, r"rest_shape positions have shape \(7, 3\), the frames \(625, 3\)"),
 ])
 def test_bad_parameters_are_rejected(planted, kwargs, message):
