@@ -62,27 +62,21 @@ class HeatGeodesics:
 
     The heat time.  One implicit step decays like ``exp(-d / sqrt(t))`` with the distance d from
     the source, and the direction of ``grad u`` is only as good as ``u``'s tail.  The cotangent
-    weights of obtuse triangles are negative (on horse-gallop 18 % of the edges, down to -21.7
-    beside angles of 178.7 degrees), so ``M + t L`` is not an M-matrix: its solution is not
-    positive, and the share of its sign errors grows with the distance counted in decay lengths
-    ``sqrt(t)``.  (It is not rounding: on a strip of non-obtuse triangles the tail stays
-    accurate at 1e-60 of the peak, and two factorizations of different orderings agree on
-    horse-gallop.)  libigl's ``t = h^2`` (``h`` the mean edge length, the default here) thus
-    measures only the neighbourhood of the source: on horse-gallop, box-scaled as the sparse
-    methods do, ``u`` is partly negative from 0.1 on (about 1e-8 of its peak there), the
-    distances between 0.1 and 0.7 are off by 13 % (median), and more than half of the vertices
-    farther than the support maps' ``d_max`` come out inside it.  Given ``reach``, the largest
-    distance the caller needs (``d_max`` of (5.5)), the heat time is
+    weights of obtuse triangles are negative, so ``M + t L`` is not an M-matrix: its solution is
+    not positive, and the share of its sign errors grows with the distance counted in decay
+    lengths ``sqrt(t)`` (not rounding: on non-obtuse triangles the tail stays accurate far below
+    the peak).  libigl's ``t = h^2`` (``h`` the mean edge length, the default here) thus measures
+    only the neighbourhood of the source, too little for support maps reaching ``d_max``.  Given
+    ``reach``, the largest distance the caller needs (``d_max`` of (5.5)), the heat time is
 
         ``t = max(HEAT_TIME_FLOOR h^2, (reach / ln(1 / REACH_HEAT))^2)``:
 
     the reach is ln(1e10) = 23 decay lengths from the source, where the heat is of the order of
     ``REACH_HEAT`` = 1e-10 of its peak, and the heat spreads over a few triangles per decay
-    length (``sqrt(t) >= 2.4 h``).  On horse-gallop and pcow that leaves a median error of 2-4 %
-    in [d_max / 4, d_max] for d_max from 0.15 to 0.7 (5 % on a 1000-vertex coarsening of the
-    horse), and no vertex beyond 1.1 d_max inside d_max; 30 decay lengths, or ``t = 4 h^2``,
-    already let some through.  A larger t smooths the distances (it rounds off the level sets on a curved
-    surface and lengthens them by a few percent), so t is not taken larger than that.
+    length (``sqrt(t) >= 2.4 h``); fewer decay lengths let far vertices through, and a larger t
+    smooths the distances (it rounds off the level sets on a curved surface and lengthens them),
+    so t is not taken larger than that.  tests/test_geodesics.py checks the result against
+    libigl's exact geodesics (benchmarks/README.md, "Heat geodesics", has the figures).
     ``reach`` beyond the mesh's extent is cut to twice the longest edge-graph distance from one
     vertex of each piece, a bound on the geodesic diameter.
 

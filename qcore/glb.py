@@ -66,8 +66,8 @@ def bound(values, integer: bool) -> list:
 def bounds_of(values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Per-coordinate min and max of each vector of ``values`` (M, count, width): (M, width) each.
 
-    The same numbers as ``values.min(axis=1)``, an order of magnitude faster: reduced along
-    contiguous rows (a reduction over the middle axis steps by ``width`` elements)."""
+    The same numbers as ``values.min(axis=1)``, reduced along contiguous rows: a reduction over
+    the middle axis would step by ``width`` elements."""
     rows = np.ascontiguousarray(np.asarray(values).transpose(0, 2, 1))
     return rows.min(axis=2), rows.max(axis=2)
 

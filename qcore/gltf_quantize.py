@@ -22,8 +22,7 @@ def _bits(peaks) -> list:
 
 def _squares(a, b, masses) -> float:
     """The (mass-weighted) sum of squares of ``a - b`` (frames, n, 3): one subtraction, one
-    multiplication and one BLAS product (a sum over the last axis of a (frames, n, 3) array is
-    several times slower)."""
+    multiplication and one BLAS product, rather than a strided sum over the last axis of length 3."""
     d = np.subtract(a, b).reshape(len(a), -1)
     np.multiply(d, d, out=d)
     return float(d.sum()) if masses is None else float((d @ np.repeat(np.asarray(masses, dtype=float), 3)).sum())
