@@ -95,10 +95,11 @@ def check_active_jobs(db: Database, settings: Settings, tenant_id: str) -> None:
                        [field("jobs", "too many active jobs", "rate_limited")], headers={"Retry-After": "10"})
 
 
-def check_upload_rate(db: Database, settings: Settings, tenant_id: str) -> None:
+def check_upload_rate(db: Database, settings: Settings, tenant_id: str, limits: Limits | None = None) -> None:
     """429 (before the body is read) when the tenant created as many datasets in the last minute as
-    it may; ``Retry-After`` says when the oldest of them leaves the window."""
-    limits = limits_of(db, settings, tenant_id)
+    it may; ``Retry-After`` says when the oldest of them leaves the window.  ``limits``:
+    :func:`limits_of`, when the caller has read them already (one upload checks several times)."""
+    limits = limits or limits_of(db, settings, tenant_id)
     cap = limits.uploads_per_minute
     if not cap:
         return
@@ -111,10 +112,11 @@ def check_upload_rate(db: Database, settings: Settings, tenant_id: str) -> None:
                        [field("file", "too many uploads", "rate_limited")], headers={"Retry-After": str(wait)})
 
 
-def check_storage(db: Database, settings: Settings, tenant_id: str, incoming_bytes: int = 0) -> None:
+def check_storage(db: Database, settings: Settings, tenant_id: str, incoming_bytes: int = 0,
+                  limits: Limits | None = None) -> None:
     """413 when one more dataset (of ``incoming_bytes``) would pass the tenant's stored datasets or
     bytes; delete datasets to make room."""
-    limits = limits_of(db, settings, tenant_id)
+    limits = limits or limits_of(db, settings, tenant_id)
     if not (limits.datasets or limits.stored_bytes):
         return
     count, stored = repository.dataset_storage(db, tenant_id)

@@ -61,8 +61,9 @@ async def create_dataset(request: Request, response: Response, who: Principal = 
     nothing is kept in either case.  Bytes this tenant uploaded before answer 200 with that
     dataset (the same id, one stored copy): a pipeline may retry an upload safely.
     """
-    await run_in_threadpool(quotas.check_upload_rate, svc.db, svc.settings, who.tenant_id)  # before the body
-    await run_in_threadpool(quotas.check_storage, svc.db, svc.settings, who.tenant_id)
+    limits = await run_in_threadpool(quotas.limits_of, svc.db, svc.settings, who.tenant_id)  # once per upload
+    await run_in_threadpool(quotas.check_upload_rate, svc.db, svc.settings, who.tenant_id, limits)  # before the body
+    await run_in_threadpool(quotas.check_storage, svc.db, svc.settings, who.tenant_id, 0, limits)
     upload = await receive_upload(request, svc.store, svc.settings.max_upload_bytes)
     earlier = await run_in_threadpool(repository.dataset_by_sha256, svc.db, who.tenant_id, upload.sha256)
     if earlier is not None:
@@ -71,7 +72,7 @@ async def create_dataset(request: Request, response: Response, who: Principal = 
         response.headers["Location"] = f"/v1/datasets/{earlier.id}"
         return dataset_out(earlier, svc)
     try:
-        await run_in_threadpool(quotas.check_storage, svc.db, svc.settings, who.tenant_id, upload.size)
+        await run_in_threadpool(quotas.check_storage, svc.db, svc.settings, who.tenant_id, upload.size, limits)
     except ApiError:
         upload.remove()
         raise
