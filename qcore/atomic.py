@@ -6,26 +6,32 @@ exporters (glTF, plots) and by the worker for every artifact.
 
 from __future__ import annotations
 
+import contextlib
 import io
 import json
 import os
 import tempfile
+from collections.abc import Iterator
 from pathlib import Path
+from typing import BinaryIO
 
 import numpy as np
 
-__all__ = ["write_bytes_atomic", "write_json_atomic", "write_npy_atomic"]
+__all__ = ["atomic_file", "write_bytes_atomic", "write_json_atomic", "write_npy_atomic"]
 
 
-def write_bytes_atomic(path, data: bytes) -> Path:
-    """Write ``data`` to ``path`` atomically (parents created); returns the path."""
+@contextlib.contextmanager
+def atomic_file(path) -> Iterator[BinaryIO]:
+    """A binary file to write ``path`` through (parents created): it appears, fsynced and whole,
+    under its name when the block ends, and is removed if the block raises.  For files written
+    in pieces (a decode's frames, chunk by chunk) that should never sit whole in memory."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
         os.fchmod(fd, 0o666 & ~_UMASK)  # mkstemp makes 0600; give the file the usual permissions
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
+        with os.fdopen(fd, "w+b") as fh:
+            yield fh
             fh.flush()
             os.fsync(fh.fileno())
         os.replace(tmp, path)
@@ -35,7 +41,13 @@ def write_bytes_atomic(path, data: bytes) -> Path:
         except FileNotFoundError:
             pass
         raise
-    return path
+
+
+def write_bytes_atomic(path, data: bytes) -> Path:
+    """Write ``data`` to ``path`` atomically (parents created); returns the path."""
+    with atomic_file(path) as fh:
+        fh.write(data)
+    return Path(path)
 
 
 def _read_umask() -> int:

@@ -260,11 +260,12 @@ def encode_basis_glb(space: ShapeSpace, weights, centroids=None, *, compact=None
         T, names, stats = nested.targets[:M], nested.names[:M], _prefix(nested.target_stats, M)
     M = len(T)
     flat = w.reshape(f, M)
-    exact = space.decode(w, c) if exact is None else exact
+    quantized = compact in ("quantized", "meshopt")
+    if exact is None:  # a float32 file left unmeasured needs frame 0 alone (its base shape)
+        exact = space.decode(w, c) if quantized or measure else space.decode(w[:1], None if c is None else c[:1])
     base, anim, base_weights, base_kind = base_and_animation(space, w, flat, exact, c)
     trans32 = None if c is None else G.to_float32(c)
 
-    quantized = compact in ("quantized", "meshopt")
     compress = compact == "meshopt"
     b = G.Builder()
     quant_info, bits = None, None
@@ -378,10 +379,10 @@ def root_channels(b: G.Builder, root: dict, samplers: list, channels: list, t_ac
 
 
 def write_basis_glb(path, space: ShapeSpace, weights, centroids=None, *, compact=None, error_budget=None,
-                    extras=None, fps: float = 24.0, reference=None, motions=None) -> GlbInfo:
+                    extras=None, fps: float = 24.0, reference=None, motions=None, measure: bool = True) -> GlbInfo:
     """Write :func:`encode_basis_glb`'s file to ``path``, atomically; returns its :class:`GlbInfo`."""
     data, info = encode_basis_glb(space, weights, centroids, compact=compact, error_budget=error_budget,
-                                  extras=extras, fps=fps, reference=reference, motions=motions)
+                                  extras=extras, fps=fps, reference=reference, motions=motions, measure=measure)
     path = write_bytes_atomic(path, data)
     return GlbInfo(**{**info.__dict__, "path": Path(path)})
 

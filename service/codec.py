@@ -23,17 +23,22 @@ Every problem with an input raises :class:`CodecError` naming the field (``file`
 from __future__ import annotations
 
 import io
+import itertools
+import zipfile
+from collections.abc import Iterator
 from pathlib import Path
+from typing import BinaryIO
 
 import numpy as np
+import numpy.lib.format as npy_format
 
-from qcore.atomic import write_bytes_atomic
+from qcore.atomic import atomic_file
 from qcore.metrics import squared_errors
 from qcore.preprocessing import MAX_COORDINATE
 from qcore.shape_space import ShapeSpace
 
-__all__ = ["CodecError", "FORMATS", "check_frames", "encode", "decode", "load_npy", "frames_file_bytes", "compression",
-           "check_decode_size", "load_space", "write_frames"]
+__all__ = ["CodecError", "FORMATS", "check_frames", "encode", "decode_inputs", "decoded_frames", "load_npy",
+           "write_decoded", "compression", "check_decode_size", "load_space", "write_frames"]
 
 #: output formats of decode: file suffix -> media type
 FORMATS = {"npz": "application/octet-stream", "glb": "model/gltf-binary"}
@@ -145,8 +150,9 @@ def load_npy(data: bytes, field: str) -> np.ndarray:
 
 def check_decode_size(space: ShapeSpace, n_frames: int, limits, max_bytes: int | None = None) -> None:
     """413 when decoding ``n_frames`` frames would pass the read limits (frames, frames x vertices)
-    or make more than ``max_bytes`` of float32 frames in one answer (the decode holds them, and
-    their double-precision form, in memory)."""
+    or make more than ``max_bytes`` of float32 frames in one answer (written to the scratch folder
+    chunk by chunk, then streamed from there: the bound is on disk and on the time an answer takes,
+    not memory, which :data:`DECODE_CHUNK_BYTES` bounds)."""
     if max_bytes is not None and n_frames * space.n_vertices * 12 > max_bytes:
         most = max(1, max_bytes // (space.n_vertices * 12))
         raise CodecError("weights", f"{n_frames} frames of {space.n_vertices} vertices would be "
@@ -173,11 +179,15 @@ def check_motions(space: ShapeSpace, rotations, translations, n_frames: int):
         raise CodecError("rotations", str(exc)) from None
 
 
-def decode(space: ShapeSpace, weights, centroids=None, rotations=None,
-           translations=None) -> tuple[np.ndarray, np.ndarray | None, np.ndarray]:
-    """(weights, centroids, frames) validated and decoded; frames are ``(frames, n, 3)`` float64,
-    and they, the weights and the centroids fit the single-precision files (|x| <= MAX_COORDINATE).
-    ``rotations``/``translations`` (align="rigid" spaces): the frames' motions, put back last."""
+#: float64 bytes of frames that one decode step holds: a decode of any length holds one chunk of
+#: its frames (and their float32 copy) at a time, and the answer is written chunk by chunk
+DECODE_CHUNK_BYTES = 16 << 20
+
+
+def decode_inputs(space: ShapeSpace, weights, centroids=None, rotations=None, translations=None):
+    """(weights, centroids, motions) validated for :func:`decoded_frames`: the shapes the space
+    takes, finite, and within the single-precision files' range (|x| <= MAX_COORDINATE).
+    ``rotations``/``translations``: align="rigid" spaces, the frames' motions (put back last)."""
     try:
         w = space.check_weights(weights)
     except ValueError as exc:
@@ -187,50 +197,70 @@ def decode(space: ShapeSpace, weights, centroids=None, rotations=None,
     except ValueError as exc:
         raise CodecError("centroids", str(exc)) from None
     motions = check_motions(space, rotations, translations, len(w))
-    with np.errstate(over="ignore", invalid="ignore"):
-        frames = space.decode(w, c, motions)
-    for name, values, blamed in (("weights", w, "weights"), ("centroids", c, "centroids"), ("frames", frames, "weights")):
-        largest = 0.0 if values is None or values.size == 0 else float(np.abs(values).max())
-        if not largest <= MAX_COORDINATE:  # also NaN, from inf - inf
-            raise CodecError(blamed, f"the {name} reach a magnitude of {largest:.3g}, beyond {MAX_COORDINATE:.0e}: the "
-                                    "single-precision frames would overflow")
-    return w, c, frames
+    for name, values in (("weights", w), ("centroids", c)):
+        _check_magnitude(name, name, values)
+    return w, c, motions
 
 
-def frames_file_bytes(space: ShapeSpace, weights, centroids=None, fmt: str = "npz", *, fps: float = 24.0,
-                      scratch: Path | None = None, rotations=None, translations=None) -> tuple[bytes, dict]:
-    """The decoded frames as the bytes of an ``.npz`` or ``.glb``, and the compression of them.
+def _check_magnitude(name: str, blamed: str, values) -> None:
+    largest = 0.0 if values is None or values.size == 0 else float(np.abs(values).max())
+    if not largest <= MAX_COORDINATE:  # also NaN, from inf - inf
+        raise CodecError(blamed, f"the {name} reach a magnitude of {largest:.3g}, beyond {MAX_COORDINATE:.0e}: the "
+                                 "single-precision frames would overflow")
+
+
+def decoded_frames(space: ShapeSpace, w, c=None, motions=None) -> Iterator[np.ndarray]:
+    """The frames of :func:`decode_inputs`' values, ``(chunk, n, 3)`` float64, a chunk of at most
+    :data:`DECODE_CHUNK_BYTES` at a time (:meth:`ShapeSpace.decode` of those frames), each checked
+    to fit the single-precision files."""
+    step = max(1, DECODE_CHUNK_BYTES // (space.n_vertices * 3 * 8))
+    for s in range(0, len(w), step):
+        part = slice(s, s + step)
+        m = None if motions is None else (motions[0][part], motions[1][part])
+        with np.errstate(over="ignore", invalid="ignore"):
+            frames = space.decode(w[part], None if c is None else c[part], m)
+        _check_magnitude("frames", "weights", frames)
+        yield frames
+
+
+def write_decoded(fh: BinaryIO, space: ShapeSpace, weights, centroids=None, fmt: str = "npz", *, fps: float = 24.0,
+                  rotations=None, translations=None) -> dict:
+    """Decode into the open binary file ``fh`` as an ``.npz`` or a ``.glb``; returns the compression.
 
     ``npz``: ``vertices`` float32 (frames, n, 3) and ``faces`` int64 (m, 3) -- a mesh sequence
-    that ``qshape decompose``, uploads and ``encode`` read.  ``glb``: the space as morph targets
-    animated by ``weights`` (and the centroids as node translation), float32; ``scratch`` is a
-    folder for the temporary file (default: the system's).
+    that ``qshape decompose``, uploads and ``encode`` read -- written as it is decoded, chunk by
+    chunk (:func:`decoded_frames`), so that memory does not grow with the frames.  ``glb``: the
+    space as morph targets animated by ``weights`` (and the centroids as node translation),
+    float32; its size is the basis plus the weights, and the frames are decoded only to check
+    that they fit single precision.  Nothing is written when an input is refused.
     """
     if fmt not in FORMATS:
         raise CodecError("format", f"unknown output format {fmt!r}; choose one of {', '.join(FORMATS)}")
-    w, c, frames = decode(space, weights, centroids, rotations, translations)
-    motions = check_motions(space, rotations, translations, len(w))
-    if fmt == "npz":
-        arrays = {"vertices": frames.astype(np.float32)}
+    w, c, motions = decode_inputs(space, weights, centroids, rotations, translations)
+    if fmt == "glb":
+        from qcore.gltf_write import encode_basis_glb
+
+        for _ in decoded_frames(space, w, c, motions):
+            pass
+        try:
+            data, _ = encode_basis_glb(space, w, c, fps=fps, measure=False, motions=motions,
+                                       extras={"decoded": {"n_frames": int(len(w)), "fps": float(fps)}})
+        except ValueError as exc:  # float32 overflow of huge weights, a bad fps
+            raise CodecError("weights", str(exc)) from None
+        fh.write(data)
+        return compression(space, int(len(w)))
+    chunks = decoded_frames(space, w, c, motions)
+    first = next(chunks)  # a refused first chunk leaves the file empty
+    with zipfile.ZipFile(fh, "w", zipfile.ZIP_STORED, allowZip64=True) as zf:  # as numpy.savez writes it
+        with zf.open("vertices.npy", "w", force_zip64=True) as member:
+            npy_format.write_array_header_1_0(member, {"descr": "<f4", "fortran_order": False,
+                                                       "shape": (len(w), space.n_vertices, 3)})
+            for frames in itertools.chain([first], chunks):
+                member.write(frames.astype("<f4").tobytes())
         if space.faces is not None:
-            arrays["faces"] = np.asarray(space.faces, dtype=np.int64)
-        buf = io.BytesIO()
-        np.savez(buf, **arrays)
-        data = buf.getvalue()
-    else:
-        import tempfile
-
-        from qcore.gltf_write import write_basis_glb
-
-        with tempfile.TemporaryDirectory(dir=scratch, prefix="decode-") as tmp:
-            path = Path(tmp) / "frames.glb"
-            try:
-                write_basis_glb(path, space, w, c, fps=fps, extras={"decoded": {"n_frames": int(len(w)), "fps": float(fps)}},
-                                motions=motions)
-            except ValueError as exc:  # float32 overflow of huge weights, a bad fps
-                raise CodecError("weights", str(exc)) from None
-            data = path.read_bytes()
-    return data, compression(space, int(len(w)))
+            with zf.open("faces.npy", "w") as member:
+                np.save(member, np.asarray(space.faces, dtype=np.int64), allow_pickle=False)
+    return compression(space, int(len(w)))
 
 
 def write_frames(path, space: ShapeSpace, weights, centroids=None, *, fps: float = 24.0, rotations=None,
@@ -240,9 +270,8 @@ def write_frames(path, space: ShapeSpace, weights, centroids=None, *, fps: float
     fmt = p.suffix.lower().lstrip(".")
     if fmt not in FORMATS:
         raise ValueError(f"{p}: the output must end in .npz (frames) or .glb (glTF morph targets and animation)")
-    data, comp = frames_file_bytes(space, weights, centroids, fmt, fps=fps, rotations=rotations, translations=translations)
-    write_bytes_atomic(p, data)
-    return comp
+    with atomic_file(p) as fh:
+        return write_decoded(fh, space, weights, centroids, fmt, fps=fps, rotations=rotations, translations=translations)
 
 
 # ------------------------------------------------------------------------------------------------

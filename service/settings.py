@@ -133,7 +133,7 @@ class Settings(BaseSettings):
     tenant_uploads_per_minute: int = Field(0, ge=0, description="datasets one tenant may create in a minute (429 beyond; "
                                                                 "0: no limit)")
     auth_failures_per_minute: int = Field(30, ge=1, description="failed authentications per client address and minute (429 beyond)")
-    max_decode_bytes: int = Field(256 * MiB, ge=1, description="float32 frames one decode request may produce (413 beyond)")
+    max_decode_bytes: int = Field(256 * MiB, ge=1, description="float32 frames one decode request may produce (413 beyond); written to scratch and streamed")
     max_header_bytes: int = Field(64 * 1024, ge=4096, description="request line and headers of one request (400 beyond)")
     body_timeout: float = Field(30.0, gt=0, description="seconds a request body may pause between two chunks (408 beyond)")
     min_body_rate: int = Field(16 * 1024, ge=0, description="bytes per second a request body must average once it has "

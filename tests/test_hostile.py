@@ -774,6 +774,56 @@ def test_the_servers_peak_memory_stays_bounded(tmp_path):
         server.stop()
 
 
+def test_a_large_decode_is_streamed_in_bounded_memory(tmp_path):
+    """`qshape serve` answering a 384 MiB npz decode: the frames are decoded chunk by chunk into a
+    scratch file and streamed from it, so the server's peak resident memory grows by less than
+    96 MiB (the whole answer held in memory, with its float64 form, would be over 1 GiB); the
+    answer is the decode of every frame, and the scratch file is gone afterwards."""
+    import subprocess
+
+    import httpx
+    import numpy as np
+
+    from qcore.shape_space import ShapeSpace
+    from service_helpers import REPO, Server, clean_env, qshape_command, wait_for_job
+
+    mib, n = 1 << 20, 20000
+    data_dir = tmp_path / "data"
+    env = clean_env(QSHAPE_MAX_DECODE_BYTES=384 * mib)
+    key = subprocess.run(qshape_command("keys", "create", "--tenant", "t", "--data-dir", str(data_dir)), env=env,
+                         capture_output=True, text=True, check=True, cwd=REPO).stdout.strip()
+    server = Server(data_dir, env=env).wait()
+    try:
+        http = httpx.Client(base_url=server.url, timeout=300, headers={"Authorization": f"Bearer {key}"})
+        ds = http.post("/v1/datasets", files={"file": ("s.npz", npz_bytes(*small_sequence(0, frames=8, n=n)))}).json()["id"]
+        job = http.post("/v1/jobs", json={"dataset_id": ds, "method": "pca", "n_components": 4}).json()
+        assert wait_for_job(http.get, job["id"], timeout=60)["state"] == "succeeded"
+        space = ShapeSpace.load(io.BytesIO(http.get(f"/v1/jobs/{job['id']}/artifacts/model.npz").content))
+        frames = 384 * mib // (n * 12)
+        weights = np.random.default_rng(0).normal(size=(frames, 4))
+        buf = io.BytesIO()
+        np.save(buf, weights)
+        start = _peak_rss(server.proc.pid)
+        answer = tmp_path / "frames.npz"
+        with http.stream("POST", f"/v1/jobs/{job['id']}/decode", files={"weights": ("w.npy", buf.getvalue())}) as r:
+            assert r.status_code == 200 and r.headers["x-qshape-frames"] == str(frames)
+            with open(answer, "wb") as fh:
+                for chunk in r.iter_bytes(1 << 20):
+                    fh.write(chunk)
+        grown = _peak_rss(server.proc.pid) - start
+        print(f"decode of {answer.stat().st_size / mib:.0f} MiB: peak RSS grew {grown / mib:.0f} MiB")
+        assert grown < 96 * mib, grown / mib
+        with np.load(answer, mmap_mode="r") as z:
+            vertices = z["vertices"]
+            assert vertices.shape == (frames, n, 3) and vertices.dtype == np.float32
+            for part in (slice(0, 3), slice(frames // 2, frames // 2 + 3), slice(frames - 3, frames)):
+                np.testing.assert_array_equal(vertices[part], space.decode(weights[part]).astype(np.float32))
+        assert not [p for p in (data_dir / "store" / "tmp").iterdir() if p.name.startswith("decode")]
+        _healthy(http)
+    finally:
+        server.stop()
+
+
 def test_tenant_quotas_on_datasets_bytes_and_upload_rate(tmp_path):
     """QSHAPE_TENANT_DATASETS and QSHAPE_TENANT_STORED_BYTES answer 413 naming the setting (nothing
     kept), QSHAPE_TENANT_UPLOADS_PER_MINUTE 429 with Retry-After; another tenant is not counted."""

@@ -5,6 +5,7 @@ from __future__ import annotations
 import hashlib
 import json
 import logging
+import os
 from typing import Annotated, Literal, Optional
 
 from fastapi import APIRouter, Body, Depends, Header, Query, Request, Response
@@ -480,17 +481,32 @@ async def decode(job_id: JobId, request: Request,
         motions = {k: codec.load_npy(parts[k], k) if k in parts else None for k in ("rotations", "translations")}
         if weights.ndim >= 1:
             codec.check_decode_size(space, int(weights.shape[0]), limits, svc.settings.max_decode_bytes)
-        return codec.frames_file_bytes(space, weights, centroids, fmt, fps=fps, scratch=svc.store.tmp, **motions)
+        path = svc.store.temp_path("decode", f".{fmt}")
+        try:
+            with open(path, "wb") as fh:
+                return path, codec.write_decoded(fh, space, weights, centroids, fmt, fps=fps, **motions)
+        except BaseException:
+            path.unlink(missing_ok=True)
+            raise
 
     try:
-        data, comp = await svc.heavy(compute)
+        path, comp = await svc.heavy(compute)
     except CodecError as exc:
         raise _codec_error(exc) from None
     headers = {
-        "Content-Disposition": f'attachment; filename="{job.id}-frames.{fmt}"',
         "X-QShape-Compression-Ratio": repr(comp["ratio"]),
         "X-QShape-Raw-Bytes": str(comp["raw_bytes"]),
         "X-QShape-Compressed-Bytes": str(comp["bytes"]),
         "X-QShape-Frames": str(comp["n_frames"]),
     }
-    return Response(data, media_type=codec.FORMATS[fmt], headers=headers)
+    return ScratchFileResponse(path, media_type=codec.FORMATS[fmt], headers=headers, filename=f"{job.id}-frames.{fmt}")
+
+
+class ScratchFileResponse(FileResponse):
+    """A scratch file streamed as the answer and removed when the answer ends, sent or not."""
+
+    async def __call__(self, scope, receive, send) -> None:
+        try:
+            await super().__call__(scope, receive, send)
+        finally:
+            os.unlink(self.path)

@@ -117,6 +117,41 @@ def test_decode_round_trip_npz_and_glb(client, coded, seq, tmp_path):
         np.testing.assert_allclose(z["vertices"], space.decode(np.load(io.BytesIO(trained))), atol=1e-5)
 
 
+def test_decode_is_written_chunk_by_chunk_and_leaves_no_scratch_file(client, coded, svc, monkeypatch, tmp_path):
+    """A decode of many chunks (DECODE_CHUNK_BYTES made five frames) answers the frames of the whole
+    decode, in npz and glb; the scratch file is gone once the answer is sent; a refusal met in a late
+    chunk is a 422 naming the weights, and leaves nothing behind."""
+    from qcore.gltf_read import read_basis_frames
+    from qcore.preprocessing import MAX_COORDINATE
+    from service import codec
+
+    job_id, space = coded
+    monkeypatch.setattr(codec, "DECODE_CHUNK_BYTES", 5 * space.n_vertices * 3 * 8)
+    w = np.random.default_rng(3).normal(size=(37, 4, 4))
+    c = np.zeros((37, 3))
+
+    def scratch():
+        return sorted(p.name for p in svc.store.tmp.iterdir() if p.name.startswith("decode"))
+
+    r = client.post(f"/v1/jobs/{job_id}/decode", files={"weights": ("w.npy", npy(w))})
+    assert r.status_code == 200 and r.headers["x-qshape-frames"] == "37", r.text
+    with np.load(io.BytesIO(r.content), allow_pickle=False) as z:
+        np.testing.assert_array_equal(z["vertices"], space.decode(w).astype(np.float32))
+    r = client.post(f"/v1/jobs/{job_id}/decode", params={"format": "glb"}, files={"weights": ("w.npy", npy(w))})
+    assert r.status_code == 200 and r.content[:4] == b"glTF"
+    (tmp_path / "frames.glb").write_bytes(r.content)
+    np.testing.assert_allclose(read_basis_frames(tmp_path / "frames.glb"), space.decode(w), atol=1e-4)
+    assert scratch() == []
+
+    w[33] = c[33] = 0.99 * MAX_COORDINATE  # within range, but the frame they make is not
+    assert np.abs(space.decode(w[33:34], c[33:34])).max() > MAX_COORDINATE > 1e3 > np.abs(space.decode(w[:33], c[:33])).max()
+    for fmt in ("npz", "glb"):
+        r = client.post(f"/v1/jobs/{job_id}/decode", params={"format": fmt},
+                        files={"weights": ("w.npy", npy(w)), "centroids": ("c.npy", npy(c))})
+        assert r.status_code == 422 and error_fields(r) == ["weights"] and "frames reach a magnitude" in r.text, r.text
+    assert scratch() == []
+
+
 def test_decode_of_a_sparse_job(client):
     from qcore.shape_space import ShapeSpace
     from qcore.synthetic import planted_deformations
