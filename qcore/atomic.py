@@ -21,12 +21,14 @@ __all__ = ["atomic_file", "write_bytes_atomic", "write_json_atomic", "write_npy_
 
 
 @contextlib.contextmanager
-def atomic_file(path) -> Iterator[BinaryIO]:
-    """A binary file to write ``path`` through (parents created): it appears, fsynced and whole,
-    under its name when the block ends, and is removed if the block raises.  For files written
-    in pieces (a decode's frames, chunk by chunk) that should never sit whole in memory."""
+def atomic_file(path, parents: bool = True) -> Iterator[BinaryIO]:
+    """A binary file to write ``path`` through: it appears, fsynced and whole, under its name when
+    the block ends, and is removed if the block raises.  For files written in pieces (a decode's
+    frames, chunk by chunk) that should never sit whole in memory.  ``parents``: create the
+    folders above it (else a missing folder is a FileNotFoundError)."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
+    if parents:
+        path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
         os.fchmod(fd, 0o666 & ~_UMASK)  # mkstemp makes 0600; give the file the usual permissions
@@ -43,9 +45,9 @@ def atomic_file(path) -> Iterator[BinaryIO]:
         raise
 
 
-def write_bytes_atomic(path, data: bytes) -> Path:
-    """Write ``data`` to ``path`` atomically (parents created); returns the path."""
-    with atomic_file(path) as fh:
+def write_bytes_atomic(path, data: bytes, parents: bool = True) -> Path:
+    """Write ``data`` to ``path`` atomically (``parents``: creating its folders); returns the path."""
+    with atomic_file(path, parents) as fh:
         fh.write(data)
     return Path(path)
 

@@ -49,7 +49,8 @@ import numpy as np
 from . import glb as G
 from .atomic import write_bytes_atomic
 from .gltf_write import (GlbInfo, NestedWork, _extras, _prefix, _version, base_and_animation, budget_of,
-                         check_file_args, frame_errors, input_errors, quantize_frames, write_indices)
+                         check_file_args, frame_errors, input_errors, quantize_frames, quaternion_targets,
+                         write_indices)
 from .gltf_mesh import merge_extras
 from .rigid import node_motion, unmove
 from .shape_space import ShapeSpace
@@ -65,14 +66,12 @@ def im_products(u: np.ndarray, w: np.ndarray) -> np.ndarray:
 
     The Hamilton product's vector part, linear in w = a + b i + c j + d k:
     ``Im(u w) = a Im(u) + b Im(u i) + c Im(u j) + d Im(u k)`` with ``Im(u i) = (u0, u3, -u2)``,
-    ``Im(u j) = (-u3, u0, u1)``, ``Im(u k) = (u2, -u1, u0)`` -- four real GEMMs.
+    ``Im(u j) = (-u3, u0, u1)``, ``Im(u k) = (u2, -u1, u0)`` (:func:`qcore.gltf_write.quaternion_targets`)
+    -- one real GEMM.
     """
-    u0, u1, u2, u3 = (u[..., p] for p in range(4))
-    parts = np.stack([np.stack([u1, u2, u3], -1), np.stack([u0, u3, -u2], -1),
-                      np.stack([-u3, u0, u1], -1), np.stack([u2, -u1, u0], -1)], axis=1)  # (K, 4, n, 3)
     K, n = u.shape[:2]
     f = len(w)
-    return (w.reshape(f, 4 * K) @ parts.reshape(4 * K, n * 3)).reshape(f, n, 3)
+    return (w.reshape(f, 4 * K) @ quaternion_targets(u).reshape(4 * K, n * 3)).reshape(f, n, 3)
 
 
 def encode_quaternion_glb(space: ShapeSpace, weights, centroids=None, *, error_budget=None, extras=None,

@@ -115,16 +115,25 @@ def basis_targets(space: ShapeSpace) -> tuple[np.ndarray, list[str]]:
     U = space.components
     K = space.n_components
     if not space.quaternion:
-        return U.copy(), [f"c{k}" for k in range(K)]
-    u0, u1, u2, u3 = (U[..., p] for p in range(4))
-    T = np.stack([
-        np.stack([u1, u2, u3], axis=-1),  # Im(u)
-        np.stack([u0, u3, -u2], axis=-1),  # Im(u i)
-        np.stack([-u3, u0, u1], axis=-1),  # Im(u j)
-        np.stack([u2, -u1, u0], axis=-1),  # Im(u k)
-    ], axis=1)  # (K, 4, n, 3)
-    names = [f"c{k}.{p}" for k in range(K) for p in "wxyz"]
-    return T.reshape(4 * K, U.shape[1], 3), names
+        return np.array(U, order="C"), [f"c{k}" for k in range(K)]
+    return quaternion_targets(U), [f"c{k}.{p}" for k in range(K) for p in "wxyz"]
+
+
+def quaternion_targets(u: np.ndarray) -> np.ndarray:
+    """Im(u), Im(u i), Im(u j), Im(u k) of each quaternion vector u (K, n, 4): (4K, n, 3) in C order.
+
+    With u = (u0, u1, u2, u3): Im(u) = (u1, u2, u3), Im(u i) = (u0, u3, -u2), Im(u j) = (-u3, u0, u1),
+    Im(u k) = (u2, -u1, u0), so that Im(u w) = a Im(u) + b Im(u i) + c Im(u j) + d Im(u k) for
+    w = a + b i + c j + d k (the product of section 3.1, linear in w).  C order because the
+    products with the weights take the rows as one matrix.
+    """
+    K, n = u.shape[:2]
+    T = np.empty((K, 4, n, 3), dtype=np.result_type(u.dtype, np.float32))
+    for row, parts in enumerate((((1, 1), (2, 1), (3, 1)), ((0, 1), (3, 1), (2, -1)),
+                                 ((3, -1), (0, 1), (1, 1)), ((2, 1), (1, -1), (0, 1)))):
+        for axis, (part, sign) in enumerate(parts):  # (part of u, sign) of each coordinate
+            np.multiply(u[..., part], sign, out=T[:, row, :, axis])
+    return T.reshape(4 * K, n, 3)
 
 
 # --------------------------------------------------------------------------------------------

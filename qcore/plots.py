@@ -17,7 +17,9 @@ components also from the shape space and the training weights.
   component has one row per part (w, x, y, z) of its weight.  Sparse methods (like Figure 7.8):
   each component's per-vertex magnitude |u_k,i| as a heat map on the rest shape, its centre
   marked.  Drawn by :mod:`qcore.mesh_render`.
-* :func:`write_plots` -- the ones that apply to a result, into a folder.
+* :func:`write_plots` -- the ones that apply to a result, into a folder; :func:`figure_names` --
+  the figures of a method's result, :func:`write_figure` -- one of them (a job's figures are drawn
+  when first asked for, :mod:`service.figures`).
 
 Every title names the dataset (``result.json``'s ``dataset_name``) and the method.  Training and
 held-out curves differ in colour, marker and line style (Okabe-Ito colours, safe for colour
@@ -58,7 +60,7 @@ from .plot_style import (
 )
 
 __all__ = ["plot_error_curves", "plot_variance", "plot_convergence", "plot_rate_distortion", "plot_components",
-           "component_shapes", "write_plots", "PLOT_FILES", "MODE_SIGMAS"]
+           "component_shapes", "figure_names", "write_figure", "write_plots", "PLOT_FILES", "MODE_SIGMAS"]
 
 PLOT_FILES = ("error_curves.png", "variance.png", "convergence.png", "rate_distortion.png", "components.png")
 
@@ -235,20 +237,49 @@ def plot_rate_distortion(result, path) -> Path:
     return _save(fig, path)
 
 
+def figure_names(method: str) -> list[str]:
+    """The figures of a result of ``method``: error curves, rate-distortion and components always,
+    variance for pca/qpca, convergence for the sparse methods (their recorded iterations)."""
+    from .methods import SPARSE_METHODS
+
+    middle = "convergence.png" if method in SPARSE_METHODS else "variance.png"
+    return ["error_curves.png", middle, "rate_distortion.png", "components.png"]
+
+
+def write_figure(name: str, result: dict, out_dir, space=None, weights=None) -> Path:
+    """Write one of :func:`figure_names` into ``out_dir``: from ``result`` (``result.json``), and
+    for ``components.png`` from the shape space and the training weights too (``space`` a
+    :class:`~qcore.shape_space.ShapeSpace`, ``weights`` as in ``weights.npy``)."""
+    result = _check_result(result)
+    path = Path(out_dir) / name
+    if name == "error_curves.png":
+        return plot_error_curves(result, path)
+    if name == "variance.png":
+        return plot_variance(result, path)
+    if name == "convergence.png":
+        return plot_convergence(result, path)
+    if name == "rate_distortion.png":
+        return plot_rate_distortion(result, path)
+    if name == "components.png":
+        if space is None or weights is None:
+            raise ValueError("components.png is drawn from the shape space and the training weights: give both")
+        return plot_components(result, space, weights, path)
+    raise ValueError(f"no figure {name!r}; the figures are {', '.join(PLOT_FILES)}")
+
+
 def write_plots(result: dict, out_dir, space=None, weights=None) -> list[Path]:
     """Write the figures that apply to ``result`` into ``out_dir``: error curves always, variance
     for pca/qpca, convergence for the sparse methods, rate-distortion when the result has its
     table, and components when the shape space and training weights are given (``space`` a
     :class:`~qcore.shape_space.ShapeSpace`, ``weights`` as in ``weights.npy``).  Returns the paths written."""
     result = _check_result(result)
-    out = Path(out_dir)
-    paths = [plot_error_curves(result, out / "error_curves.png")]
+    names = ["error_curves.png"]
     if "explained_variance_ratio" in result:
-        paths.append(plot_variance(result, out / "variance.png"))
+        names.append("variance.png")
     if result.get("history"):
-        paths.append(plot_convergence(result, out / "convergence.png"))
+        names.append("convergence.png")
     if result.get("rate_distortion"):
-        paths.append(plot_rate_distortion(result, out / "rate_distortion.png"))
+        names.append("rate_distortion.png")
     if space is not None and weights is not None:
-        paths.append(plot_components(result, space, weights, out / "components.png"))
-    return paths
+        names.append("components.png")
+    return [write_figure(name, result, out_dir, space, weights) for name in names]

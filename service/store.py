@@ -30,6 +30,8 @@ from datetime import datetime
 from pathlib import Path
 from typing import Iterator, Optional
 
+from qcore.atomic import write_bytes_atomic
+
 __all__ = ["BaseStore", "Store", "LocalStore", "ArtifactInfo", "MEDIA_TYPES", "open_store", "media_type"]
 
 MEDIA_TYPES = {
@@ -191,6 +193,13 @@ class BaseStore:
     def delete_job(self, job_id: str) -> None:
         raise NotImplementedError
 
+    def add_artifact(self, relative: str, name: str, data: bytes) -> None:
+        """Add a file derived from an attempt's own artifacts (a figure drawn on request) to the
+        published attempt ``relative``.  Equal inputs give equal bytes, so two processes adding
+        the same file race harmlessly; an attempt deleted meanwhile gets nothing back (the local
+        store raises FileNotFoundError, an object store's leftover is swept as unpublished)."""
+        raise NotImplementedError
+
     def artifact_names(self, relative: str) -> list[str]:
         raise NotImplementedError
 
@@ -300,6 +309,9 @@ class Store(BaseStore):
 
     def delete_job(self, job_id: str) -> None:
         _remove(self.root / "jobs" / job_id)
+
+    def add_artifact(self, relative: str, name: str, data: bytes) -> None:
+        write_bytes_atomic(self.root / relative / name, data, parents=False)  # never recreates a deleted attempt
 
     def artifact_names(self, relative: str) -> list[str]:
         """Names of the files of an artifact folder (``relative`` comes from a job record)."""

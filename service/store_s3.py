@@ -296,6 +296,14 @@ class S3Store(BaseStore):
                 self._remember(self._listings, relative, listing)
         return listing
 
+    def add_artifact(self, relative: str, name: str, data: bytes) -> None:
+        try:
+            self.client.put_object(Bucket=self.bucket, Key=self.key(f"{relative}/{name}"), Body=data,
+                                   ContentType=media_type(name))
+        except Exception as exc:  # botocore's errors as the OSError the callers answer 507 for
+            raise OSError(f"object store: {exc}") from exc
+        self._forget(relative)  # the listing this process remembered has one file more
+
     def artifact_names(self, relative: str) -> list[str]:
         return sorted(self._listing(relative))
 

@@ -10,6 +10,7 @@ from typing import Optional
 
 from . import callbacks, retention
 from .db import Job
+from .figures import job_figures
 from .routes.common import aware
 from .schemas import CallbackAttemptOut, CallbackOut, JobOut, Progress, Timings
 
@@ -19,7 +20,9 @@ __all__ = ["job_out"]
 def job_out(job: Job, svc) -> JobOut:
     """The answer for ``job``; ``svc`` is anything with the ``db`` and ``store`` the job lives in
     (the API's :class:`service.deps.Services`, the worker's :class:`worker.tasks.Runtime`)."""
-    artifacts = svc.store.artifact_names(job.artifacts_path) if job.state == "succeeded" and job.artifacts_path else []
+    artifacts = []
+    if job.state == "succeeded" and job.artifacts_path:  # the figures too, drawn or still to draw (service.figures)
+        artifacts = sorted(set(svc.store.artifact_names(job.artifacts_path)) | set(job_figures(job)))
     return JobOut(
         id=job.id, dataset_id=job.dataset_id, method=job.method, state=job.state,
         progress=Progress(fraction=min(max(job.progress_fraction or 0.0, 0.0), 1.0), stage=job.progress_stage,

@@ -89,11 +89,12 @@ def test_upload_and_submit_wait_follow_the_job(server, job, files):
     assert re.fullmatch(r"job_[0-9a-f]+", job["id"])
     lines = [line for line in job["submit"].stderr.splitlines() if line.startswith("[")]
     assert lines and all(PROGRESS_LINE.match(line) for line in lines), job["submit"].stderr
-    assert any(" running " in line for line in lines)  # the stages of a running job
     assert lines[-1].startswith("[" + "#" * 30 + "] 100.0% succeeded")
     assert f"job {job['id']} succeeded" in job["submit"].stderr
     record = server.get(f"/v1/jobs/{job['id']}").json()
     assert record["state"] == "succeeded"
+    if record["timings"]["run_seconds"] > 0.5:  # polled every 0.05 s: a job this long was seen running
+        assert any(" running " in line for line in lines)  # the stages of a running job
     assert record["spec"]["params"]["mass"] == "first" and record["spec"]["params"]["center"] == "mass"
 
 

@@ -492,17 +492,18 @@ def test_one_tenant_cannot_queue_without_bound(tmp_path):
 
 
 def test_a_tenant_with_a_long_queue_does_not_delay_another(tmp_path):
-    """Fair scheduling: tenant a queues six jobs, then tenant b one; with one worker, b's job
-    is the first or second to start (after at most the job of a's already running), not the seventh."""
+    """Fair scheduling: tenant a queues six jobs, then tenant b one; with one worker, b's job is
+    the first (or, had a claim begun as it was queued, the second) to start after it was queued,
+    not the seventh, although a's jobs were still queued then."""
     from service_helpers import wait_for_job
 
     app = create_app(Settings(data_dir=tmp_path, auth_cache_seconds=0.0))
     with local_client(app) as client:
         keys = {name: {"Authorization": f"Bearer {create_key(app.state.services.db, name)[1]}"} for name in ("a", "b")}
         jobs = []
+        sequence = npz_bytes(*small_sequence(0, frames=40, n=3000))  # jobs of a few tenths of a second each
         for name, n in (("a", 6), ("b", 1)):
-            ds = client.post("/v1/datasets", files={"file": ("s.npz", npz_bytes(*small_sequence(0)))},
-                             headers=keys[name]).json()["id"]
+            ds = client.post("/v1/datasets", files={"file": ("s.npz", sequence)}, headers=keys[name]).json()["id"]
             for _ in range(n):
                 r = client.post("/v1/jobs", json={"dataset_id": ds, "method": "qpca", "n_components": 3, "folds": 4},
                                 headers=keys[name])
@@ -510,8 +511,11 @@ def test_a_tenant_with_a_long_queue_does_not_delay_another(tmp_path):
         done = [(wait_for_job(lambda url, h=keys[name]: client.get(url, headers=h), job_id, timeout=120), name)
                 for name, job_id in jobs]
         assert all(job["state"] == "succeeded" for job, _ in done)
-        order = [name for job, name in sorted(done, key=lambda d: d[0]["timings"]["started_at"])]
-        assert order.index("b") <= 1, order
+        queued_b = next(job["timings"]["created_at"] for job, name in done if name == "b")
+        later = [name for job, name in sorted(done, key=lambda d: d[0]["timings"]["started_at"])
+                 if job["timings"]["started_at"] >= queued_b]
+        assert later.count("a") >= 2, later  # a's queue was not yet drained when b's job came
+        assert later.index("b") <= 1, later
 
 
 def test_the_due_job_goes_by_running_jobs_then_last_start_then_age(tmp_path):

@@ -79,10 +79,14 @@ def test_duplicate_deliveries_run_a_job_once(stack):
             assert runtime.dispatch(job["id"]) and runtime.dispatch(job["id"])  # as if redelivered twice
             done = wait_for_job(c.get, job["id"], timeout=60)
         assert done["state"] == "succeeded" and done["attempts"] == 1
+        # the two extra messages (and any redelivery of a message held past the visibility timeout),
+        # which a worker may take after the job has finished
+        deadline = time.monotonic() + 20
+        while len(stack.events("job_skipped", job["id"])) < 2 and time.monotonic() < deadline:
+            time.sleep(0.1)
         time.sleep(0.5)
         assert len(stack.events("job_started", job["id"])) == 1
         assert len(stack.events("job_finished", job["id"])) == 1
-        # the two extra messages, and any redelivery of a message held past the visibility timeout
         skipped = stack.events("job_skipped", job["id"])
         # (a delivery whose job runs or ran takes the next queued job; there is none here)
         reasons = ("no job is queued",)

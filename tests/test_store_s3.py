@@ -243,14 +243,16 @@ def test_embedded_upload_job_and_ranged_downloads(tmp_path, s3_endpoint, bucket)
         assert job["state"] == "succeeded", job
         prefix = f"pre/fix/jobs/{job['id']}/a1/"
         stored = keys(s3_endpoint, bucket, f"pre/fix/jobs/{job['id']}/")
-        assert stored == sorted(prefix + name for name in job["artifacts"])
+        figures = {"error_curves.png", "variance.png", "rate_distortion.png", "components.png"}
+        assert stored == sorted(prefix + name for name in set(job["artifacts"]) - figures)  # drawn on request
+        png = c.get(f"/v1/jobs/{job['id']}/artifacts/variance.png")
+        assert png.status_code == 200 and png.headers["content-disposition"].startswith("inline")
+        assert prefix + "variance.png" in keys(s3_endpoint, bucket, prefix)
         listing = {a["name"]: a["size_bytes"] for a in c.get(f"/v1/jobs/{job['id']}/artifacts").json()["items"]}
-        assert set(listing) == set(job["artifacts"]) >= {"result.json", "weights.npy", "basis.glb", "model.npz"}
+        assert set(listing) == set(job["artifacts"]) >= {"result.json", "weights.npy", "basis.glb", "model.npz"} | figures
+        assert keys(s3_endpoint, bucket, prefix) == sorted(prefix + name for name in job["artifacts"])
 
         check_ranges(c, f"/v1/jobs/{job['id']}/artifacts/basis.glb", listing["basis.glb"])
-        png = [n for n in job["artifacts"] if n.endswith(".png")]
-        if png:
-            assert c.get(f"/v1/jobs/{job['id']}/artifacts/{png[0]}").headers["content-disposition"].startswith("inline")
         assert c.get(f"/v1/jobs/{job['id']}/artifacts/nothing.bin").status_code == 404
         result = c.get(f"/v1/jobs/{job['id']}/artifacts/result.json").json()
         weights = c.get(f"/v1/jobs/{job['id']}/artifacts/weights.npy").content
@@ -324,7 +326,8 @@ def test_reader_never_sees_an_attempt_being_uploaded(tmp_path, s3_endpoint, buck
         release.set()
         done = wait_for_job(c.get, job["id"], timeout=60)
         assert done["state"] == "succeeded"
-        assert len(keys(s3_endpoint, bucket, f"pre/fix/jobs/{job['id']}/a1/")) == len(done["artifacts"]) > 1
+        drawn_later = {"error_curves.png", "variance.png", "rate_distortion.png", "components.png"}
+        assert len(keys(s3_endpoint, bucket, f"pre/fix/jobs/{job['id']}/a1/")) == len(set(done["artifacts"]) - drawn_later) > 1
 
         # an upload failing halfway: the job fails, and what was uploaded is deleted
         release.clear()
@@ -412,8 +415,8 @@ def test_distributed_worker_shares_no_folder(s3_stack, s3_endpoint, aws_env, tmp
     assert without_timings(result) == without_timings(local) and weights.content == local_weights
     # neither side kept the data on its own disk; the worker never saw the API's folder
     assert local_files(stack.api_dir) == [] and local_files(stack.base / "worker-0") == []
-    assert keys(s3_endpoint, stack.bucket, f"stack/jobs/{job['id']}/") == sorted(
-        f"stack/jobs/{job['id']}/a1/{n}" for n in job["artifacts"])
+    assert keys(s3_endpoint, stack.bucket, f"stack/jobs/{job['id']}/") == sorted(  # the figures are drawn on request
+        f"stack/jobs/{job['id']}/a1/{n}" for n in job["artifacts"] if not n.endswith(".png"))
 
 
 def test_distributed_worker_killed_mid_job_on_s3(s3_stack, s3_endpoint, aws_env):

@@ -35,7 +35,7 @@ def test_the_celery_task_has_the_limits_and_is_acknowledged_at_a_timeout(tmp_pat
     assert task.Request is JobRequest
 
 
-def slow_decompose(sequence, spec, out, progress, name=None):
+def slow_decompose(sequence, spec, out, progress, name=None, figures=True):
     """A job that reports progress every 50 ms for 30 s, having written part of its artifacts."""
     out.mkdir(parents=True)
     (out / "weights.npy").write_bytes(b"partial")
@@ -119,7 +119,7 @@ def test_a_prefork_worker_fails_a_job_past_the_soft_limit(tmp_path, redis_url):
         with stack.client() as c:
             heavy = c.post("/v1/datasets", files={"file": ("heavy.npz", npz_bytes(v, f))}).json()
             # a few seconds: at least three times the limit
-            job = c.post("/v1/jobs", json={"dataset_id": heavy["id"], "method": "qpca", "n_components": 6, "folds": 10}).json()
+            job = c.post("/v1/jobs", json={"dataset_id": heavy["id"], "method": "splocs", "n_components": 6, "folds": 10}).json()
             done = wait_for_job(c.get, job["id"], timeout=90)
             assert done["state"] == "failed" and done["error"] == "exceeded the time limit of 1 s", done
             time.sleep(2.0)  # reaper passes: not run again

@@ -5,7 +5,9 @@ writes the artifacts of DESIGN.md into a folder: ``result.json``, ``weights.npy`
 pca/qpca the frames' ``centroids.npy``), ``basis.glb``
 (and its quantized sibling ``basis.compact.glb``), ``model.npz`` (the shape space that encodes
 and decodes new frames) and the figures ``error_curves.png``, ``rate_distortion.png``,
-``components.png`` and ``variance.png`` or ``convergence.png``.
+``components.png`` and ``variance.png`` or ``convergence.png`` (``result.json``'s ``figures``).
+A job leaves the figures out (``figures=False``): they are views of the other artifacts, drawn
+when first asked for (:mod:`service.figures`), so that a job's answer does not wait for them.
 """
 
 from __future__ import annotations
@@ -22,7 +24,7 @@ from qcore.evaluation import error_curve, error_curves, memory_floats, supports_
 from qcore.atomic import write_bytes_atomic, write_json_atomic, write_npy_atomic
 from qcore.io import MeshSequence
 from qcore.methods import QUATERNION_METHODS, SPARSE_METHODS, make_estimator
-from qcore.plots import write_plots
+from qcore.plots import figure_names, write_figure
 from qcore.rate_distortion import choose_k, encode_forms, rate_distortion
 from qcore.shape_space import ShapeSpace
 from qcore.threads import fit_threads
@@ -95,17 +97,18 @@ def dataset_name(filename) -> str | None:
 
 
 def decompose(sequence: MeshSequence, spec: DecompositionSpec, out_dir, progress: Progress | None = None,
-              name: str | None = None) -> dict:
+              name: str | None = None, figures: bool = True) -> dict:
     """Run ``spec`` on ``sequence``, write the artifacts into ``out_dir`` and return result.json's content.
 
     ``name`` is the dataset's name for result.json's ``dataset_name`` and the figures' titles (see
-    :func:`dataset_name`).  Everything runs with the process's thread setting (:mod:`qcore.threads`)."""
+    :func:`dataset_name`).  ``figures``: draw the figures too (else only their names are in
+    result.json).  Everything runs with the process's thread setting (:mod:`qcore.threads`)."""
     with fit_threads():
-        return _decompose(sequence, spec, out_dir, progress, name)
+        return _decompose(sequence, spec, out_dir, progress, name, figures)
 
 
 def _decompose(sequence: MeshSequence, spec: DecompositionSpec, out_dir, progress: Progress | None,
-               name: str | None = None) -> dict:
+               name: str | None = None, figures: bool = True) -> dict:
     report = progress or (lambda stage, fraction, iteration=None: None)
     v, faces = sequence.vertices, sequence.faces
     estimator = spec.estimator(v.shape[0])
@@ -232,9 +235,12 @@ def _decompose(sequence: MeshSequence, spec: DecompositionSpec, out_dir, progres
         result["explained_variance_ratio"] = (eigenvalues / total if total > 0 else np.zeros_like(eigenvalues)).tolist()
     timings["write_seconds"] = time.perf_counter() - t0
     result["timings"] = timings
-    t0 = time.perf_counter()
-    write_plots(result, out, space=space, weights=weights)
-    timings["plots_seconds"] = time.perf_counter() - t0
+    result["figures"] = figure_names(spec.method)
+    if figures:
+        t0 = time.perf_counter()
+        for figure in result["figures"]:
+            write_figure(figure, result, out, space=space, weights=weights)
+        timings["plots_seconds"] = time.perf_counter() - t0
     write_json_atomic(out / "result.json", result)
     report("done", 1.0, None)
     return result

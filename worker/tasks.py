@@ -250,7 +250,7 @@ class Runtime:
                     sequence, filename = self._load(claim)
                     reporter("loaded", 0.0, None)
                     result = decompose(sequence, DecompositionSpec(**claim.spec), staging, reporter,
-                                       name=dataset_name(filename))
+                                       name=dataset_name(filename), figures=False)
                     reporter.check()
                     published = self.store.publish(staging, job_id, claim.attempt)
             except JobStopped as stop:

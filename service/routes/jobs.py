@@ -17,7 +17,7 @@ from starlette.concurrency import run_in_threadpool
 from qcore.methods import SPARSE_METHODS, method_parameters
 from qcore.shape_space import ShapeSpace
 
-from .. import callbacks, codec, lifecycle, quotas, repository, retention
+from .. import callbacks, codec, figures, lifecycle, quotas, repository, retention
 from ..auth import Principal
 from ..db import ACTIVE_STATES, Callback, Dataset, IdempotencyKey, Job, new_id
 from ..deps import Services, principal, services
@@ -269,16 +269,23 @@ def _succeeded(svc: Services, who: Principal, job_id: str) -> Job:
 
 
 @router.get("/{job_id}/artifacts", response_model=ArtifactList, responses=errors(401, 404, 409), summary="List a job's artifacts")
-def list_artifacts(job_id: JobId, who: Principal = Depends(principal), svc: Services = Depends(services)):
-    job = _succeeded(svc, who, job_id)
-    items = []
-    for name in svc.store.artifact_names(job.artifacts_path):
-        info = svc.store.artifact_info(job.artifacts_path, name)
-        if info is None:
-            continue
-        items.append(ArtifactOut(name=name, size_bytes=info.size, media_type=_media_type(name),
-                                 url=f"/v1/jobs/{job_id}/artifacts/{name}"))
-    return ArtifactList(items=items)
+async def list_artifacts(job_id: JobId, who: Principal = Depends(principal), svc: Services = Depends(services)):
+    """Every artifact with its size; the figures a job has not drawn yet are drawn first (once)."""
+    job = await run_in_threadpool(_succeeded, svc, who, job_id)
+    missing = await run_in_threadpool(figures.missing_figures, svc.store, job)
+    if missing:
+        await svc.heavy(figures.draw_figures, svc.store, job, missing)
+
+    def listing():
+        items = []
+        for name in svc.store.artifact_names(job.artifacts_path):
+            info = svc.store.artifact_info(job.artifacts_path, name)
+            if info is not None:
+                items.append(ArtifactOut(name=name, size_bytes=info.size, media_type=_media_type(name),
+                                         url=f"/v1/jobs/{job_id}/artifacts/{name}"))
+        return ArtifactList(items=items)
+
+    return await run_in_threadpool(listing)
 
 
 #: media types a browser shows in place: served inline, everything else as an attachment
@@ -289,15 +296,19 @@ INLINE_MEDIA_TYPES = frozenset({"image/png"})
     "application/json": {}, "application/octet-stream": {}, "model/gltf-binary": {}, "image/png": {}},
     "description": "the artifact"}},
     response_class=FileResponse, summary="Download an artifact")
-def download_artifact(job_id: JobId, name: Annotated[str, FastAPIPath(pattern=r"^[A-Za-z0-9._-]{1,100}$")], request: Request,
-                      who: Principal = Depends(principal), svc: Services = Depends(services)):
+async def download_artifact(job_id: JobId, name: Annotated[str, FastAPIPath(pattern=r"^[A-Za-z0-9._-]{1,100}$")],
+                            request: Request, who: Principal = Depends(principal), svc: Services = Depends(services)):
     """``result.json``, ``weights.npy``, ``basis.glb`` (when written): the files ``qshape decompose`` writes.
 
     The figures (``*.png``) are served as ``image/png`` with ``Content-Disposition: inline`` (a
-    browser shows them); every other file is an attachment.  ``Range: bytes=...`` answers 206 with
-    ``Content-Range`` (416 when no byte of it exists), whichever store keeps the file."""
-    job = _succeeded(svc, who, job_id)
-    info = svc.store.artifact_info(job.artifacts_path, name)
+    browser shows them); a figure is drawn when first asked for (:mod:`service.figures`).  Every
+    other file is an attachment.  ``Range: bytes=...`` answers 206 with ``Content-Range`` (416
+    when no byte of it exists), whichever store keeps the file."""
+    job = await run_in_threadpool(_succeeded, svc, who, job_id)
+    info = await run_in_threadpool(svc.store.artifact_info, job.artifacts_path, name)
+    if info is None and await run_in_threadpool(figures.missing_figures, svc.store, job, [name]):
+        await svc.heavy(figures.draw_figures, svc.store, job, [name])
+        info = await run_in_threadpool(svc.store.artifact_info, job.artifacts_path, name)
     if info is None:
         available = ", ".join(svc.store.artifact_names(job.artifacts_path))
         raise ApiError(404, f"job {job_id} has no artifact {name!r}; available: {available}")

@@ -72,6 +72,52 @@ def test_job_end_to_end_matches_qshape_decompose(client, dataset, seq, tmp_path,
     assert weights == local_weights
 
 
+def test_figures_are_drawn_when_first_asked_for(client, svc, dataset, tmp_path):
+    """A job succeeds without drawing its figures; it lists them, draws one on its first download
+    (the bytes qcore.plots draws from the stored artifacts) and keeps it, and draws the rest when
+    the artifacts are listed.  A job whose result.json names no figures (an earlier version's,
+    which drew its own) draws none; an attempt deleted meanwhile is not recreated."""
+    import io
+
+    from qcore.plots import figure_names, write_figure
+    from qcore.shape_space import ShapeSpace
+
+    done = wait_for_job(client.get, client.post("/v1/jobs", json={"dataset_id": dataset["id"], "method": "pca",
+                                                                  "n_components": 3}).json()["id"])
+    assert done["state"] == "succeeded", done
+    (folder,) = (svc.store.root / "jobs" / done["id"]).glob("a*")
+    figures = ["error_curves.png", "variance.png", "rate_distortion.png", "components.png"]
+    assert figure_names("pca") == figures and figure_names("splocs")[1] == "convergence.png"
+
+    def drawn():
+        return sorted(p.name for p in folder.glob("*.png"))
+
+    assert drawn() == [] and set(figures) <= set(done["artifacts"])
+    result = client.get(f"/v1/jobs/{done['id']}/artifacts/result.json").json()
+    assert result["figures"] == figures and "plots_seconds" not in result["timings"]
+
+    r = client.get(f"/v1/jobs/{done['id']}/artifacts/components.png")
+    assert r.status_code == 200 and r.headers["content-type"] == "image/png" and drawn() == ["components.png"]
+    space = ShapeSpace.load(io.BytesIO(client.get(f"/v1/jobs/{done['id']}/artifacts/model.npz").content))
+    weights = np.load(io.BytesIO(client.get(f"/v1/jobs/{done['id']}/artifacts/weights.npy").content))
+    assert r.content == write_figure("components.png", result, tmp_path, space=space, weights=weights).read_bytes()
+    kept = (folder / "components.png").stat().st_mtime_ns
+    assert client.get(f"/v1/jobs/{done['id']}/artifacts/components.png").content == r.content
+    assert (folder / "components.png").stat().st_mtime_ns == kept  # drawn once
+    listing = client.get(f"/v1/jobs/{done['id']}/artifacts").json()["items"]
+    assert drawn() == sorted(figures) and {a["name"] for a in listing} == set(done["artifacts"])
+    assert all(a["size_bytes"] > 0 for a in listing)
+
+    # an earlier version's job: its result.json names no figures, so a missing one is a 404
+    (folder / "variance.png").unlink()
+    (folder / "result.json").write_text(json.dumps({k: v for k, v in result.items() if k != "figures"}))
+    r = client.get(f"/v1/jobs/{done['id']}/artifacts/variance.png")
+    assert r.status_code == 404 and "no artifact 'variance.png'" in r.json()["detail"] and drawn() != sorted(figures)
+    with pytest.raises(FileNotFoundError):
+        svc.store.add_artifact(f"jobs/{done['id']}/a9", "variance.png", b"x")
+    assert not (svc.store.root / "jobs" / done["id"] / "a9").exists()
+
+
 @pytest.mark.parametrize("method, params, flags", [
     ("qsplocs", {"n_iter": 2, "sparsity": 2.0}, ["--iterations", "2", "--sparsity", "2.0"]),
     ("splocs_combined", {"n_iter": 1, "laplacian": 2.0, "init": "random"}, ["--iterations", "1", "--laplacian", "2.0", "--init", "random"]),

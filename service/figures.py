@@ -1,0 +1,71 @@
+"""A succeeded job's figures, drawn when first asked for.
+
+A job writes its numbers and files (``result.json``, ``model.npz``, ``weights.npy``, the glTF
+files) and reports succeeded; its figures (``result.json``'s ``figures``,
+:func:`qcore.plots.figure_names`) are views of those artifacts.  They are drawn here on the first
+download or listing that needs them, from the stored artifacts alone, and added to the job's
+artifact folder (:meth:`service.store.BaseStore.add_artifact`), so that no job waits one to three
+seconds of matplotlib for pictures nobody may look at.  Drawing is deterministic (PNGs carry no
+timestamp), so two processes drawing the same figure at once store the same bytes.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import shutil
+
+import numpy as np
+
+from qcore.plots import figure_names, write_figure
+from qcore.shape_space import ShapeSpace
+
+from .db import Job
+from .logs import bind, log_event
+from .store import BaseStore
+
+__all__ = ["job_figures", "missing_figures", "draw_figures"]
+
+log = logging.getLogger("qshape.figures")
+
+
+def job_figures(job: Job) -> list[str]:
+    """The figures a succeeded job has, drawn or not (those of its method)."""
+    return figure_names(job.spec.get("method", ""))
+
+
+def missing_figures(store: BaseStore, job: Job, names=None) -> list[str]:
+    """Those of ``names`` (default: all of the job's figures) that are not stored yet."""
+    stored = set(store.artifact_names(job.artifacts_path))
+    return [n for n in (job_figures(job) if names is None else names) if n in job_figures(job) and n not in stored]
+
+
+def draw_figures(store: BaseStore, job: Job, names: list[str], space: ShapeSpace | None = None) -> None:
+    """Draw ``names`` (figures of the job) from its stored ``result.json``, ``model.npz`` and
+    ``weights.npy`` and add them to its artifacts; ``space``: its loaded ``model.npz``, if at hand.
+    Only figures that ``result.json`` lists are drawn."""
+    if not names:
+        return
+    relative = job.artifacts_path
+    with store.local_copy(f"{relative}/result.json") as path:
+        result = json.loads(path.read_text())
+    names = [n for n in names if n in result.get("figures", ())]  # a job of an earlier version drew its own
+    if not names:
+        return
+    weights = None
+    if "components.png" in names:
+        if space is None:
+            with store.local_copy(f"{relative}/model.npz") as path:
+                space = ShapeSpace.load(path)
+        with store.local_copy(f"{relative}/weights.npy") as path:
+            weights = np.load(path, allow_pickle=False)
+    tmp = store.temp_path(f"figures-{job.id}")  # a name the start-up clean-up knows
+    tmp.mkdir()
+    try:
+        for name in names:
+            path = write_figure(name, result, tmp, space=space, weights=weights)
+            store.add_artifact(relative, name, path.read_bytes())
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    with bind(job_id=job.id):
+        log_event(log, "figures_drawn", names=names)
