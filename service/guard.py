@@ -6,7 +6,9 @@ In this order, each answering with the one error shape of :mod:`service.errors`:
    or one of ``allowed_hosts``, else 400.  A web page the user visits cannot then reach the
    keyless local server through DNS rebinding (its requests carry the attacker's host name).
 2. **Origin**: an unsafe request (POST, PUT, PATCH, DELETE) whose ``Origin`` is not the server's
-   own is refused with 403, so a page on another site cannot submit forms to it.
+   own (the request's ``Host``) nor one of ``allowed_origins`` (a reverse proxy's public origin,
+   when the proxy rewrites ``Host``) is refused with 403, so a page on another site cannot submit
+   forms to it.
 3. **Authentication** of every ``/v1/`` request, before its body is read
    (:func:`service.deps.resolve_principal`, the one rule; the route's dependency reuses its
    answer): an unauthenticated client cannot make the server read or parse anything.  A client
@@ -38,7 +40,7 @@ import time
 from urllib.parse import urlsplit
 
 from .errors import ApiError, envelope, field
-from .settings import host_name, is_loopback
+from .settings import host_name, is_loopback, origin_key
 
 __all__ = ["RequestGuard", "BodyPace", "UNSAFE_METHODS"]
 
@@ -159,7 +161,7 @@ class RequestGuard:
                                             "QSHAPE_ALLOWED_HOSTS", [field("host", "not a loopback host")])
         origin = headers.get("origin")
         if scope.get("method") in UNSAFE_METHODS and origin is not None and origin != "null" and \
-                _netloc(origin) != host.strip().lower():
+                _netloc(origin) != host.strip().lower() and origin_key(origin) not in settings.allowed_origins:
             return await _answer(send, 403, f"origin: cross-origin {scope['method']} from {origin[:100]!r} is refused",
                                  [field("origin", "cross-origin request")])
         if origin == "null" and scope.get("method") in UNSAFE_METHODS:

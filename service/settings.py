@@ -34,7 +34,7 @@ from pydantic import Field, ValidationError, field_validator, model_validator
 from pydantic_settings import BaseSettings, EnvSettingsSource, NoDecode, SettingsConfigDict
 from pydantic_settings.sources.utils import parse_env_vars
 
-__all__ = ["Settings", "SettingsError", "ENV_VARS", "default_data_dir", "is_loopback"]
+__all__ = ["Settings", "SettingsError", "ENV_VARS", "default_data_dir", "is_loopback", "origin_key"]
 
 MiB = 1024 * 1024
 
@@ -53,6 +53,21 @@ def is_loopback(host: str) -> bool:
         return ipaddress.ip_address(host.strip("[]")).is_loopback
     except ValueError:
         return False
+
+
+def origin_key(origin: str) -> str | None:
+    """``scheme://host[:port]`` of an ``Origin`` value (or a setting), lower case; None unless it is
+    an http(s) origin without path, query or credentials."""
+    from urllib.parse import urlsplit
+
+    try:
+        parts = urlsplit(origin.strip())
+    except ValueError:
+        return None
+    if parts.scheme not in ("http", "https") or not parts.hostname or parts.username or parts.password or \
+            parts.path not in ("", "/") or parts.query or parts.fragment:
+        return None
+    return f"{parts.scheme}://{parts.netloc.lower()}"
 
 
 def host_name(host: str) -> str:
@@ -125,6 +140,9 @@ class Settings(BaseSettings):
     upload_concurrency: int = Field(2, ge=1, description="uploads read and validated at once (each holds its arrays in memory)")
     max_json_bytes: int = Field(256 * 1024, ge=1024, description="largest request body other than a multipart upload (413 beyond)")
     allowed_hosts: Annotated[tuple[str, ...], NoDecode] = Field((), description="Host names a loopback-bound server answers besides loopback ones")
+    allowed_origins: Annotated[tuple[str, ...], NoDecode] = Field((), description=(
+        "origins (scheme://host[:port]) whose POST, PUT, PATCH and DELETE are accepted besides the request's own "
+        "Host: the public origin of a reverse proxy that rewrites Host"))
     max_active_jobs: int = Field(50, ge=1, description="jobs one tenant may have queued or running at once (429 beyond)")
     tenant_running_jobs: int = Field(0, ge=0, description="jobs of one tenant the workers run at once; its others wait "
                                                           "(0: no limit beyond fairness)")
@@ -232,6 +250,24 @@ class Settings(BaseSettings):
         if isinstance(value, str):
             value = value.split(",")
         return tuple(host_name(str(v)) for v in value if str(v).strip())
+
+    @field_validator("allowed_origins", mode="before")
+    @classmethod
+    def _origin_list(cls, value):
+        """``QSHAPE_ALLOWED_ORIGINS=https://qshape.example.com,http://127.0.0.1:8080``: compared as
+        :func:`origin_key` makes them (lower case, no path)."""
+        if isinstance(value, str):
+            value = value.split(",")
+        out = []
+        for v in value:
+            if not str(v).strip():
+                continue
+            key = origin_key(str(v))
+            if key is None:
+                raise ValueError(f"expected an origin such as https://qshape.example.com (a scheme and a host, no "
+                                 f"path), got {str(v).strip()!r}")
+            out.append(key)
+        return tuple(out)
 
     @field_validator("store_url")
     @classmethod

@@ -126,6 +126,28 @@ def test_cross_origin_uploads_are_refused(keyless, origin, status):
     assert client.get("/v1/datasets", headers={"origin": "http://attacker.example"}).status_code == 200  # reads: CORS
 
 
+def test_allowed_origins_admit_a_reverse_proxys_public_origin(tmp_path):
+    """A proxy that rewrites Host to the upstream's: the browser's same-origin POST carries the
+    public origin, which QSHAPE_ALLOWED_ORIGINS admits; any other origin is still refused."""
+    from service.settings import SettingsError
+
+    app = create_app(Settings(data_dir=tmp_path, allowed_origins="https://QShape.example.com, http://10.0.0.5:8080"))
+    assert app.state.services.settings.allowed_origins == ("https://qshape.example.com", "http://10.0.0.5:8080")
+    with local_client(app) as client:
+        def post(origin, seed=0):
+            return client.post("/v1/datasets", files={"file": ("s.npz", npz_bytes(*small_sequence(seed)))},
+                               headers={"origin": origin, "host": "127.0.0.1:8000"})
+
+        assert post("https://qshape.example.com", 1).status_code == 201
+        assert post("http://10.0.0.5:8080", 2).status_code == 201
+        for refused in ("https://qshape.example.com:8443", "http://qshape.example.com", "https://evil.example"):
+            r = post(refused)
+            assert r.status_code == 403 and r.json()["errors"][0]["field"] == "origin", (refused, r.text)
+    for bad in ("qshape.example.com", "https://qshape.example.com/app", "ftp://qshape.example.com"):
+        with pytest.raises(SettingsError, match="QSHAPE_ALLOWED_ORIGINS"):
+            Settings.from_env({"QSHAPE_DATA_DIR": str(tmp_path), "QSHAPE_ALLOWED_ORIGINS": bad})
+
+
 @pytest.mark.parametrize("query", ["offset=1e20", "offset=9223372036854775808", "offset=9223372036854775807",
                                    "offset=-1", "offset=1000000001", "limit=0", "limit=1001", "limit=abc",
                                    "dataset_id=%00", "dataset_id=ds_x", "method=%00", "method=" + "a" * 500,
@@ -200,6 +222,11 @@ def test_metrics_are_for_the_operator(tmp_path):
         assert remote.get("/healthz").status_code == 200
     with local_client(app) as local:
         assert local.get("/metrics").status_code == 200
+        for header in ("Forwarded", "X-Forwarded-For", "X-Real-IP"):  # a proxy on this machine forwarded it
+            r = local.get("/metrics", headers={header: "for=203.0.113.9" if header == "Forwarded" else "203.0.113.9"})
+            assert r.status_code == 403, header
+        assert local.get("/metrics", headers={"X-Forwarded-For": "203.0.113.9",
+                                              "Authorization": f"Bearer {token}"}).status_code == 200
 
 
 def _glb(gltf: dict) -> bytes:

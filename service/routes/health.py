@@ -75,10 +75,14 @@ async def readyz(svc: Services = Depends(services)):
                        403: {"model": ErrorResponse, "description": "neither a loopback client nor the metrics token"}})
 def metrics(request: Request, svc: Services = Depends(services)):
     """Every tenant's job counts: for the operator only, a client on this machine or one holding
-    ``QSHAPE_METRICS_TOKEN`` (``Authorization: Bearer <token>``)."""
+    ``QSHAPE_METRICS_TOKEN`` (``Authorization: Bearer <token>``).  A request that a proxy
+    forwarded (``Forwarded``, ``X-Forwarded-For``, ``X-Real-IP``) comes from elsewhere, whatever
+    its peer address: a proxy on this machine would otherwise make every client local."""
     token = svc.settings.metrics_token
     given = bearer_token(request.headers.get("authorization")) or ""
     client = request.client.host if request.client else ""
-    if not (is_loopback(client) or (token and hmac.compare_digest(given.encode(), token.encode()))):
+    forwarded = any(h in request.headers for h in ("forwarded", "x-forwarded-for", "x-real-ip"))
+    local = is_loopback(client) and not forwarded
+    if not (local or (token and hmac.compare_digest(given.encode(), token.encode()))):
         raise ApiError(403, "metrics: only loopback clients, or 'Authorization: Bearer <QSHAPE_METRICS_TOKEN>'")
     return Response(generate_latest(svc.metrics.registry), media_type=CONTENT_TYPE_LATEST)
