@@ -5,7 +5,7 @@ from __future__ import annotations
 import hashlib
 import json
 import logging
-import os
+from pathlib import Path
 from typing import Annotated, Literal, Optional
 
 from fastapi import APIRouter, Body, Depends, Header, Query, Request, Response
@@ -520,4 +520,4 @@ class ScratchFileResponse(FileResponse):
         try:
             await super().__call__(scope, receive, send)
         finally:
-            os.unlink(self.path)
+            Path(self.path).unlink(missing_ok=True)
