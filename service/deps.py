@@ -94,6 +94,7 @@ class Services:
     spaces: LRUCache = field(default_factory=lambda: LRUCache(SPACE_CACHE_SIZE))  # (job id, artifacts) -> ShapeSpace
     _auth_cache: dict = field(default_factory=dict)  # key -> (expiry, value)
     _heavy: Optional[anyio.CapacityLimiter] = None
+    _drawing: Optional[anyio.CapacityLimiter] = None
 
     async def heavy(self, fn, *args):
         """Run ``fn(*args)`` in a thread among at most ``upload_concurrency``: reading, hashing and
@@ -102,6 +103,15 @@ class Services:
         if self._heavy is None:
             self._heavy = anyio.CapacityLimiter(self.settings.upload_concurrency)
         return await anyio.to_thread.run_sync(functools.partial(fn, *args), limiter=self._heavy)
+
+    async def drawing(self, fn, *args):
+        """Run ``fn(*args)`` in a thread, one at a time: drawing a job's figures
+        (:func:`service.figures.draw_figures`) takes a core for a second or more, so it neither
+        waits behind nor holds up the uploads and decodes of :meth:`heavy`, and requests waiting
+        for the same figure find it drawn instead of drawing it again."""
+        if self._drawing is None:
+            self._drawing = anyio.CapacityLimiter(1)
+        return await anyio.to_thread.run_sync(functools.partial(fn, *args), limiter=self._drawing)
 
     def local_tenant_id(self) -> str:
         if self._local_tenant is None:

@@ -20,11 +20,11 @@ import numpy as np
 from qcore.plots import figure_names, write_figure
 from qcore.shape_space import ShapeSpace
 
-from .db import Job
+from .db import Database, Job
 from .logs import bind, log_event
 from .store import BaseStore
 
-__all__ = ["job_figures", "missing_figures", "draw_figures"]
+__all__ = ["job_figures", "artifact_names", "missing_figures", "draw_figures"]
 
 log = logging.getLogger("qshape.figures")
 
@@ -34,38 +34,61 @@ def job_figures(job: Job) -> list[str]:
     return figure_names(job.spec.get("method", ""))
 
 
+def artifact_names(store: BaseStore, job: Job) -> list[str]:
+    """Every artifact of a succeeded job: those stored and its figures, drawn or not."""
+    return sorted(set(store.artifact_names(job.artifacts_path)) | set(job_figures(job)))
+
+
 def missing_figures(store: BaseStore, job: Job, names=None) -> list[str]:
     """Those of ``names`` (default: all of the job's figures) that are not stored yet."""
     stored = set(store.artifact_names(job.artifacts_path))
     return [n for n in (job_figures(job) if names is None else names) if n in job_figures(job) and n not in stored]
 
 
-def draw_figures(store: BaseStore, job: Job, names: list[str], space: ShapeSpace | None = None) -> None:
-    """Draw ``names`` (figures of the job) from its stored ``result.json``, ``model.npz`` and
-    ``weights.npy`` and add them to its artifacts; ``space``: its loaded ``model.npz``, if at hand.
-    Only figures that ``result.json`` lists are drawn."""
+def draw_figures(db: Database, store: BaseStore, job: Job, names: list[str]) -> None:
+    """Draw those of ``names`` (figures of the job) still missing from its stored ``result.json``,
+    ``model.npz`` and ``weights.npy``, and add them to its artifacts.
+
+    Run one at a time per process (:meth:`service.deps.Services.drawing`): a figure asked for by
+    several requests at once is drawn once, the later ones finding it stored.  Only figures that
+    ``result.json`` lists are drawn.  A job deleted meanwhile gets nothing: its artifacts are gone
+    (nothing to draw from), or a figure added as the deletion ran is removed again, because the
+    record goes before the files (:func:`service.retention.delete_job`) and the record is looked
+    at after each figure is added.
+    """
+    names = missing_figures(store, job, names)
     if not names:
         return
     relative = job.artifacts_path
-    with store.local_copy(f"{relative}/result.json") as path:
-        result = json.loads(path.read_text())
-    names = [n for n in names if n in result.get("figures", ())]  # a job of an earlier version drew its own
-    if not names:
-        return
-    weights = None
-    if "components.png" in names:
-        if space is None:
+    try:
+        with store.local_copy(f"{relative}/result.json") as path:
+            result = json.loads(path.read_text())
+        names = [n for n in names if n in result.get("figures", ())]  # a job of an earlier version drew its own
+        space = weights = None
+        if "components.png" in names:
             with store.local_copy(f"{relative}/model.npz") as path:
                 space = ShapeSpace.load(path)
-        with store.local_copy(f"{relative}/weights.npy") as path:
-            weights = np.load(path, allow_pickle=False)
-    tmp = store.temp_path(f"figures-{job.id}")  # a name the start-up clean-up knows
-    tmp.mkdir()
-    try:
-        for name in names:
-            path = write_figure(name, result, tmp, space=space, weights=weights)
-            store.add_artifact(relative, name, path.read_bytes())
-    finally:
-        shutil.rmtree(tmp, ignore_errors=True)
+            with store.local_copy(f"{relative}/weights.npy") as path:
+                weights = np.load(path, allow_pickle=False)
+        tmp = store.temp_path(f"figures-{job.id}")  # a name the start-up clean-up knows
+        tmp.mkdir()
+        try:
+            for name in names:
+                path = write_figure(name, result, tmp, space=space, weights=weights)
+                store.add_artifact(relative, name, path.read_bytes())
+                if not _still_stored(db, job):
+                    store.delete_job(job.id)  # what this figure may have put back under a deleted job
+                    return
+        finally:
+            shutil.rmtree(tmp, ignore_errors=True)
+    except FileNotFoundError:  # the job was deleted: nothing left to draw from, or to draw into
+        return
     with bind(job_id=job.id):
         log_event(log, "figures_drawn", names=names)
+
+
+def _still_stored(db: Database, job: Job) -> bool:
+    """Whether the job's record still points at the attempt the figures are drawn into."""
+    with db.session() as s:
+        record = s.get(Job, job.id)
+        return record is not None and record.artifacts_path == job.artifacts_path

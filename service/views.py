@@ -10,7 +10,7 @@ from typing import Optional
 
 from . import callbacks, retention
 from .db import Job
-from .figures import job_figures
+from .figures import artifact_names
 from .routes.common import aware
 from .schemas import CallbackAttemptOut, CallbackOut, JobOut, Progress, Timings
 
@@ -22,7 +22,7 @@ def job_out(job: Job, svc) -> JobOut:
     (the API's :class:`service.deps.Services`, the worker's :class:`worker.tasks.Runtime`)."""
     artifacts = []
     if job.state == "succeeded" and job.artifacts_path:  # the figures too, drawn or still to draw (service.figures)
-        artifacts = sorted(set(svc.store.artifact_names(job.artifacts_path)) | set(job_figures(job)))
+        artifacts = artifact_names(svc.store, job)
     return JobOut(
         id=job.id, dataset_id=job.dataset_id, method=job.method, state=job.state,
         progress=Progress(fraction=min(max(job.progress_fraction or 0.0, 0.0), 1.0), stage=job.progress_stage,

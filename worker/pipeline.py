@@ -236,10 +236,11 @@ def _decompose(sequence: MeshSequence, spec: DecompositionSpec, out_dir, progres
     timings["write_seconds"] = time.perf_counter() - t0
     result["timings"] = timings
     result["figures"] = figure_names(spec.method)
-    if figures:
+    if figures:  # drawn from the stored model and weights, as the service draws a job's (service/figures.py)
         t0 = time.perf_counter()
+        stored_space, stored_weights = ShapeSpace.load(out / "model.npz"), np.load(out / "weights.npy")
         for figure in result["figures"]:
-            write_figure(figure, result, out, space=space, weights=weights)
+            write_figure(figure, result, out, space=stored_space, weights=stored_weights)
         timings["plots_seconds"] = time.perf_counter() - t0
     write_json_atomic(out / "result.json", result)
     report("done", 1.0, None)

@@ -271,10 +271,7 @@ def _succeeded(svc: Services, who: Principal, job_id: str) -> Job:
 @router.get("/{job_id}/artifacts", response_model=ArtifactList, responses=errors(401, 404, 409), summary="List a job's artifacts")
 async def list_artifacts(job_id: JobId, who: Principal = Depends(principal), svc: Services = Depends(services)):
     """Every artifact with its size; the figures a job has not drawn yet are drawn first (once)."""
-    job = await run_in_threadpool(_succeeded, svc, who, job_id)
-    missing = await run_in_threadpool(figures.missing_figures, svc.store, job)
-    if missing:
-        await svc.heavy(figures.draw_figures, svc.store, job, missing)
+    job = await _with_figures(svc, who, await run_in_threadpool(_succeeded, svc, who, job_id))
 
     def listing():
         items = []
@@ -286,6 +283,15 @@ async def list_artifacts(job_id: JobId, who: Principal = Depends(principal), svc
         return ArtifactList(items=items)
 
     return await run_in_threadpool(listing)
+
+
+async def _with_figures(svc: Services, who: Principal, job: Job, names=None) -> Job:
+    """``job`` once ``names`` (default all) of its figures are drawn (:mod:`service.figures`); 404
+    when the job was deleted meanwhile."""
+    if await run_in_threadpool(figures.missing_figures, svc.store, job, names):
+        await svc.drawing(figures.draw_figures, svc.db, svc.store, job, names)
+        job = await run_in_threadpool(_succeeded, svc, who, job.id)
+    return job
 
 
 #: media types a browser shows in place: served inline, everything else as an attachment
@@ -306,11 +312,11 @@ async def download_artifact(job_id: JobId, name: Annotated[str, FastAPIPath(patt
     when no byte of it exists), whichever store keeps the file."""
     job = await run_in_threadpool(_succeeded, svc, who, job_id)
     info = await run_in_threadpool(svc.store.artifact_info, job.artifacts_path, name)
-    if info is None and await run_in_threadpool(figures.missing_figures, svc.store, job, [name]):
-        await svc.heavy(figures.draw_figures, svc.store, job, [name])
+    if info is None and name in figures.job_figures(job):
+        job = await _with_figures(svc, who, job, [name])
         info = await run_in_threadpool(svc.store.artifact_info, job.artifacts_path, name)
     if info is None:
-        available = ", ".join(svc.store.artifact_names(job.artifacts_path))
+        available = ", ".join(figures.artifact_names(svc.store, job))
         raise ApiError(404, f"job {job_id} has no artifact {name!r}; available: {available}")
     media_type = _media_type(name)
     disposition = "inline" if media_type in INLINE_MEDIA_TYPES else "attachment"
@@ -514,7 +520,16 @@ async def decode(job_id: JobId, request: Request,
 
 
 class ScratchFileResponse(FileResponse):
-    """A scratch file streamed as the answer and removed when the answer ends, sent or not."""
+    """A scratch file streamed as the answer and removed when the answer ends, sent or not.  It
+    is the answer to one POST, so it offers no byte ranges and no validators (ETag, Last-Modified)
+    a client could not use again."""
+
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        del self.headers["accept-ranges"]
+
+    def set_stat_headers(self, stat_result) -> None:
+        self.headers.setdefault("content-length", str(stat_result.st_size))
 
     async def __call__(self, scope, receive, send) -> None:
         try:

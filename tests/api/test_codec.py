@@ -133,8 +133,10 @@ def test_decode_is_written_chunk_by_chunk_and_leaves_no_scratch_file(client, cod
     def scratch():
         return sorted(p.name for p in svc.store.tmp.iterdir() if p.name.startswith("decode"))
 
-    r = client.post(f"/v1/jobs/{job_id}/decode", files={"weights": ("w.npy", npy(w))})
-    assert r.status_code == 200 and r.headers["x-qshape-frames"] == "37", r.text
+    r = client.post(f"/v1/jobs/{job_id}/decode", files={"weights": ("w.npy", npy(w))}, headers={"Range": "bytes=0-99"})
+    assert r.status_code == 200 and r.headers["x-qshape-frames"] == "37", r.text  # one POST's answer: no ranges,
+    assert not {"accept-ranges", "etag", "last-modified"} & set(r.headers)  # nor validators to use again
+    assert int(r.headers["content-length"]) == len(r.content)
     with np.load(io.BytesIO(r.content), allow_pickle=False) as z:
         np.testing.assert_array_equal(z["vertices"], space.decode(w).astype(np.float32))
     r = client.post(f"/v1/jobs/{job_id}/decode", params={"format": "glb"}, files={"weights": ("w.npy", npy(w))})

@@ -118,6 +118,60 @@ def test_figures_are_drawn_when_first_asked_for(client, svc, dataset, tmp_path):
     assert not (svc.store.root / "jobs" / done["id"] / "a9").exists()
 
 
+def test_figures_are_drawn_once_and_never_into_a_deleted_job(client, svc, dataset, monkeypatch):
+    """Eight requests at once for a job's undrawn figures draw each figure once; a 404 names the
+    undrawn figures among what is available; a job deleted while a figure is added -- before the
+    add (its folder gone) or after it (the record gone, the file left behind by the deletion's
+    sweep of the folder) -- answers 404 and keeps no folder."""
+    import threading
+
+    from service import figures as figures_module
+    from service import retention
+
+    def job():
+        done = wait_for_job(client.get, client.post("/v1/jobs", json={"dataset_id": dataset["id"], "method": "pca",
+                                                                      "n_components": 2}).json()["id"])
+        assert done["state"] == "succeeded", done
+        return done["id"]
+
+    drawn = []
+    real_write = figures_module.write_figure
+    monkeypatch.setattr(figures_module, "write_figure", lambda name, *a, **k: drawn.append(name) or real_write(name, *a, **k))
+    job_id = job()
+    answers = []
+    paths = [f"/v1/jobs/{job_id}/artifacts"] * 4 + [f"/v1/jobs/{job_id}/artifacts/{n}" for n in
+                                                    ("error_curves.png", "variance.png", "components.png", "components.png")]
+    threads = [threading.Thread(target=lambda p=p: answers.append(client.get(p).status_code)) for p in paths]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(60)
+    assert answers == [200] * 8 and sorted(drawn) == sorted(figures_module.figure_names("pca")), (answers, drawn)
+    r = client.get(f"/v1/jobs/{job_id}/artifacts/nothing.png")
+    assert r.status_code == 404 and "components.png" in r.json()["detail"]
+
+    real_add = type(svc.store).add_artifact
+    for when in ("before", "after"):
+        job_id = job()
+        (folder,) = (svc.store.root / "jobs" / job_id).glob("a*")
+        assert "variance.png" in client.get(f"/v1/jobs/{job_id}/artifacts/result.json").json()["figures"]
+
+        def add(self, relative, name, data, when=when, job_id=job_id):
+            if when == "before":
+                retention.delete_job(svc.db, svc.store, job_id)
+                return real_add(self, relative, name, data)
+            real_add(self, relative, name, data)
+            with svc.db.session() as s:  # the record gone, the folder not yet (or a file the sweep missed)
+                s.delete(s.get(Job, job_id))
+                s.commit()
+
+        monkeypatch.setattr(type(svc.store), "add_artifact", add)
+        r = client.get(f"/v1/jobs/{job_id}/artifacts/variance.png")
+        monkeypatch.setattr(type(svc.store), "add_artifact", real_add)
+        assert r.status_code == 404 and "not found" in r.json()["detail"], (when, r.text)
+        assert not folder.exists() and not (svc.store.root / "jobs" / job_id).exists(), when
+
+
 @pytest.mark.parametrize("method, params, flags", [
     ("qsplocs", {"n_iter": 2, "sparsity": 2.0}, ["--iterations", "2", "--sparsity", "2.0"]),
     ("splocs_combined", {"n_iter": 1, "laplacian": 2.0, "init": "random"}, ["--iterations", "1", "--laplacian", "2.0", "--init", "random"]),
