@@ -222,8 +222,9 @@ def _real_part_norms(Ctt, C: QArray, W: QArray) -> np.ndarray:
     m, k = C.shape
     A = _quaternion_product_matrix(C).reshape(3 * m, 4 * k)
     N = (A.T @ (Ctt @ A)).reshape(k, 4, k, 4)
-    omega = W.T.to_array()  # (frames, k, 4)
-    P = np.einsum("hjq,jqlr,hlr->jl", omega, N, omega)  # summed over frames
+    omega = W.T.to_array().reshape(-1, 4 * k)  # (frames, 4k)
+    # Σ_h ωᵀ N ω over the frames h = Σ_{jqlr} N_jqlr (Σ_h ω_hjq ω_hlr): one (4k x 4k) product of the weights
+    P = (N * (omega.T @ omega).reshape(k, 4, k, 4)).sum(axis=(1, 3))
     return np.diagonal(P.cumsum(axis=0).cumsum(axis=1)).copy()
 
 
