@@ -51,10 +51,8 @@ class HeatGeodesics:
        mass matrix.  On a mesh with boundary ``u`` is the average of the Neumann solution and the
        Dirichlet (``u = 0`` on the boundary) solution (``boundary="average"``, as in libigl and as
        Crane et al. recommend): Neumann alone bends the distances along the boundary, more so the
-       larger t, while the average cancels most of it (on a flat square meshed at a hundredth of
-       its side, with t = 10 h^2 the bands of exact distance 0.1-0.7 are biased by +1.2 % at
-       worst with Neumann alone, by -0.7 % with the average).  The public SPLOCS reference uses
-       Neumann only; on a closed mesh (pcow) the two are the same;
+       larger t, while the average cancels most of it (figures in benchmarks/README.md, "Heat
+       geodesics").  The public SPLOCS reference uses Neumann only; on a closed mesh (pcow) the two are the same;
     2. ``X = -grad u / |grad u|`` per triangle (``igl.grad``; stable norm as in libigl);
     3. Poisson ``L phi = G^T A X`` (the integrated divergence of X), solved with one vertex per
        connected component pinned (``L`` is singular only by constants), then shifted so that the

@@ -153,9 +153,8 @@ def _krylov_top(H: QArray, k: int):
     if scale == 0.0:
         return None
     X = _orthonormal_block(X, None)
-    # spectra that decay as shapes' do converge in a few cycles (four on horse-gallop tiled to
-    # 800 and 1600 frames); one that does not is left to LAPACK after KRYLOV_MAX_CYCLES, about a
-    # third of what LAPACK then takes
+    # spectra that decay as shapes' do converge in a few cycles (benchmarks/README.md counts them);
+    # one that does not is left to LAPACK after KRYLOV_MAX_CYCLES
     for _ in range(KRYLOV_MAX_CYCLES):
         basis, products = [X], []
         for level in range(depth):

@@ -106,7 +106,7 @@ class Services:
 
     async def drawing(self, fn, *args):
         """Run ``fn(*args)`` in a thread, one at a time: drawing a job's figures
-        (:func:`service.figures.draw_figures`) takes a core for a second or more, so it neither
+        (:func:`service.figures.draw_figures`) keeps a core busy, so it neither
         waits behind nor holds up the uploads and decodes of :meth:`heavy`, and requests waiting
         for the same figure find it drawn instead of drawing it again."""
         if self._drawing is None:
