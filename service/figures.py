@@ -4,8 +4,8 @@ A job writes its numbers and files (``result.json``, ``model.npz``, ``weights.np
 files) and reports succeeded; its figures (``result.json``'s ``figures``,
 :func:`qcore.plots.figure_names`) are views of those artifacts.  They are drawn here on the first
 download or listing that needs them, from the stored artifacts alone, and added to the job's
-artifact folder (:meth:`service.store.BaseStore.add_artifact`), so that no job waits one to three
-seconds of matplotlib for pictures nobody may look at.  Drawing is deterministic (PNGs carry no
+artifact folder (:meth:`service.store.BaseStore.add_artifact`), so that no job waits for
+matplotlib to draw pictures nobody may look at.  Drawing is deterministic (PNGs carry no
 timestamp), so two processes drawing the same figure at once store the same bytes.
 """
 
@@ -41,8 +41,8 @@ def artifact_names(store: BaseStore, job: Job) -> list[str]:
 
 def missing_figures(store: BaseStore, job: Job, names=None) -> list[str]:
     """Those of ``names`` (default: all of the job's figures) that are not stored yet."""
-    stored = set(store.artifact_names(job.artifacts_path))
-    return [n for n in (job_figures(job) if names is None else names) if n in job_figures(job) and n not in stored]
+    stored, figures = set(store.artifact_names(job.artifacts_path)), job_figures(job)
+    return [n for n in (figures if names is None else names) if n in figures and n not in stored]
 
 
 def draw_figures(db: Database, store: BaseStore, job: Job, names: list[str]) -> None:

@@ -196,8 +196,9 @@ class BaseStore:
     def add_artifact(self, relative: str, name: str, data: bytes) -> None:
         """Add a file derived from an attempt's own artifacts (a figure drawn on request) to the
         published attempt ``relative``.  Equal inputs give equal bytes, so two processes adding
-        the same file race harmlessly; an attempt deleted meanwhile gets nothing back (the local
-        store raises FileNotFoundError, an object store's leftover is swept as unpublished)."""
+        the same file race harmlessly.  The local store never recreates an attempt's folder that
+        is gone (FileNotFoundError); a file that lands as a deletion runs is the caller's to remove
+        (:func:`service.figures.draw_figures` looks at the job's record after each)."""
         raise NotImplementedError
 
     def artifact_names(self, relative: str) -> list[str]:
@@ -311,7 +312,7 @@ class Store(BaseStore):
         _remove(self.root / "jobs" / job_id)
 
     def add_artifact(self, relative: str, name: str, data: bytes) -> None:
-        write_bytes_atomic(self.root / relative / name, data, parents=False)  # never recreates a deleted attempt
+        write_bytes_atomic(self.root / relative / name, data, parents=False)  # a folder that is gone stays gone
 
     def artifact_names(self, relative: str) -> list[str]:
         """Names of the files of an artifact folder (``relative`` comes from a job record)."""
