@@ -11,6 +11,7 @@ import math
 import numpy as np
 
 from . import glb as G
+from .projection import shift_frames
 
 __all__ = ["frame_errors", "input_errors", "vector_stats", "quantize_frames", "Residual"]
 
@@ -39,7 +40,8 @@ def frame_errors(exact, predicted, masses) -> tuple[float, float]:
 def _errors(d, masses) -> tuple[float, float, float]:
     """:func:`frame_errors` of the differences ``d`` (frames, n, 3), and their (mass-weighted) sum
     of squares ``Σ_t Σ_v m_v |d_tv|²``."""
-    d2 = np.einsum("fvc,fvc->fv", d, d)
+    d2 = np.square(d).reshape(-1, 3) @ np.ones(3)  # |d_tv|²: one BLAS product, not an inner loop of 3
+    d2 = d2.reshape(d.shape[:2])
     raw = d2.sum() if masses is None else float((d2 @ masses).sum())
     total = raw if masses is None else raw / float(np.mean(masses))
     return float(np.sqrt(total / d2.size)), float(np.sqrt(d2.max())), float(raw)
@@ -138,7 +140,10 @@ def quantize_frames(base, vectors, anim, exact, translations, masses, budget, re
         predicted = reconstruct(w_dec.astype(float), q if fold_steps else q * ratio[:, None, None])
         predicted += base_q[None]  # in place: the frames are the largest arrays here
         predicted *= s
-        predicted += offset[None, None] if translations is None else (offset[None] + translations)[:, None, :]
+        if translations is None:
+            predicted += offset[None, None]
+        else:
+            shift_frames(predicted, offset[None] + translations)
         d = np.subtract(exact, predicted, out=predicted)  # the frames are not needed again, their errors are
         err, worst, d_squares = _errors(d, masses)
         if budget is None or err <= budget or err == 0:

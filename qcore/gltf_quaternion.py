@@ -53,6 +53,7 @@ from .gltf_write import (GlbInfo, NestedWork, _extras, _prefix, _version, base_a
                          write_indices)
 from .gltf_mesh import merge_extras
 from .rigid import node_motion, unmove
+from .projection import shift_frames
 from .shape_space import ShapeSpace
 
 __all__ = ["EXTENSION", "encode_quaternion_glb", "write_quaternion_glb", "read_quaternion_basis",
@@ -182,7 +183,7 @@ def _float_numbers(base, u, anim, exact, translations, masses, reference) -> dic
     base32, u32, w32 = G.to_float32(base), G.to_float32(u), G.to_float32(anim)
     predicted = base32[None].astype(float) + im_products(u32.astype(float), w32.astype(float))
     if translations is not None:
-        predicted = predicted + translations.astype(float)[:, None, :]
+        shift_frames(predicted, translations)
     err, max_error = frame_errors(exact, predicted, masses)
     return {"offset": np.zeros(3), "step": 1.0, "base_q": base32, "q": u32, "steps": np.ones(len(u)),
             "anim_local": w32, "weight_bits": 23, "bits": None, "integer": False, "e_rms": err, "within_budget": False,

@@ -68,6 +68,7 @@ from .gltf_quantize import (  # noqa: F401  (re-exported for gltf_quaternion and
     Residual, _bits, _prefix, frame_errors, input_errors, quantize_frames, vector_stats,
 )
 from .rigid import node_motion, unmove
+from .projection import shift_frames
 from .shape_space import ShapeSpace
 
 __all__ = ["write_basis_glb", "encode_basis_glb", "basis_targets",
@@ -296,7 +297,7 @@ def encode_basis_glb(space: ShapeSpace, weights, centroids=None, *, compact=None
             predicted = (anim32.astype(float) @ T32.reshape(M, -1).astype(float)).reshape(f, n, 3)
             predicted += base32[None]
             if trans32 is not None:
-                predicted += trans32.astype(float)[:, None, :]
+                shift_frames(predicted, trans32)
             file_erms, max_error = frame_errors(exact, predicted, space.masses)
             input_erms = None if reference is None else input_errors(reference, predicted, space.masses)
         base_store, targets_store = base32, T32

@@ -19,7 +19,7 @@ import numpy as np
 from .quaternion import QArray
 
 __all__ = ["real_weights", "quaternion_weights", "pure_quaternions", "real_frames", "quaternion_frames",
-           "sparse_weights", "sparse_frames"]
+           "sparse_weights", "sparse_frames", "shift_frames"]
 
 
 def real_weights(Y: np.ndarray, components: np.ndarray, masses=None) -> np.ndarray:
@@ -51,9 +51,24 @@ def real_frames(weights: np.ndarray, components: np.ndarray) -> np.ndarray:
 
 
 def quaternion_frames(weights: np.ndarray, basis: QArray) -> np.ndarray:
-    """The vector part of ``U W`` (4.18, 4.3): (frames, n, 3) from weights (frames, K, 4)."""
-    Y = basis @ QArray.from_array(weights).T  # (n, frames)
-    return np.stack([Y.x.T, Y.y.T, Y.z.T], axis=-1)
+    """The vector part of ``U W`` (4.18, 4.3): (frames, n, 3) from weights (frames, K, 4), in C order.
+
+    Computed frame-major as ``conj(U W)^T = conj(W)^T conj(U)^T`` (conjugation reverses a
+    product), whose vector part is minus that of ``U W``: the (frames, n) parts then stack
+    into C order, which every later pass over the frames reads fastest."""
+    Y = QArray.from_array(weights).conj() @ basis.conj().T  # (frames, n)
+    out = np.stack([Y.x, Y.y, Y.z], axis=-1)
+    return np.negative(out, out=out)
+
+
+def shift_frames(frames: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """``frames += t[:, None, :]`` in place: a vector ``t_i`` (frames, 3) added to every vertex of
+    frame i (frames, n, 3).  One coordinate at a time: numpy runs the broadcast over the last
+    axis with an inner loop of length 3, several times slower than three strided passes."""
+    t = np.asarray(t, dtype=frames.dtype)
+    for axis in range(frames.shape[-1]):
+        frames[..., axis] += t[:, axis, None]
+    return frames
 
 
 def sparse_weights(algebra, U, Y, projector=None):

@@ -413,7 +413,7 @@ class ShapeSpace:
         if self.mean is not None:  # in place: the frames are the largest array here (same numbers)
             frames += self.mean
         if c is not None:
-            frames += c[:, None, :]
+            projection.shift_frames(frames, c)
         return frames
 
     # ------------------------------------------------------------------ sizes and compression

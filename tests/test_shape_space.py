@@ -208,3 +208,23 @@ def test_load_refuses_bad_files(tmp_path):
     with zipfile.ZipFile(write("h.npz")) as z:
         assert "components.npy" in z.namelist()
     assert ShapeSpace.load(write("h.npz")).method == "qpca"
+
+
+def test_frames_are_c_ordered_and_equal_the_quaternion_product():
+    """quaternion_frames is Im(Σ_k u_k w_k) (4.18, right multiplication) of each frame, in C order
+    (the files' measurements pass over it); shift_frames adds each frame's own vector."""
+    from qcore import projection
+    from qcore.quaternion import QArray
+
+    rng = np.random.default_rng(3)
+    f, n, K = 5, 7, 3
+    U, W = rng.standard_normal((n, K, 4)), rng.standard_normal((f, K, 4))
+    frames = projection.quaternion_frames(W, QArray.from_array(U))
+    assert frames.shape == (f, n, 3) and frames.flags.c_contiguous
+    u, w = QArray.from_array(U), QArray.from_array(W)
+    for t in range(f):
+        for v in range(n):
+            total = sum(((u[v, k:k + 1] * w[t, k:k + 1]).to_array()[0] for k in range(K)), np.zeros(4))
+            assert np.allclose(frames[t, v], total[1:], atol=1e-12)
+    c = rng.standard_normal((f, 3))
+    assert np.array_equal(projection.shift_frames(frames.copy(), c), frames + c[:, None, :])
