@@ -186,21 +186,49 @@ def error_curves(estimator, vertices, faces=None, folds=None, seed=0, masses="mo
 # the Gram-matrix path
 
 
-def _centred(C4, rows, cols, train, subtract_mean):
-    """The block (rows, cols) of the Gram matrix ``C4`` (d, f, d, f) of frames centred by the mean
-    of the ``train`` frames: ``<y_a - μ, y_b - μ> = G_ab - mean_t G_at - mean_t G_tb + mean_ts G_ts``."""
-    block = C4[:, rows][:, :, :, cols]
-    if not subtract_mean:
-        return block
-    row_means = C4[:, rows][:, :, :, train].mean(axis=3)  # (d, a, e)
-    col_means = C4[:, train][:, :, :, cols].mean(axis=1)  # (d, e, b)
-    both = C4[:, train][:, :, :, train].mean(axis=(1, 3))  # (d, e)
-    return block - row_means[..., None] - col_means[:, None] + both[:, None, :, None]
+def _coordinate_rows(d: int, f: int, frames) -> np.ndarray:
+    """The rows of a (d f x d f) coordinate Gram matrix that belong to ``frames``, coordinate-major."""
+    return (np.arange(d)[:, None] * f + np.asarray(frames)[None]).ravel()
 
 
-def _flat(block):
-    d, a, e, b = block.shape
-    return block.reshape(d * a, e * b)
+class _FoldGram:
+    """The Gram matrix ``gram`` (d f x d f, coordinate-major) of frames centred by the mean of
+    one fold's ``train`` frames (when ``subtract_mean``): block (a, b) is
+    ``<y_a - μ, y_b - μ> = G_ab - mean_t G_at - mean_t G_tb + mean_ts G_ts``, each block taken from
+    ``gram`` in one copy, its mean terms from the d columns ``G P`` (P averages the training
+    frames of each coordinate) and the symmetry of G."""
+
+    def __init__(self, gram: np.ndarray, f: int, train, subtract_mean: bool):
+        self.gram, self.f, self.d = gram, f, gram.shape[0] // f
+        self.means = None
+        if subtract_mean:
+            P = np.zeros((self.d * f, self.d))
+            for e in range(self.d):
+                P[e * f + np.asarray(train), e] = 1.0 / len(train)
+            self.means = gram @ P  # (d f, d): mean over the training frames t of G[., (e, t)]
+            self.both = P.T @ self.means  # (d, d): mean over t, s of G[(c, t), (e, s)]
+
+    def block(self, rows, cols) -> np.ndarray:
+        """The centred block (d a x d b) of frames ``rows`` against frames ``cols``."""
+        d = self.d
+        ri, ci = _coordinate_rows(d, self.f, rows), _coordinate_rows(d, self.f, cols)
+        out = self.gram[np.ix_(ri, ci)]
+        if self.means is not None:
+            re, ce = np.repeat(np.arange(d), len(rows)), np.repeat(np.arange(d), len(cols))
+            out -= self.means[ri][:, ce]  # mean_t G[(c, a), (e, t)]
+            out -= self.means[ci][:, re].T  # mean_t G[(c, t), (e, b)] = mean_t G[(e, b), (c, t)]
+            out += self.both[re][:, ce]
+        return out
+
+    def trace(self, frames) -> float:
+        """``Σ_h ||y_h - μ||²_M`` over ``frames``: the trace of their centred block, without the block."""
+        d = self.d
+        ri = _coordinate_rows(d, self.f, frames)
+        total = float(self.gram[ri, ri].sum())
+        if self.means is not None:
+            re = np.repeat(np.arange(d), len(frames))
+            total += float(-2.0 * self.means[ri, re].sum() + len(frames) * np.trace(self.both))
+        return total
 
 
 def _quaternion_product_matrix(C: QArray) -> np.ndarray:
@@ -228,17 +256,19 @@ def _real_part_norms(Ctt, C: QArray, W: QArray) -> np.ndarray:
     return np.diagonal(P.cumsum(axis=0).cumsum(axis=1)).copy()
 
 
-def _fold_sums(estimator, C4, n_vertices, train, test, subtract_mean):
+def _fold_sums(estimator, gram, f, n_vertices, train, test, subtract_mean):
     """Squared-error sums (M-norm) of one fold's training frames and (``test`` not None) held-out
-    frames for K = 1..k, from the Gram matrix ``C4`` (d, f, d, f) alone; k is what a fit of the
+    frames for K = 1..k, from the Gram matrix ``gram`` (d f x d f) of the ``f`` frames alone; k is what a fit of the
     training frames keeps (:meth:`qcore.pca_base._ShapePCA._kept`)."""
     from . import preprocessing as pre
     from .pca import QPCA, quaternion_gram_block
 
     quaternion = isinstance(estimator, QPCA)
     m = len(train)
-    Ctt = _centred(C4, train, train, train, subtract_mean)
-    G = quaternion_gram_block(Ctt) if quaternion else _flat(Ctt)
+    centred = _FoldGram(gram, f, train, subtract_mean)
+    Ctt = centred.block(train, train)  # (d m, d m)
+    d = centred.d
+    G = quaternion_gram_block(Ctt.reshape(d, m, d, m)) if quaternion else Ctt
     total = estimator._trace(G)
     mode, value = pre.check_n_components(estimator.n_components, estimator._max_rank(m, n_vertices))
     lam, V = estimator._eig(G, estimator._max_rank(m, n_vertices) if mode == "energy" else value)
@@ -248,17 +278,16 @@ def _fold_sums(estimator, C4, n_vertices, train, test, subtract_mean):
     C = V / np.sqrt(lam)  # u_k = Y_T c_k (4.9, 4.15)
     train_sum = total - np.cumsum(lam)  # Σ_t ||y_t||² - Σ_k λ_k: the weights of u_k have squared norm λ_k
     if quaternion:
-        train_sum = train_sum - _real_part_norms(_flat(Ctt), C, C.H @ G)
+        train_sum = train_sum - _real_part_norms(Ctt, C, C.H @ G)
     if test is None:
         return np.clip(train_sum, 0.0, None), None
-    Chh = _centred(C4, test, test, train, subtract_mean)
-    norms = float(np.einsum("dhdh->", Chh))  # Σ_h ||y_h - μ||²_M
-    Cth = _centred(C4, train, test, train, subtract_mean)
+    norms = centred.trace(test)  # Σ_h ||y_h - μ||²_M
+    Cth = centred.block(train, test)
     if quaternion:
-        W = C.H @ quaternion_gram_block(Cth)  # w_k = c_k* Y_T* M y_h (4.17), (k, h)
-        test_sum = norms - np.cumsum(W.norm2().sum(axis=1)) - _real_part_norms(_flat(Ctt), C, W)
+        W = C.H @ quaternion_gram_block(Cth.reshape(d, m, d, len(test)))  # w_k = c_k* Y_T* M y_h (4.17), (k, h)
+        test_sum = norms - np.cumsum(W.norm2().sum(axis=1)) - _real_part_norms(Ctt, C, W)
     else:
-        W = C.T @ _flat(Cth)
+        W = C.T @ Cth
         test_sum = norms - np.cumsum(np.sum(W * W, axis=1))
     return np.clip(train_sum, 0.0, None), np.clip(test_sum, 0.0, None)
 
@@ -279,15 +308,13 @@ def gram_error_curves(estimator, vertices, faces=None, folds=None, seed=0, model
         gram, masses = model.gram_, model.masses_
     else:
         gram, masses = estimator.centred_gram(v, faces)
-    d = gram.shape[0] // f
-    C4 = gram.reshape(d, f, d, f)
     scale = float(f and (n if masses is None else np.sum(masses)))
     if folds is None:
-        train, _ = _fold_sums(estimator, C4, n, np.arange(f), None, estimator.subtract_mean)
+        train, _ = _fold_sums(estimator, gram, f, n, np.arange(f), None, estimator.subtract_mean)
         return _result(np.sqrt(train / (f * scale)), None, None, f, seed, estimator.floats_per_vertex, n)
     trains, tests = [], []
     for tr, te in kfold_splits(f, folds, seed):
-        a, b = _fold_sums(estimator, C4, n, tr, te, estimator.subtract_mean)
+        a, b = _fold_sums(estimator, gram, f, n, tr, te, estimator.subtract_mean)
         trains.append(np.sqrt(a / (len(tr) * scale)))
         tests.append(np.sqrt(b / (len(te) * scale)))
     k = max(len(c) for c in trains)
