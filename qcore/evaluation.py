@@ -239,24 +239,31 @@ def _quaternion_product_matrix(C: QArray) -> np.ndarray:
                      np.stack([c3, -c2, c1, c0], -1)])
 
 
-def _real_part_norms(Ctt, C: QArray, W: QArray) -> np.ndarray:
+def _real_part_form(Ctt, C: QArray) -> np.ndarray:
+    """The quadratic form ``N`` (k, 4, k, 4) of :func:`_real_part_norms`: ``N = Aᵀ C_TT A``, ``A``
+    (3m x 4k) from ``c`` (:func:`_quaternion_product_matrix`); one per fold, for its training and
+    held-out frames alike."""
+    m, k = C.shape
+    A = _quaternion_product_matrix(C).reshape(3 * m, 4 * k)
+    return (A.T @ (Ctt @ A)).reshape(k, 4, k, 4)
+
+
+def _real_part_norms(N: np.ndarray, W: QArray) -> np.ndarray:
     """``|Re(Σ_{k<=K} u_k w_k)|²_M`` (summed over the frames of ``W``) for K = 1..k: the part of a
     quaternion reconstruction's error that dropping the real part removes (section 4.3).
 
     With ``u_k = Y_T c_k`` the real part at vertex v is ``-Σ_{t,d} y_tvd vec(β_t)_d``,
-    ``β = Σ_k c_k w_k``, so its squared M-norm is ``bᵀ C_TT b`` with ``b = A ω``: ``A`` (3m x 4k)
-    from ``c`` (:func:`_quaternion_product_matrix`), ``ω`` the 4k parts of the weights.
+    ``β = Σ_k c_k w_k``, so its squared M-norm is ``bᵀ C_TT b`` with ``b = A ω``: the form
+    ``N = Aᵀ C_TT A`` of :func:`_real_part_form`, ``ω`` the 4k parts of the weights.
     """
-    m, k = C.shape
-    A = _quaternion_product_matrix(C).reshape(3 * m, 4 * k)
-    N = (A.T @ (Ctt @ A)).reshape(k, 4, k, 4)
+    k = N.shape[0]
     omega = W.T.to_array().reshape(-1, 4 * k)  # (frames, 4k)
     # Σ_h ωᵀ N ω over the frames h = Σ_{jqlr} N_jqlr (Σ_h ω_hjq ω_hlr): one (4k x 4k) product of the weights
     P = (N * (omega.T @ omega).reshape(k, 4, k, 4)).sum(axis=(1, 3))
     return np.diagonal(P.cumsum(axis=0).cumsum(axis=1)).copy()
 
 
-def _fold_sums(estimator, gram, f, n_vertices, train, test, subtract_mean):
+def _fold_sums(estimator, gram, f, n_vertices, train, test, subtract_mean, start=None):
     """Squared-error sums (M-norm) of one fold's training frames and (``test`` not None) held-out
     frames for K = 1..k, from the Gram matrix ``gram`` (d f x d f) of the ``f`` frames alone; k is what a fit of the
     training frames keeps (:meth:`qcore.pca_base._ShapePCA._kept`)."""
@@ -271,25 +278,38 @@ def _fold_sums(estimator, gram, f, n_vertices, train, test, subtract_mean):
     G = quaternion_gram_block(Ctt.reshape(d, m, d, m)) if quaternion else Ctt
     total = estimator._trace(G)
     mode, value = pre.check_n_components(estimator.n_components, estimator._max_rank(m, n_vertices))
-    lam, V = estimator._eig(G, estimator._max_rank(m, n_vertices) if mode == "energy" else value)
+    lam, V = estimator._eig(G, estimator._max_rank(m, n_vertices) if mode == "energy" else value, start)
     lam, k, rank = estimator._kept(lam, total, mode, value, m)
     k = min(k, rank)
     lam, V = lam[:k], V[:, :k]
     C = V / np.sqrt(lam)  # u_k = Y_T c_k (4.9, 4.15)
     train_sum = total - np.cumsum(lam)  # Σ_t ||y_t||² - Σ_k λ_k: the weights of u_k have squared norm λ_k
     if quaternion:
-        train_sum = train_sum - _real_part_norms(Ctt, C, C.H @ G)
+        N = _real_part_form(Ctt, C)
+        train_sum = train_sum - _real_part_norms(N, C.H @ G)
     if test is None:
         return np.clip(train_sum, 0.0, None), None
     norms = centred.trace(test)  # Σ_h ||y_h - μ||²_M
     Cth = centred.block(train, test)
     if quaternion:
         W = C.H @ quaternion_gram_block(Cth.reshape(d, m, d, len(test)))  # w_k = c_k* Y_T* M y_h (4.17), (k, h)
-        test_sum = norms - np.cumsum(W.norm2().sum(axis=1)) - _real_part_norms(Ctt, C, W)
+        test_sum = norms - np.cumsum(W.norm2().sum(axis=1)) - _real_part_norms(N, W)
     else:
         W = C.T @ Cth
         test_sum = norms - np.cumsum(np.sum(W * W, axis=1))
     return np.clip(train_sum, 0.0, None), np.clip(test_sum, 0.0, None)
+
+
+def _fold_start(model):
+    """Vectors to start each fold's eigensolver from: the fit's own eigenvectors of the Gram matrix
+    of all frames, as frame vectors (``W = C* G = Λ^½ V*`` of 4.17: the model's weights, up to
+    scale and phase); a fold's Gram matrix is a block of that matrix, so their rows of the fold's
+    training frames are near its top eigenvectors.  Only QPCA's Krylov solver uses them."""
+    from .pca import QPCA
+
+    if not isinstance(model, QPCA) or getattr(model, "weights_", None) is None:
+        return None
+    return QArray.from_array(model.weights_).conj()
 
 
 def gram_error_curves(estimator, vertices, faces=None, folds=None, seed=0, model=None) -> dict:
@@ -313,8 +333,9 @@ def gram_error_curves(estimator, vertices, faces=None, folds=None, seed=0, model
         train, _ = _fold_sums(estimator, gram, f, n, np.arange(f), None, estimator.subtract_mean)
         return _result(np.sqrt(train / (f * scale)), None, None, f, seed, estimator.floats_per_vertex, n)
     trains, tests = [], []
+    start = _fold_start(model)
     for tr, te in kfold_splits(f, folds, seed):
-        a, b = _fold_sums(estimator, gram, f, n, tr, te, estimator.subtract_mean)
+        a, b = _fold_sums(estimator, gram, f, n, tr, te, estimator.subtract_mean, None if start is None else start[tr])
         trains.append(np.sqrt(a / (len(tr) * scale)))
         tests.append(np.sqrt(b / (len(te) * scale)))
     k = max(len(c) for c in trains)

@@ -113,7 +113,7 @@ class PCA(_ShapePCA):
         return float(np.trace(G))
 
     @staticmethod
-    def _eig(G, k):
+    def _eig(G, k, start=None):  # LAPACK's subset solver: no use for a start
         N = G.shape[0]
         lam, V = scipy.linalg.eigh(G, subset_by_index=[N - k, N - 1], check_finite=False)
         return lam[::-1], V[:, ::-1]
@@ -313,8 +313,8 @@ class QPCA(_ShapePCA):
         return float(np.trace(G.z1).real)
 
     @staticmethod
-    def _eig(G, k):
-        return qeigh(G, k, check=False)
+    def _eig(G, k, start=None):
+        return qeigh(G, k, check=False, start=start)
 
     @staticmethod
     def _eigvals(G):

@@ -104,19 +104,49 @@ def _qcat(blocks) -> QArray:
     return QArray(np.concatenate([b.z1 for b in blocks], axis=1), np.concatenate([b.z2 for b in blocks], axis=1))
 
 
+#: Cholesky QR orthonormalizes a block only when no column's part orthogonal to the columns
+#: before it is below this fraction of its norm (squaring a larger condition number in Y* Y
+#: would lose directions); closer to dependent, the block goes column by column
+CHOLESKY_QR_MIN_FRACTION = 1e-4
+
+
+def _cholesky_qr2(Y: QArray) -> QArray | None:
+    """``Y R^-1`` with ``Y* Y = R* R``, twice (CholeskyQR2: orthonormal to rounding when ``Y`` is
+    well conditioned): a handful of products instead of a Gram–Schmidt step per column.  None
+    when ``Y`` is too close to dependent (:data:`CHOLESKY_QR_MIN_FRACTION`) or the Cholesky
+    factorization fails."""
+    from .qfactor import qcholesky, qsolve_triangular
+
+    norms = np.sqrt(Y.norm2().sum(axis=0))
+    for attempt in range(2):
+        try:
+            R = qcholesky(Y.H @ Y, check_hermitian=False)
+        except np.linalg.LinAlgError:
+            return None
+        if attempt == 0 and (np.real(np.diagonal(R.z1)) <= CHOLESKY_QR_MIN_FRACTION * norms).any():
+            return None
+        Y = qsolve_triangular(R, Y.H, trans="C").H
+    return Y
+
+
 def _orthonormal_block(Y: QArray, Q: QArray | None, rtol: float = 1e-12) -> QArray:
     """An orthonormal quaternion basis of the part of span(Y) orthogonal to span(Q) (Q orthonormal).
 
     Classical Gram–Schmidt applied twice ("twice is enough": orthogonal to rounding without
-    forming Y* Y, which would square the condition number), first against Q as one block, then
-    column by column within Y.  A column whose remaining norm is at most ``rtol`` times its own
-    norm before is rounding, not a new direction, and is dropped, so a Krylov space that stops
-    growing ends.
+    forming Y* Y, which would square the condition number) against Q as one block.  A column
+    whose remaining norm is at most ``rtol`` times its own norm before is rounding, not a new
+    direction, and is dropped, so a Krylov space that stops growing ends.  Within the block:
+    Cholesky QR twice when the block is well conditioned (:func:`_cholesky_qr2`), else
+    Gram–Schmidt column by column.
     """
     before = np.sqrt(Y.norm2().sum(axis=0))
     if Q is not None:
         for _ in range(2):
             Y = Y - Q @ (Q.H @ Y)
+    if Y.shape[1] > 1 and (np.sqrt(Y.norm2().sum(axis=0)) > rtol * before).all():
+        fast = _cholesky_qr2(Y)
+        if fast is not None:
+            return fast
     chosen: list[QArray] = []
     for c in range(Y.shape[1]):
         v = Y[:, c : c + 1]
@@ -129,7 +159,7 @@ def _orthonormal_block(Y: QArray, Q: QArray | None, rtol: float = 1e-12) -> QArr
     return _qcat(chosen) if chosen else Y[:, :0]
 
 
-def _krylov_top(H: QArray, k: int):
+def _krylov_top(H: QArray, k: int, start: QArray | None = None):
     """The ``k`` largest eigenpairs of the quaternion Hermitian ``H`` (f x f) by a block Krylov
     method with thick restarts, in quaternion arithmetic on ``H`` itself.
 
@@ -141,7 +171,9 @@ def _krylov_top(H: QArray, k: int):
     vectors, until every one of the top ``k`` residuals ``|H v - v θ|`` is at most
     :data:`KRYLOV_TOL` θ_1.  A product ``H X`` costs 16 f² p real multiply–adds against the
     16/3 (2f)³ of tridiagonalizing the adjoint.  Returns None when it has not converged within
-    a few cycles (at most :data:`KRYLOV_MAX_CYCLES`); the caller then runs LAPACK.
+    a few cycles (at most :data:`KRYLOV_MAX_CYCLES`); the caller then runs LAPACK.  ``start``
+    (f x s, s <= p): columns near the wanted eigenvectors, the first ``s`` of the start block
+    (the rest random), so that fewer cycles converge.
     """
     f = H.shape[0]
     p = min(f, k + max(4, k // 2))
@@ -149,6 +181,9 @@ def _krylov_top(H: QArray, k: int):
     rng = np.random.default_rng(0)
     X = QArray(rng.standard_normal((f, p)) + 1j * rng.standard_normal((f, p)),
                rng.standard_normal((f, p)) + 1j * rng.standard_normal((f, p)))
+    if start is not None:
+        s = min(start.shape[1], p)
+        X[:, :s] = start[:, :s]
     scale = float(np.abs(np.real(np.diagonal(H.z1))).max(initial=0.0))  # >= |entries| of a PSD H, <= its norm
     if scale == 0.0:
         return None
@@ -180,7 +215,7 @@ def _krylov_top(H: QArray, k: int):
     return None
 
 
-def qeigh(H: QArray, k: int | None = None, *, check: bool = True):
+def qeigh(H: QArray, k: int | None = None, *, check: bool = True, start: QArray | None = None):
     """Eigendecomposition ``H = U diag(w) U*`` of a quaternion Hermitian matrix (4.3).
 
     Parameters
@@ -191,6 +226,10 @@ def qeigh(H: QArray, k: int | None = None, *, check: bool = True):
         Return only the ``k`` largest eigenpairs (LAPACK computes only those).
     check : bool
         Verify that ``H`` is Hermitian.
+    start : QArray, shape (f, s), optional
+        Vectors near the top eigenvectors (e.g. of a matrix that ``H`` is a perturbation of):
+        where the Krylov solver runs, it starts from them.  The result does not depend on them
+        beyond rounding.
 
     Returns
     -------
@@ -209,7 +248,7 @@ def qeigh(H: QArray, k: int | None = None, *, check: bool = True):
     if not 0 < k <= f:
         raise ValueError(f"k must be in 1..{f}, got {k}")
     if k < f and f >= KRYLOV_MIN_SIZE and 8 * k <= f:
-        top = _krylov_top(H, k)
+        top = _krylov_top(H, k, start)
         if top is not None:
             return top[0], _orthonormalized(top[1])
     A = complex_adjoint(H)
