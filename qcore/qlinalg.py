@@ -179,15 +179,21 @@ def _krylov_top(H: QArray, k: int, start: QArray | None = None):
     p = min(f, k + max(4, k // 2))
     depth = max(2, min(3, f // (4 * p)))
     rng = np.random.default_rng(0)
-    X = QArray(rng.standard_normal((f, p)) + 1j * rng.standard_normal((f, p)),
-               rng.standard_normal((f, p)) + 1j * rng.standard_normal((f, p)))
-    if start is not None:
-        s = min(start.shape[1], p)
-        X[:, :s] = start[:, :s]
+
+    def random_block(columns):
+        return QArray(rng.standard_normal((f, columns)) + 1j * rng.standard_normal((f, columns)),
+                      rng.standard_normal((f, columns)) + 1j * rng.standard_normal((f, columns)))
+
     scale = float(np.abs(np.real(np.diagonal(H.z1))).max(initial=0.0))  # >= |entries| of a PSD H, <= its norm
     if scale == 0.0:
         return None
+    X = random_block(p)
+    if start is not None:
+        s = min(start.shape[1], p)
+        X[:, :s] = start[:, :s]
     X = _orthonormal_block(X, None)
+    if X.shape[1] < p:  # a start with dependent columns: random ones fill the block
+        X = _qcat([X, _orthonormal_block(random_block(p - X.shape[1]), X)])
     # spectra that decay as shapes' do converge in a few cycles (benchmarks/README.md counts them);
     # one that does not is left to LAPACK after KRYLOV_MAX_CYCLES
     for _ in range(KRYLOV_MAX_CYCLES):

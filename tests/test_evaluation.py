@@ -98,3 +98,24 @@ def test_a_covariance_fit_keeps_no_gram_matrix_and_says_so(frames):
     fast = gram_error_curves(PCA(n_components=2, solver="covariance"), v[:, :20], folds=3, model=model)
     ref = refit_error_curves(PCA(n_components=2, solver="covariance"), v[:, :20], folds=3)
     np.testing.assert_allclose(fast["test_erms"], ref["test_erms"], rtol=1e-9)
+
+
+@pytest.mark.parametrize("mean", [False, True])
+def test_folds_solved_by_krylov_from_the_fits_eigenvectors_equal_the_refit_curves(frames, monkeypatch, mean):
+    """Where QPCA's eigensolver is the Krylov one, each fold starts from the fit's eigenvectors on
+    its training frames; the curves stay those of the refit path (which starts from random)."""
+    from qcore import qlinalg
+
+    v, faces = frames
+    est = QPCA(n_components=2, mass="median", subtract_mean=mean)
+    reference = refit_error_curves(est, v, faces, folds=4, seed=2)
+    monkeypatch.setattr(qlinalg, "KRYLOV_MIN_SIZE", 8)
+    starts = []
+    real = qlinalg._krylov_top
+    monkeypatch.setattr(qlinalg, "_krylov_top", lambda H, k, start=None: starts.append(start) or real(H, k, start))
+    model = QPCA(**est.get_params()).fit(v, faces)
+    fast = gram_error_curves(est, v, faces, folds=4, seed=2, model=model)
+    assert len(starts) == 5 and starts[0] is None and all(s is not None and s.shape == (16 + (i > 1), 2)
+                                                          for i, s in enumerate(starts[1:]))
+    np.testing.assert_allclose(fast["train_erms"], reference["train_erms"], rtol=1e-9)
+    np.testing.assert_allclose(fast["test_erms"], reference["test_erms"], rtol=1e-9)

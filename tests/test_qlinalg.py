@@ -148,3 +148,54 @@ def test_rejects_non_hermitian_and_bad_k(rng):
         qeigh(H, k=5)
     with pytest.raises(ValueError, match="square"):
         qeigh(random_q(rng, (3, 4)))
+
+
+@pytest.mark.parametrize("start", ["near", "poor"])
+def test_krylov_start_vectors_change_only_the_work(rng, monkeypatch, start):
+    """A start near the top eigenvectors (a perturbation of them, as a fold's rows of the full fit's
+    eigenvectors are) or a poor one (repeated random columns) gives LAPACK's top k to 1e-10."""
+    from qcore import qlinalg
+
+    values = KRYLOV_CASES["decaying"]
+    H = hermitian_with_spectrum(rng, values)
+    k = 8
+    reference, U_ref = qeigh(H, k=k)
+    monkeypatch.setattr(qlinalg, "KRYLOV_MIN_SIZE", 128)
+    if start == "near":
+        X = U_ref + random_q(rng, U_ref.shape) * 1e-3
+    else:
+        col = random_q(rng, (H.shape[0], 1))
+        X = QArray(np.repeat(col.z1, 5, axis=1), np.repeat(col.z2, 5, axis=1))
+    assert qlinalg._krylov_top(H, k, X) is not None
+    w, U = qeigh(H, k=k, start=X)
+    np.testing.assert_allclose(w, reference, rtol=1e-10, atol=1e-10 * values[0])
+    assert (U @ U.H).allclose(U_ref @ U_ref.H, atol=1e-9)
+
+
+def test_orthonormal_block_by_cholesky_qr_or_column_by_column(rng, monkeypatch):
+    """A well-conditioned block is orthonormalized by Cholesky QR; a block with a column that is
+    (nearly) a combination of the others goes column by column and drops what is only rounding.
+    Either way the result is orthonormal, orthogonal to Q and spans the part of Y outside Q."""
+    from qcore import qlinalg
+
+    Q = qlinalg._orthonormal_block(random_q(rng, (60, 4)), None)
+    calls = []
+    real = qlinalg._cholesky_qr2
+    monkeypatch.setattr(qlinalg, "_cholesky_qr2", lambda Y: calls.append(1) or real(Y))
+
+    def projector(B):
+        return B @ B.H
+
+    Y = random_q(rng, (60, 6))
+    B = qlinalg._orthonormal_block(Y, Q)
+    assert len(calls) == 1 and B.shape == (60, 6) and orthonormality_error(B) < 1e-13
+    assert float(np.abs((Q.H @ B).to_array()).max()) < 1e-13
+    outside = Y - Q @ (Q.H @ Y)
+    assert (projector(B) @ outside).allclose(outside, atol=1e-12)
+
+    dependent = QArray(Y.z1.copy(), Y.z2.copy())
+    dependent[:, 5:6] = Y[:, :1] * 0.5 + Y[:, 1:2] * 2.0  # rank 5
+    assert real(dependent) is None  # too close to dependent for Cholesky QR
+    B = qlinalg._orthonormal_block(dependent, None)
+    assert B.shape == (60, 5) and orthonormality_error(B) < 1e-13
+    assert (projector(B) @ dependent).allclose(dependent, atol=1e-12)
