@@ -26,7 +26,7 @@ from scipy.linalg import blas
 from . import preprocessing as pre
 from . import projection
 from .qfactor import qcholesky, qsolve_triangular
-from .qlinalg import qeigh, qeigvalsh
+from .qlinalg import FULL_SOLVE_SIZE, qeigh, qeigvalsh
 from .pca_base import SOLVERS, _ShapePCA  # noqa: F401  (SOLVERS: re-exported)
 from .quaternion import QArray
 
@@ -113,8 +113,11 @@ class PCA(_ShapePCA):
         return float(np.trace(G))
 
     @staticmethod
-    def _eig(G, k, start=None):  # LAPACK's subset solver: no use for a start
+    def _eig(G, k, start=None):  # LAPACK: no use for a start
         N = G.shape[0]
+        if N <= FULL_SOLVE_SIZE:
+            lam, V = scipy.linalg.eigh(G, driver="evd", check_finite=False)
+            return lam[::-1][:k], V[:, ::-1][:, :k]
         lam, V = scipy.linalg.eigh(G, subset_by_index=[N - k, N - 1], check_finite=False)
         return lam[::-1], V[:, ::-1]
 

@@ -95,6 +95,9 @@ def _quaternion_eigenvectors(w: np.ndarray, X: np.ndarray, H_adj: np.ndarray):
 #: quaternion matrices at least this large, asked for at most 1/8 of their eigenpairs, get their top
 #: eigenpairs from the block Krylov solver (:func:`_krylov_top`) instead of LAPACK on the adjoint
 KRYLOV_MIN_SIZE = 512
+#: up to this many rows LAPACK's divide and conquer on the whole spectrum is faster than its
+#: subset solver for the top eigenpairs (benchmarks/README.md, "Small eigenproblems")
+FULL_SOLVE_SIZE = 160
 #: Ritz pairs are accepted when every residual ``|H v - v θ|`` is at most this times ``θ_1``
 KRYLOV_TOL = 1e-11
 KRYLOV_MAX_CYCLES = 12
@@ -259,16 +262,19 @@ def qeigh(H: QArray, k: int | None = None, *, check: bool = True, start: QArray 
             return top[0], _orthonormalized(top[1])
     A = complex_adjoint(H)
     N = 2 * f
-    want = N if 2 * k + 4 >= N else 2 * k + 4
+    want = N if 2 * k + 4 >= N or N <= FULL_SOLVE_SIZE else 2 * k + 4
     while True:
         if want >= N:
-            w, X = scipy.linalg.eigh(A, overwrite_a=False, check_finite=False)
+            w, X = scipy.linalg.eigh(A, overwrite_a=False, check_finite=False,
+                                     driver="evd" if N <= FULL_SOLVE_SIZE else None)
         else:
             w, X = scipy.linalg.eigh(A, subset_by_index=[N - want, N - 1], check_finite=False)
         w, X = w[::-1], X[:, ::-1]
-        if want >= N:
-            break
         bounds = _cluster_bounds(w, _cluster_tolerance(w, N))
+        if want >= N:  # the whole spectrum: only the clusters that reach into the top 2k are wanted
+            cut = int(bounds[np.searchsorted(bounds, 2 * k)])
+            w, X = w[:cut], X[:, :cut]
+            break
         # the last computed cluster may continue below the computed range: it must not reach into the top 2k
         if bounds[-2] >= 2 * k:
             break
