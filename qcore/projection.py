@@ -19,7 +19,7 @@ import numpy as np
 from .quaternion import QArray
 
 __all__ = ["real_weights", "quaternion_weights", "pure_quaternions", "real_frames", "quaternion_frames",
-           "sparse_weights", "sparse_frames", "shift_frames"]
+           "nested_frames", "sparse_weights", "sparse_frames", "shift_frames", "FRAME_BLOCK"]
 
 
 def real_weights(Y: np.ndarray, components: np.ndarray, masses=None) -> np.ndarray:
@@ -44,21 +44,66 @@ def quaternion_weights(Y: np.ndarray, basis: QArray, masses=None) -> QArray:
     return basis.H @ pure_quaternions(Y)
 
 
+#: reconstructions sum the components' products in blocks of this many components, in order,
+#: so that the frames of a model's first K components are a partial sum of its own and nested
+#: models (the rate-distortion table's K = 1..K_max) share them bit for bit (:func:`nested_frames`)
+FRAME_BLOCK = 16
+
+
+def _real_parts(weights: np.ndarray, components: np.ndarray):
+    """(product of a block of components, finish): ``W_b U_b`` as (frames, 3n), and the sum as frames."""
+    K, n = components.shape[:2]
+    flat = components.reshape(K, -1)
+    return (lambda s: weights[:, s] @ flat[s]), (lambda total: total.reshape(len(weights), n, 3))
+
+
+def _quaternion_parts(weights: np.ndarray, basis: QArray):
+    """The same for quaternion frames, computed frame-major as ``conj(U W)^T = conj(W)^T conj(U)^T``
+    (conjugation reverses a product), whose vector part is minus that of ``U W``: the (frames, n)
+    parts then stack into C order, which every later pass over the frames reads fastest."""
+    W, Ut = QArray.from_array(weights).conj(), basis.conj().T  # (frames, K), (K, n)
+
+    def finish(Y):
+        out = np.stack([Y.x, Y.y, Y.z], axis=-1)
+        return np.negative(out, out=out)
+
+    return (lambda s: W[:, s] @ Ut[s]), finish
+
+
+def _frames(parts, K: int) -> np.ndarray:
+    product, finish = parts
+    total = None
+    for lo in range(0, K, FRAME_BLOCK):
+        part = product(slice(lo, min(lo + FRAME_BLOCK, K)))
+        total = part if total is None else total + part
+    return finish(total)
+
+
 def real_frames(weights: np.ndarray, components: np.ndarray) -> np.ndarray:
     """``U W`` (4.18): (frames, n, 3) from weights (frames, K) and components (K, n, 3)."""
-    K, n = components.shape[:2]
-    return (weights @ components.reshape(K, -1)).reshape(len(weights), n, 3)
+    return _frames(_real_parts(weights, components), len(components))
 
 
 def quaternion_frames(weights: np.ndarray, basis: QArray) -> np.ndarray:
-    """The vector part of ``U W`` (4.18, 4.3): (frames, n, 3) from weights (frames, K, 4), in C order.
+    """The vector part of ``U W`` (4.18, 4.3): (frames, n, 3) from weights (frames, K, 4), in C order."""
+    return _frames(_quaternion_parts(weights, basis), basis.shape[1])
 
-    Computed frame-major as ``conj(U W)^T = conj(W)^T conj(U)^T`` (conjugation reverses a
-    product), whose vector part is minus that of ``U W``: the (frames, n) parts then stack
-    into C order, which every later pass over the frames reads fastest."""
-    Y = QArray.from_array(weights).conj() @ basis.conj().T  # (frames, n)
-    out = np.stack([Y.x, Y.y, Y.z], axis=-1)
-    return np.negative(out, out=out)
+
+def nested_frames(weights: np.ndarray, components, quaternion: bool):
+    """``(K, frames of the first K components)`` for K = 1..K_max, each bit for bit what
+    :func:`real_frames` / :func:`quaternion_frames` give for the first K (``components`` the
+    (K, n, 3) array or the (n, K) quaternion basis): each K adds the product of its own partial
+    block to the sum of the blocks before it, O(frames x n x block) a K instead of O(frames x n x K)."""
+    product, finish = (_quaternion_parts if quaternion else _real_parts)(weights, components)
+    K_max = components.shape[1] if quaternion else len(components)
+    before = None  # the sum of the whole blocks before K's (kept apart: what is yielded may be changed in place)
+    for K in range(1, K_max + 1):
+        lo = (K - 1) // FRAME_BLOCK * FRAME_BLOCK
+        if K - 1 == lo and lo > 0:  # K opens a block: add the last whole one, as the sum at K - 1 did
+            last = product(slice(lo - FRAME_BLOCK, lo))
+            before = last if before is None else before + last
+        part = product(slice(lo, K))
+        yield K, finish(part if before is None else before + part)
 
 
 def shift_frames(frames: np.ndarray, t: np.ndarray) -> np.ndarray:

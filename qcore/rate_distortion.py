@@ -24,7 +24,8 @@ numbers, as a reader would decode them) and meshopt-encoded for real.  What does
 is done once (:class:`qcore.gltf_write.NestedWork`): the morph targets of the largest model, whose
 first rows are every smaller model's, their amplitudes, mean squares and per-coordinate bounds
 (the accessors' min/max of the quantized integers follow by monotonic rounding), the input frames
-unmoved (align="rigid") and the triangles' vertex-cache order.  A test writes every K's files
+unmoved (align="rigid") and the triangles' vertex-cache order; and each K's exact frames are the
+partial sums of the largest model's (:meth:`ShapeSpace.nested_decodes`, bit for bit each K's own).  A test writes every K's files
 with the plain writers and compares bytes and read-back errors.
 """
 
@@ -51,15 +52,16 @@ def error_budget(model_erms: float) -> float:
 
 
 def encode_forms(space: ShapeSpace, weights, centroids, model_erms: float, vertices=None, extras=None,
-                 measure_plain: bool = True, motions=None, nested: NestedWork | None = None) -> dict:
+                 measure_plain: bool = True, motions=None, nested: NestedWork | None = None, exact=None) -> dict:
     """Every shippable file of ``space``: name -> (bytes, GlbInfo, seconds to encode); ``vertices``
     (the input frames) to measure the files against; ``measure_plain=False`` leaves the float32
     file's rounding error unmeasured (the table needs only its bytes); ``motions``: align="rigid",
     the frames' (rotations, translations), animated on the files' root node; ``nested``: the
-    :class:`NestedWork` of the model that ``space`` truncates (the same files, sooner)."""
+    :class:`NestedWork` of the model that ``space`` truncates (the same files, sooner); ``exact``:
+    ``space.decode(weights, centroids)`` when the caller has it."""
     budget = error_budget(model_erms)
-    shared = {"extras": extras, "reference": vertices, "exact": space.decode(weights, centroids), "motions": motions,
-              "nested": nested}
+    exact = space.decode(weights, centroids) if exact is None else exact
+    shared = {"extras": extras, "reference": vertices, "exact": exact, "motions": motions, "nested": nested}
     encoders = {"basis.glb": lambda: encode_basis_glb(space, weights, centroids, measure=measure_plain, **shared),
                 "basis.compact.glb": lambda: encode_basis_glb(space, weights, centroids, compact="meshopt",
                                                               error_budget=budget, **shared)}
@@ -98,16 +100,17 @@ def rate_distortion(space: ShapeSpace, vertices, weights, centroids, train_erms,
     v = np.asarray(vertices, dtype=float)
     K_max = space.n_components
     keep = K_max if keep is None else int(keep)
-    ks = [K_max] if space.sparse else range(1, K_max + 1)
     # every K's files are encoded for real (the quantization steps follow each K's own error);
     # what does not depend on K is done once: the targets, their statistics, the unmoved input
     nested = None if space.sparse else NestedWork(space, v, motions)
+    # each K's exact frames, bit for bit its own decode, from the partial sums of the largest model's
+    exacts = [(K_max, None)] if space.sparse else space.nested_decodes(weights, centroids)
     entries, kept = [], {}
-    for K in ks:
+    for K, exact in exacts:
         sub = space if K == K_max else space.truncated(K)
         w = weights[:, :K]
         files = encode_forms(sub, w, centroids, train_erms[K - 1], vertices=v, extras=extras, measure_plain=K == keep,
-                             motions=motions, nested=nested)
+                             motions=motions, nested=nested, exact=exact)
         entries.append(_entry(sub, w, train_erms[K - 1], None if test_erms is None else test_erms[K - 1], files))
         if K == keep:
             kept = files

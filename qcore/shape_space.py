@@ -401,6 +401,18 @@ class ShapeSpace:
         frames = self._decode(w, c)
         return frames if m is None else move(frames, *m)
 
+    def nested_decodes(self, weights, centroids=None):
+        """pca/qpca: ``(K, self.truncated(K).decode(weights[:, :K], centroids))`` for K = 1..K,
+        bit for bit, each K at the cost of its own block of components rather than all K of them
+        (:func:`qcore.projection.nested_frames`; the frames in the aligned pose, without motions)."""
+        if self.sparse:
+            raise ValueError(f"{self.method}'s components are not nested")
+        w = self.check_weights(weights)
+        c = self.check_centroids(centroids, len(w))
+        components = self._basis() if self.quaternion else self.components
+        for K, frames in projection.nested_frames(w, components, self.quaternion):
+            yield K, self._placed(frames, c)
+
     def _decode(self, w, c) -> np.ndarray:
         K = self.n_components
         if self.sparse:
@@ -410,6 +422,10 @@ class ShapeSpace:
             frames = projection.quaternion_frames(w, self._basis())
         else:
             frames = projection.real_frames(w, self.components)
+        return self._placed(frames, c)
+
+    def _placed(self, frames, c) -> np.ndarray:
+        """pca/qpca: the reconstructed centred ``frames`` plus the mean frame and the centroids ``c``, in place."""
         if self.mean is not None:  # in place: the frames are the largest array here (same numbers)
             frames += self.mean
         if c is not None:

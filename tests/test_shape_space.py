@@ -228,3 +228,24 @@ def test_frames_are_c_ordered_and_equal_the_quaternion_product():
             assert np.allclose(frames[t, v], total[1:], atol=1e-12)
     c = rng.standard_normal((f, 3))
     assert np.array_equal(projection.shift_frames(frames.copy(), c), frames + c[:, None, :])
+
+
+@pytest.mark.parametrize("method", ["pca", "qpca"])
+@pytest.mark.parametrize("mean", [False, True])
+def test_nested_decodes_are_each_truncations_decode_bit_for_bit(method, mean):
+    """ShapeSpace.nested_decodes gives, for every K, exactly what the space truncated to K decodes
+    (the rate-distortion table's files depend on the last bit), across the summation blocks."""
+    from qcore.projection import FRAME_BLOCK
+
+    rng = np.random.default_rng(5)
+    v = rng.standard_normal((45, 60, 3))
+    K = 2 * FRAME_BLOCK + 3
+    model = make_estimator(method, K, {"subtract_mean": mean}).fit(v)
+    space = ShapeSpace.from_model(method, model)
+    seen = 0
+    for k, frames in space.nested_decodes(model.weights_, model.centroids_):
+        expected = space.truncated(k).decode(model.weights_[:, :k], model.centroids_)
+        assert np.array_equal(frames, expected), k
+        frames += 1.0  # what is yielded belongs to the caller
+        seen += 1
+    assert seen == K
