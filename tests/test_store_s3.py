@@ -138,6 +138,10 @@ def check_ranges(c, url: str, size: int) -> None:
     assert r.status_code == 206 and r.content == b"glTF"
     r = c.get(url, headers={"Range": "bytes=0-3", "If-Range": '"another-version"'})
     assert r.status_code == 200 and r.content == whole.content
+    head = c.head(url)  # a GET's headers without its body
+    assert head.status_code == 200 and head.content == b""
+    for name in ("content-length", "content-type", "content-disposition", "etag", "accept-ranges"):
+        assert head.headers.get(name) == whole.headers.get(name), name
 
 
 # -------------------------------------------------------------------------------------------------

@@ -298,10 +298,15 @@ async def _with_figures(svc: Services, who: Principal, job: Job, names=None) -> 
 INLINE_MEDIA_TYPES = frozenset({"image/png"})
 
 
-@router.get("/{job_id}/artifacts/{name}", responses={**errors(401, 404, 409), 200: {"content": {
+_ARTIFACT_RESPONSES = {**errors(401, 404, 409), 200: {"content": {
     "application/json": {}, "application/octet-stream": {}, "model/gltf-binary": {}, "image/png": {}},
-    "description": "the artifact"}},
-    response_class=FileResponse, summary="Download an artifact")
+    "description": "the artifact"}}
+
+
+@router.get("/{job_id}/artifacts/{name}", responses=_ARTIFACT_RESPONSES, response_class=FileResponse,
+            summary="Download an artifact")
+@router.head("/{job_id}/artifacts/{name}", responses=_ARTIFACT_RESPONSES, response_class=FileResponse,
+             operation_id="artifact_headers", summary="An artifact's headers (its size, type and ETag), without the body")
 async def download_artifact(job_id: JobId, name: Annotated[str, FastAPIPath(pattern=r"^[A-Za-z0-9._-]{1,100}$")],
                             request: Request, who: Principal = Depends(principal), svc: Services = Depends(services)):
     """``result.json``, ``weights.npy``, ``basis.glb`` (when written): the files ``qshape decompose`` writes.
@@ -309,7 +314,8 @@ async def download_artifact(job_id: JobId, name: Annotated[str, FastAPIPath(patt
     The figures (``*.png``) are served as ``image/png`` with ``Content-Disposition: inline`` (a
     browser shows them); a figure is drawn when first asked for (:mod:`service.figures`).  Every
     other file is an attachment.  ``Range: bytes=...`` answers 206 with ``Content-Range`` (416
-    when no byte of it exists), whichever store keeps the file."""
+    when no byte of it exists), whichever store keeps the file.  ``HEAD`` answers the same headers
+    (``Content-Length``, ``Content-Type``, ``ETag``...) without the body."""
     job = await run_in_threadpool(_succeeded, svc, who, job_id)
     info = await run_in_threadpool(svc.store.artifact_info, job.artifacts_path, name)
     if info is None and name in figures.job_figures(job):
@@ -375,13 +381,15 @@ def _streamed(svc: Services, job: Job, info: ArtifactInfo, request: Request, med
         except IndexError:
             return PlainTextResponse("", status_code=416, headers={"Content-Range": f"bytes */{info.size}"})
     start, end = span if span is not None else (0, info.size - 1)
+    headers["Content-Length"] = str(max(end - start + 1, 0))
+    if span is not None:
+        headers["Content-Range"] = f"bytes {start}-{end}/{info.size}"
+    if request.method == "HEAD":  # the headers a GET would answer, without reading the object
+        return Response(status_code=206 if span is not None else 200, media_type=media_type, headers=headers)
     try:
         chunks = svc.store.artifact_stream(job.artifacts_path, info.name, start, end if span is not None else None)
     except FileNotFoundError:
         raise ApiError(404, f"job {job.id} has no artifact {info.name!r}") from None
-    headers["Content-Length"] = str(max(end - start + 1, 0))
-    if span is not None:
-        headers["Content-Range"] = f"bytes {start}-{end}/{info.size}"
     return StreamingResponse(chunks, status_code=206 if span is not None else 200, media_type=media_type, headers=headers)
 
 

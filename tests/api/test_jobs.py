@@ -453,3 +453,15 @@ def test_reuse_answers_with_a_succeeded_job_that_ran_exactly_this(client, datase
     assert fresh.status_code == 202 and fresh.json()["id"] != done["id"]
     for job in (changed, fresh):
         wait_for_job(client.get, job.json()["id"])
+
+
+def test_head_of_an_artifact_answers_a_downloads_headers(client, dataset):
+    """HEAD of an artifact: the size, type and ETag a GET answers, no body; 404 for an artifact the
+    job does not have."""
+    done = wait_for_job(client.get, client.post("/v1/jobs", json={"dataset_id": dataset["id"], "method": "pca",
+                                                                  "n_components": 2}).json()["id"])
+    url = f"/v1/jobs/{done['id']}/artifacts/basis.compact.glb"
+    whole, head = client.get(url), client.head(url)
+    assert head.status_code == 200 and head.content == b"" and int(head.headers["content-length"]) == len(whole.content)
+    assert head.headers["content-type"] == "model/gltf-binary" and head.headers["etag"] == whole.headers["etag"]
+    assert client.head(f"/v1/jobs/{done['id']}/artifacts/nothing.glb").status_code == 404
