@@ -304,7 +304,9 @@ def _fold_start(model):
     """Vectors to start each fold's eigensolver from: the fit's own eigenvectors of the Gram matrix
     of all frames, as frame vectors (``W = C* G = Λ^½ V*`` of 4.17: the model's weights, up to
     scale and phase); a fold's Gram matrix is a block of that matrix, so their rows of the fold's
-    training frames are near its top eigenvectors.  Only QPCA's Krylov solver uses them."""
+    training frames are near its top eigenvectors.  Only QPCA's Krylov solver uses them, and only
+    when the fit's Gram matrix is the folds' (reused: no mean frame subtracted, whose centring
+    would differ fold by fold and put the constant frame vector in each fold's null space)."""
     from .pca import QPCA
 
     if not isinstance(model, QPCA) or getattr(model, "weights_", None) is None:
@@ -333,7 +335,7 @@ def gram_error_curves(estimator, vertices, faces=None, folds=None, seed=0, model
         train, _ = _fold_sums(estimator, gram, f, n, np.arange(f), None, estimator.subtract_mean)
         return _result(np.sqrt(train / (f * scale)), None, None, f, seed, estimator.floats_per_vertex, n)
     trains, tests = [], []
-    start = _fold_start(model)
+    start = _fold_start(model) if reuse else None  # the model's eigenvectors are of this Gram matrix
     for tr, te in kfold_splits(f, folds, seed):
         a, b = _fold_sums(estimator, gram, f, n, tr, te, estimator.subtract_mean, None if start is None else start[tr])
         trains.append(np.sqrt(a / (len(tr) * scale)))

@@ -26,7 +26,7 @@ from scipy.linalg import blas
 from . import preprocessing as pre
 from . import projection
 from .qfactor import qcholesky, qsolve_triangular
-from .qlinalg import FULL_SOLVE_SIZE, qeigh, qeigvalsh
+from .qlinalg import FULL_SOLVE_SIZE, off_identity, qeigh, qeigvalsh
 from .pca_base import SOLVERS, _ShapePCA  # noqa: F401  (SOLVERS: re-exported)
 from .quaternion import QArray
 
@@ -329,7 +329,7 @@ class QPCA(_ShapePCA):
         Cholesky) when rounding left U* M U = C* G C visibly off I: f x K work, no data pass."""
         C = V / np.sqrt(lam)
         S = C.H @ G @ C
-        if max(float(np.abs(S.z1 - np.eye(S.shape[0])).max()), float(np.abs(S.z2).max())) > 1e-12:
+        if off_identity(S) > 1e-12:
             C = qsolve_triangular(qcholesky(S, check_hermitian=False), C.H, trans="C").H
         return C
 
@@ -349,7 +349,7 @@ class QPCA(_ShapePCA):
 
     @staticmethod
     def _off_identity(S: QArray) -> float:
-        return max(float(np.abs(S.z1 - np.eye(S.shape[0])).max()), float(np.abs(S.z2).max()))
+        return off_identity(S)
 
     @staticmethod
     def _cholesky_qr(U: QArray, weights: QArray, S: QArray):

@@ -21,7 +21,7 @@ import scipy.linalg
 
 from .quaternion import QArray, complex_adjoint, from_complex_adjoint_column
 
-__all__ = ["qeigh", "qeigvalsh", "is_hermitian"]
+__all__ = ["qeigh", "qeigvalsh", "is_hermitian", "off_identity"]
 
 
 def is_hermitian(H: QArray, rtol: float = 1e-10) -> bool:
@@ -62,7 +62,7 @@ def _pivoted_quaternion_basis(X: np.ndarray, m: int) -> np.ndarray:
     return chosen
 
 
-def _quaternion_eigenvectors(w: np.ndarray, X: np.ndarray, H_adj: np.ndarray):
+def _quaternion_eigenvectors(w: np.ndarray, X: np.ndarray, H_adj: np.ndarray, tol: float | None = None):
     """Turn descending adjoint eigenpairs ``(w, X)`` into quaternion eigenpairs.
 
     Eigenvalues equal to LAPACK's accuracy (within 64 N eps max|w|) form a cluster.  An isolated
@@ -70,9 +70,10 @@ def _quaternion_eigenvectors(w: np.ndarray, X: np.ndarray, H_adj: np.ndarray):
     vectors are arbitrary mixtures: a pivoted quaternion Gram-Schmidt picks an orthonormal
     quaternion basis of its space, with Rayleigh quotients as eigenvalues.  (Eigenvalues only
     nearly equal are separated by LAPACK, and the few pairs it leaves slightly non-orthogonal are
-    mended by :func:`_orthonormalized`.)  Returns ``(values, columns)``.
+    mended by :func:`_orthonormalized`.)  ``tol``: the cluster tolerance, when ``w`` is part of a
+    computed spectrum whose largest magnitude it may not hold.  Returns ``(values, columns)``.
     """
-    bounds = _cluster_bounds(w, _cluster_tolerance(w, X.shape[0]))
+    bounds = _cluster_bounds(w, _cluster_tolerance(w, X.shape[0]) if tol is None else tol)
     sizes = np.diff(bounds)
     if (sizes == 2).all():  # the generic case: every quaternion eigenvalue simple
         starts = bounds[:-1]
@@ -107,28 +108,36 @@ def _qcat(blocks) -> QArray:
     return QArray(np.concatenate([b.z1 for b in blocks], axis=1), np.concatenate([b.z2 for b in blocks], axis=1))
 
 
-#: Cholesky QR orthonormalizes a block only when no column's part orthogonal to the columns
-#: before it is below this fraction of its norm (squaring a larger condition number in Y* Y
-#: would lose directions); closer to dependent, the block goes column by column
-CHOLESKY_QR_MIN_FRACTION = 1e-4
+#: Cholesky QR's first pass must leave ``Y* Y`` within this of the identity: it does so when
+#: the block's condition number is below about 1e5 (the pass squares it), and the second pass
+#: then makes the block orthonormal to rounding; a block worse conditioned goes column by column
+CHOLESKY_QR_MAX_DRIFT = 1e-6
+
+
+def off_identity(S: QArray) -> float:
+    """The largest entry of ``S - I`` (S quaternion, square): how far a basis' Gram matrix is from orthonormal."""
+    return max(float(np.abs(S.z1 - np.eye(S.shape[0])).max()), float(np.abs(S.z2).max()))
 
 
 def _cholesky_qr2(Y: QArray) -> QArray | None:
     """``Y R^-1`` with ``Y* Y = R* R``, twice (CholeskyQR2: orthonormal to rounding when ``Y`` is
     well conditioned): a handful of products instead of a Gram–Schmidt step per column.  None
-    when ``Y`` is too close to dependent (:data:`CHOLESKY_QR_MIN_FRACTION`) or the Cholesky
+    when the first pass leaves the block further than :data:`CHOLESKY_QR_MAX_DRIFT` from
+    orthonormal (its condition number is too large for the second to mend) or the Cholesky
     factorization fails."""
     from .qfactor import qcholesky, qsolve_triangular
 
-    norms = np.sqrt(Y.norm2().sum(axis=0))
+    S = Y.H @ Y
     for attempt in range(2):
         try:
-            R = qcholesky(Y.H @ Y, check_hermitian=False)
+            R = qcholesky(S, check_hermitian=False)
         except np.linalg.LinAlgError:
             return None
-        if attempt == 0 and (np.real(np.diagonal(R.z1)) <= CHOLESKY_QR_MIN_FRACTION * norms).any():
-            return None
         Y = qsolve_triangular(R, Y.H, trans="C").H
+        if attempt == 0:
+            S = Y.H @ Y
+            if not off_identity(S) <= CHOLESKY_QR_MAX_DRIFT:  # NaN included
+                return None
     return Y
 
 
@@ -175,8 +184,9 @@ def _krylov_top(H: QArray, k: int, start: QArray | None = None):
     :data:`KRYLOV_TOL` θ_1.  A product ``H X`` costs 16 f² p real multiply–adds against the
     16/3 (2f)³ of tridiagonalizing the adjoint.  Returns None when it has not converged within
     a few cycles (at most :data:`KRYLOV_MAX_CYCLES`); the caller then runs LAPACK.  ``start``
-    (f x s, s <= p): columns near the wanted eigenvectors, the first ``s`` of the start block
-    (the rest random), so that fewer cycles converge.
+    (f x s): columns near the wanted eigenvectors, the first ``min(s, k)`` of the start block
+    (the rest random, so that a start missing an eigenvector still finds it), so that fewer
+    cycles converge.
     """
     f = H.shape[0]
     p = min(f, k + max(4, k // 2))
@@ -191,8 +201,8 @@ def _krylov_top(H: QArray, k: int, start: QArray | None = None):
     if scale == 0.0:
         return None
     X = random_block(p)
-    if start is not None:
-        s = min(start.shape[1], p)
+    if start is not None:  # at most k columns: the random rest still finds what the start misses
+        s = min(start.shape[1], k)
         X[:, :s] = start[:, :s]
     X = _orthonormal_block(X, None)
     if X.shape[1] < p:  # a start with dependent columns: random ones fill the block
@@ -238,7 +248,7 @@ def qeigh(H: QArray, k: int | None = None, *, check: bool = True, start: QArray 
     start : QArray, shape (f, s), optional
         Vectors near the top eigenvectors (e.g. of a matrix that ``H`` is a perturbation of):
         where the Krylov solver runs, it starts from them.  The result does not depend on them
-        beyond rounding.
+        beyond the solver's tolerance (:data:`KRYLOV_TOL`).
 
     Returns
     -------
@@ -270,7 +280,8 @@ def qeigh(H: QArray, k: int | None = None, *, check: bool = True, start: QArray 
         else:
             w, X = scipy.linalg.eigh(A, subset_by_index=[N - want, N - 1], check_finite=False)
         w, X = w[::-1], X[:, ::-1]
-        bounds = _cluster_bounds(w, _cluster_tolerance(w, N))
+        tol = _cluster_tolerance(w, N)
+        bounds = _cluster_bounds(w, tol)
         if want >= N:  # the whole spectrum: only the clusters that reach into the top 2k are wanted
             cut = int(bounds[np.searchsorted(bounds, 2 * k)])
             w, X = w[:cut], X[:, :cut]
@@ -279,7 +290,7 @@ def qeigh(H: QArray, k: int | None = None, *, check: bool = True, start: QArray 
         if bounds[-2] >= 2 * k:
             break
         want = min(N, 2 * want)
-    values, cols = _quaternion_eigenvectors(w, X, A)
+    values, cols = _quaternion_eigenvectors(w, X, A, tol)
     U = from_complex_adjoint_column(cols[:, :k])
     return values[:k], _orthonormalized(U)
 
@@ -292,7 +303,7 @@ def _orthonormalized(U: QArray, tol: float = 1e-14) -> QArray:
     their residuals by about eps ||H||: the basis becomes orthonormal and stays accurate.
     """
     G = U.H @ U
-    if max(float(np.abs(G.z1 - np.eye(G.shape[0])).max()), float(np.abs(G.z2).max())) <= tol:
+    if off_identity(G) <= tol:
         return U
     from .qfactor import qcholesky, qsolve_triangular
 

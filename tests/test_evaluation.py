@@ -103,7 +103,8 @@ def test_a_covariance_fit_keeps_no_gram_matrix_and_says_so(frames):
 @pytest.mark.parametrize("mean", [False, True])
 def test_folds_solved_by_krylov_from_the_fits_eigenvectors_equal_the_refit_curves(frames, monkeypatch, mean):
     """Where QPCA's eigensolver is the Krylov one, each fold starts from the fit's eigenvectors on
-    its training frames; the curves stay those of the refit path (which starts from random)."""
+    its training frames when the fit's Gram matrix is the folds' (no mean frame subtracted); the
+    curves stay those of the refit path (which starts from random)."""
     from qcore import qlinalg
 
     v, faces = frames
@@ -115,7 +116,21 @@ def test_folds_solved_by_krylov_from_the_fits_eigenvectors_equal_the_refit_curve
     monkeypatch.setattr(qlinalg, "_krylov_top", lambda H, k, start=None: starts.append(start) or real(H, k, start))
     model = QPCA(**est.get_params()).fit(v, faces)
     fast = gram_error_curves(est, v, faces, folds=4, seed=2, model=model)
-    assert len(starts) == 5 and starts[0] is None and all(s is not None and s.shape == (16 + (i > 1), 2)
-                                                          for i, s in enumerate(starts[1:]))
+    assert len(starts) == 5 and starts[0] is None  # the fit's own solve
+    if mean:  # a Gram matrix of frames centred by each fold's own mean: made anew, no start
+        assert all(s is None for s in starts[1:])
+    else:
+        assert all(s is not None and s.shape == (16 + (i > 1), 2) for i, s in enumerate(starts[1:]))
     np.testing.assert_allclose(fast["train_erms"], reference["train_erms"], rtol=1e-9)
     np.testing.assert_allclose(fast["test_erms"], reference["test_erms"], rtol=1e-9)
+
+
+def test_a_model_of_other_frames_is_no_start_for_the_folds(frames):
+    """A model fitted on other frames (its Gram matrix not reused) gives the folds nothing: the
+    curves are those without a model."""
+    v, faces = frames
+    est = QPCA(n_components=3, subtract_mean=True)
+    other = QPCA(n_components=3, subtract_mean=True).fit(v[:8])
+    with_model = gram_error_curves(est, v, None, folds=3, model=other)
+    without = gram_error_curves(est, v, None, folds=3)
+    np.testing.assert_allclose(with_model["test_erms"], without["test_erms"], rtol=1e-12)

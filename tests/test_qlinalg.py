@@ -199,3 +199,51 @@ def test_orthonormal_block_by_cholesky_qr_or_column_by_column(rng, monkeypatch):
     B = qlinalg._orthonormal_block(dependent, None)
     assert B.shape == (60, 5) and orthonormality_error(B) < 1e-13
     assert (projector(B) @ dependent).allclose(dependent, atol=1e-12)
+
+
+def test_krylov_start_spanning_the_wrong_eigenvectors_still_finds_the_top(rng, monkeypatch):
+    """A start that spans an invariant subspace without the top eigenvectors (as many columns as
+    the block) leaves random columns in the block, so the top k are still found."""
+    from qcore import qlinalg
+
+    monkeypatch.setattr(qlinalg, "KRYLOV_MIN_SIZE", 128)
+    f, k = 192, 4
+    U = qlinalg._orthonormal_block(random_q(rng, (f, f)), None)
+    lam = 0.8 ** np.arange(f)
+    H = (U * lam) @ U.H
+    H = (H + H.H) * 0.5
+    p = k + max(4, k // 2)
+    for cols in (slice(20, 20 + p), slice(k, k + p)):
+        w, V = qeigh(H, k, check=False, start=U[:, cols])
+        np.testing.assert_allclose(w, lam[:k], rtol=1e-10)
+
+
+def test_cholesky_qr_refuses_an_ill_conditioned_block(rng):
+    """A Kahan-type block: every column keeps 1e-4 of its norm against the columns before it, yet
+    its condition number is about 1e14, more than Cholesky QR twice can orthonormalize; it goes
+    column by column and comes out orthonormal."""
+    from qcore import qlinalg
+
+    n, p = 300, 40
+    s = 1.01e-4 ** (1 / (p - 1))
+    K = np.diag(s ** np.arange(p)) @ (np.triu(-np.sqrt(1 - s * s) * np.ones((p, p)), 1) + np.eye(p))
+    assert np.linalg.cond(K) > 1e12
+    Y = qlinalg._orthonormal_block(random_q(rng, (n, p)), None) @ QArray(K.astype(complex), np.zeros((p, p), complex))
+    assert qlinalg._cholesky_qr2(Y) is None
+    B = qlinalg._orthonormal_block(Y, None)
+    assert B.shape == (n, p) and orthonormality_error(B) < 1e-13
+
+
+def test_small_indefinite_matrices_keep_their_pairs(rng):
+    """Whole-spectrum solves keep the cluster tolerance of the whole spectrum: negative eigenvalues
+    far larger in magnitude than the wanted ones do not split the wanted pairs."""
+    from qcore import qlinalg
+
+    f, k = 10, 8
+    U = qlinalg._orthonormal_block(random_q(rng, (f, f)), None)
+    lam = np.array([8, 7, 6, 5, 4, 3, 2, 1, -1e9, -2e9], float) * 1e-9
+    H = (U * lam) @ U.H
+    H = (H + H.H) * 0.5
+    w, V = qeigh(H, k, check=False)
+    np.testing.assert_allclose(w, lam[:k], rtol=1e-6)
+    assert orthonormality_error(V) < 1e-12 and residual(H, w, V) < 1e-14
