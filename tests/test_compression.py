@@ -332,6 +332,13 @@ def test_target_error_and_max_bytes_choose_k(tmp_path, tube, method):
     r = decompose(seq, DecompositionSpec(method, target_error=target), tmp_path / "t")
     assert r["n_components"] == 5 and r["selection"]["components"] == 5 and "smallest K" in r["selection"]["rule"]
     assert len(r["error_curves"]["train_erms"]) == 5 and np.load(tmp_path / "t" / "weights.npy").shape[1] == 5
+    # the curves chose K before any file: the table is the shipped model's K = 1..5, each entry as the
+    # table of a fit of all components gives it (the same first components, to their last bits or so)
+    assert [e["components"] for e in r["rate_distortion"]] == [1, 2, 3, 4, 5] and r["selection"]["k_max"] > 5
+    for mine, full in zip(r["rate_distortion"], table):
+        assert mine["train_erms"] == pytest.approx(full["train_erms"], rel=1e-6)
+        assert abs(mine["bytes"]["compact_glb"] - full["bytes"]["compact_glb"]) <= 8
+    assert (tmp_path / "t" / "basis.compact.glb").stat().st_size == r["rate_distortion"][-1]["bytes"]["compact_glb"]
     budget = table[6]["bytes"]["compact_glb"]
     r = decompose(seq, DecompositionSpec(method, max_bytes=budget), tmp_path / "b")
     K = r["n_components"]  # 7, unless the K_max fit's seventh file is a few bytes larger than the K = 12 fit's

@@ -170,15 +170,28 @@ def _decompose(sequence: MeshSequence, spec: DecompositionSpec, out_dir, progres
     test = curves["test_erms"]
     if test is not None and len(test) < model.n_components_:  # a fold kept fewer components: its last value on
         test = test + [test[-1]] * (model.n_components_ - len(test))
-    table, files = rate_distortion(space, v, model.weights_, centroids, full_train, test, extras=extras,
-                                   motions=space.motions)
-    timings["rate_distortion_seconds"] = time.perf_counter() - t0
     selection = None
     weights = model.weights_
-    if spec.chooses_k:
-        k, rule = choose_k(table, spec.target_error, spec.max_bytes)
-        selection = {"rule": rule, "target_error": spec.target_error, "max_bytes": spec.max_bytes,
-                     "k_max": int(model.n_components_), "components": int(k)}
+
+    def select(k, rule):
+        return {"rule": rule, "target_error": spec.target_error, "max_bytes": spec.max_bytes,
+                "k_max": int(model.n_components_), "components": int(k)}
+
+    if spec.target_error is not None:
+        # the error curves alone choose K: the table is then the shipped model's, K = 1..k
+        k, rule = choose_k([{"components": K, "train_erms": float(full_train[K - 1]),
+                             "test_erms": None if test is None else float(test[K - 1])}
+                            for K in range(1, space.n_components + 1)], target_error=spec.target_error)
+        selection = select(k, rule)
+        if k < space.n_components:
+            space, weights, curves = space.truncated(k), weights[:, :k], _truncate_curves(curves, k)
+            full_train, test = full_train[:k], None if test is None else test[:k]
+    table, files = rate_distortion(space, v, weights, centroids, full_train, test, extras=extras,
+                                   motions=space.motions)
+    timings["rate_distortion_seconds"] = time.perf_counter() - t0
+    if spec.max_bytes is not None:  # the bytes of every K's file choose K
+        k, rule = choose_k(table, max_bytes=spec.max_bytes)
+        selection = select(k, rule)
         if k < space.n_components:
             space, weights = space.truncated(k), weights[:, :k]
             curves = _truncate_curves(curves, k)
