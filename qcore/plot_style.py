@@ -117,7 +117,7 @@ def _curves(result: dict) -> dict:
 
 # ---------------------------------------------------------------------------------- axis ticks
 def _number(x: float) -> str:
-    """0.02, 0.5, 3, 40, 500, 20k, 1.5M, 1e-05: short and exact enough for a tick."""
+    """0.02, 0.5, 3, 40, 500, 20k, 1.5M, 2e-4, 1.5e-5: short and exact enough for a tick."""
     x = float(x)
     if x == 0:
         return "0"
@@ -126,8 +126,8 @@ def _number(x: float) -> str:
     for suffix, size in (("G", 1e9), ("M", 1e6), ("k", 1e3)):
         if 1 <= abs(x) / size < 1e3:
             return f"{x / size:.3g}{suffix}"
-    mantissa, exponent = f"{x:.2g}".split("e") if "e" in f"{x:.2g}" else (f"{x:.2g}", "0")
-    return f"{mantissa}e{int(exponent)}"
+    mantissa, exponent = f"{x:.1e}".split("e")
+    return f"{mantissa.rstrip('0').rstrip('.')}e{int(exponent)}"
 
 
 def _bytes(x: float, pos=None) -> str:

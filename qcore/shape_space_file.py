@@ -55,7 +55,10 @@ def save(space, path) -> None:
 def load(cls, path):
     """Read a ``cls`` (:class:`~qcore.shape_space.ShapeSpace`) written by :func:`save`; ValueError says what is wrong with a bad file."""
     try:
-        with np.load(path, allow_pickle=False) as data:
+        data = np.load(path, allow_pickle=False)
+        if not isinstance(data, np.lib.npyio.NpzFile):  # a single .npy array
+            raise ValueError("one array, not the arrays of a model.npz")
+        with data:
             arrays = {k: data[k] for k in data.files}
     except FileNotFoundError:
         raise

@@ -260,7 +260,8 @@ def build_parser() -> argparse.ArgumentParser:
     dco.add_argument("--model", metavar="MODEL", help="decode locally with this shape space: a job's model.npz, or its "
                                                       "basis.quaternion.glb (QSHAPE_quaternion_basis)")
     dco.add_argument("--centroids", metavar="C.npy", help="pca/qpca: per-frame centroids (frames, 3) (default: WEIGHTS' "
-                                                          "NAME.centroids.npy if present; without: frames centred at the origin)")
+                                                          "NAME.centroids.npy, or a job's centroids.npy beside its weights.npy, "
+                                                          "if present; without: frames centred at the origin)")
     dco.add_argument("--out", required=True, metavar="FRAMES", help="output: .npz or .glb")
     dco.add_argument("--fps", type=_positive_float, default=24.0, help=".glb: frames per second of the animation (default 24)")
 

@@ -334,9 +334,11 @@ def _read_weights(path: str, centroids_path: str | None) -> tuple[np.ndarray, np
             weights = np.load(p, allow_pickle=False)
             if not isinstance(weights, np.ndarray):
                 raise ValueError(f"{p}: expected a .npy array")
-            beside = _centroids_beside(p)
-            if centroids_path is None and beside.is_file():
-                centroids_path = str(beside)
+            # NAME.centroids.npy as `qshape encode` writes it, or a job's own centroids.npy beside its weights.npy
+            beside = [_centroids_beside(p)] + ([p.with_name("centroids.npy")] if p.name == "weights.npy" else [])
+            found = [c for c in beside if c.is_file()]
+            if centroids_path is None and found:
+                centroids_path = str(found[0])
         if centroids_path is not None:
             if not Path(centroids_path).is_file():
                 raise ValueError(f"{centroids_path}: no such file")

@@ -88,7 +88,10 @@ def _raw_errors(exc: RequestValidationError) -> list[dict]:
                 message += f"; '{loc[1]}' is a top-level field of the request"
         elif kind == "extra_forbidden":
             message = f"unknown field {name!r}"
-        elif kind in ("json_invalid", "model_attributes_type", "dict_type") and not loc:
+        elif kind == "json_invalid":  # its location is the character where parsing stopped, not a field
+            at = f" (parsing stopped at character {loc[0]})" if loc and isinstance(loc[0], int) else ""
+            name, message = "body", f"the body is not valid JSON{at}"
+        elif kind in ("model_attributes_type", "dict_type") and not loc:
             name, message = "body", "the body must be a JSON object"
         out.append(field(name, message, kind))
     return out

@@ -137,7 +137,7 @@ class JobCreateBase(Strict):
     dataset_id: str = Field(..., pattern=ID_PATTERN["ds"], description="id of an uploaded dataset")
     n_components: Optional[int] = Field(None, ge=1, le=1_000_000,
                                         description="number of components K; n_components, energy, target_error and "
-                                                    "max_bytes exclude each other (give at most one; none: the method's default)")
+                                                    "max_bytes exclude each other (give exactly one)")
     energy: Optional[Finite] = Field(None, gt=0, le=1, description="keep the fewest components explaining this variance "
                                                                      "fraction (4.6); excludes n_components, target_error, max_bytes")
     target_error: Optional[Finite] = Field(

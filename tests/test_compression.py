@@ -209,9 +209,28 @@ def test_cli_decodes_the_quaternion_file(tmp_path, tube, capsys):
     assert cli(["decode", "--model", str(out / "basis.quaternion.glb"), str(out / "weights.npy"),
                 "--centroids", str(out / "centroids.npy"), "--out", str(tmp_path / "g.npz")]) == 0
     with np.load(tmp_path / "g.npz") as z:
-        assert e_rms(v, z["vertices"]) <= 1.1 * result["rate_distortion"][-1]["train_erms"]
+        placed = z["vertices"]
+        assert e_rms(v, placed) <= 1.1 * result["rate_distortion"][-1]["train_erms"]
+    # a job's weights.npy finds its centroids.npy beside it, as downloaded; model.npz decodes alike
+    for model in ("basis.quaternion.glb", "model.npz"):
+        assert cli(["decode", "--model", str(out / model), str(out / "weights.npy"), "--out", str(tmp_path / "h.npz")]) == 0
+        assert "using the centroids in" in capsys.readouterr().err
+        with np.load(tmp_path / "h.npz") as z:
+            if model == "model.npz":  # the exact model: its own training error
+                assert e_rms(v, z["vertices"]) == pytest.approx(result["rate_distortion"][-1]["train_erms"], rel=1e-4)
+            else:
+                np.testing.assert_array_equal(z["vertices"], placed)
     assert cli(["decode", "--model", str(out / "basis.quaternion.glb"), "--out", str(tmp_path / "x.glb")]) == 2
     assert "writes frames as .npz" in capsys.readouterr().err
+    # weights that are not finite, and a single .npy given as the model: exit 2, nothing written
+    w = np.load(out / "weights.npy")
+    w[0, 0, 0] = np.nan
+    np.save(tmp_path / "nan.npy", w)
+    for model in ("basis.quaternion.glb", "model.npz"):
+        assert cli(["decode", "--model", str(out / model), str(tmp_path / "nan.npy"), "--out", str(tmp_path / "n.npz")]) == 2
+        assert "non-finite" in capsys.readouterr().err and not (tmp_path / "n.npz").exists()
+    assert cli(["decode", "--model", str(out / "weights.npy"), str(out / "weights.npy"), "--out", str(tmp_path / "n.npz")]) == 2
+    assert "not a shape space" in capsys.readouterr().err and not (tmp_path / "n.npz").exists()
 
 
 # ------------------------------------------------------------------------------ rate-distortion and K by target

@@ -218,3 +218,15 @@ def test_plots_say_what_is_missing(results, tmp_path):
     with pytest.raises(ValueError, match="error_curves is missing"):
         plot_error_curves({"method": "pca"}, tmp_path / "e.png")
     assert not list(tmp_path.iterdir())
+
+
+def test_tick_numbers_are_short_and_say_their_value():
+    """Tick labels: plain below 1000 and down to 0.001, k/M/G above, else mantissa and exponent
+    (a tick of 2e-4 once read "0.0002e0")."""
+    from qcore.plot_style import _number
+
+    cases = {0: "0", 0.02: "0.02", 3: "3", 500: "500", 2e4: "20k", 1.5e6: "1.5M", 1e-4: "1e-4", 2.5e-4: "2.5e-4",
+             1.5e-5: "1.5e-5", -3e-7: "-3e-7", 2e12: "2e12"}
+    for x, label in cases.items():
+        assert _number(x) == label, (x, _number(x))
+        assert float(label.replace("k", "e3").replace("M", "e6")) == pytest.approx(x, rel=0.05)

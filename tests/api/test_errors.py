@@ -50,3 +50,11 @@ def test_every_error_names_a_field_and_a_type(client, tmp_path):
         r = c.get("/v1/jobs")
         assert r.status_code == 401 and r.json()["errors"][0]["field"] == "authorization"
         assert r.json()["errors"][0]["type"] == "unauthorized"
+
+
+def test_a_body_that_is_not_json_is_named_as_the_body(client):
+    """Invalid JSON: 422 naming the field ``body`` and where parsing stopped (not that offset as a field)."""
+    r = client.post("/v1/jobs", content=b'{"dataset_id": "ds_x", "method": ', headers={"content-type": "application/json"})
+    assert r.status_code == 422
+    (e,) = r.json()["errors"]
+    assert e["field"] == "body" and e["type"] == "json_invalid" and "not valid JSON" in e["message"], e
