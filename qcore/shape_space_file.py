@@ -55,9 +55,12 @@ def save(space, path) -> None:
 def load(cls, path):
     """Read a ``cls`` (:class:`~qcore.shape_space.ShapeSpace`) written by :func:`save`; ValueError says what is wrong with a bad file."""
     try:
+        with open(path, "rb") as fh:
+            magic = fh.read(6)
+        if not magic.startswith(b"PK"):  # numpy would take any other file for a pickle
+            raise ValueError("one .npy array, not the arrays of a model.npz" if magic == b"\x93NUMPY"
+                             else "not a zip archive of arrays")
         data = np.load(path, allow_pickle=False)
-        if not isinstance(data, np.lib.npyio.NpzFile):  # a single .npy array
-            raise ValueError("one array, not the arrays of a model.npz")
         with data:
             arrays = {k: data[k] for k in data.files}
     except FileNotFoundError:
