@@ -55,8 +55,13 @@ def save(space, path) -> None:
 def load(cls, path):
     """Read a ``cls`` (:class:`~qcore.shape_space.ShapeSpace`) written by :func:`save`; ValueError says what is wrong with a bad file."""
     try:
-        with open(path, "rb") as fh:
-            magic = fh.read(6)
+        if hasattr(path, "read"):  # a file object (bytes held in memory)
+            start = path.tell()
+            magic = path.read(6)
+            path.seek(start)
+        else:
+            with open(path, "rb") as fh:
+                magic = fh.read(6)
         if not magic.startswith(b"PK"):  # numpy would take any other file for a pickle
             raise ValueError("one .npy array, not the arrays of a model.npz" if magic == b"\x93NUMPY"
                              else "not a zip archive of arrays")
