@@ -108,8 +108,8 @@ def nested_frames(weights: np.ndarray, components, quaternion: bool):
 
 def shift_frames(frames: np.ndarray, t: np.ndarray) -> np.ndarray:
     """``frames += t[:, None, :]`` in place: a vector ``t_i`` (frames, 3) added to every vertex of
-    frame i (frames, n, 3).  One coordinate at a time: numpy runs the broadcast over the last
-    axis with an inner loop of length 3, several times slower than three strided passes."""
+    frame i (frames, n, 3), one coordinate at a time: three strided passes over long rows
+    rather than numpy's broadcast, whose inner loop runs over the last axis of length 3."""
     t = np.asarray(t, dtype=frames.dtype)
     for axis in range(frames.shape[-1]):
         frames[..., axis] += t[:, axis, None]

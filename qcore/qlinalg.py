@@ -96,8 +96,8 @@ def _quaternion_eigenvectors(w: np.ndarray, X: np.ndarray, H_adj: np.ndarray, to
 #: quaternion matrices at least this large, asked for at most 1/8 of their eigenpairs, get their top
 #: eigenpairs from the block Krylov solver (:func:`_krylov_top`) instead of LAPACK on the adjoint
 KRYLOV_MIN_SIZE = 512
-#: up to this many rows LAPACK's divide and conquer on the whole spectrum is faster than its
-#: subset solver for the top eigenpairs (benchmarks/README.md, "Small eigenproblems")
+#: up to this many rows the whole spectrum is solved by LAPACK's divide and conquer, above it the
+#: top eigenpairs by its subset solver: where the two cross (benchmarks/README.md, "Small eigenproblems")
 FULL_SOLVE_SIZE = 160
 #: Ritz pairs are accepted when every residual ``|H v - v θ|`` is at most this times ``θ_1``
 KRYLOV_TOL = 1e-11
