@@ -210,14 +210,14 @@ class _FoldGram:
 
     def block(self, rows, cols) -> np.ndarray:
         """The centred block (d a x d b) of frames ``rows`` against frames ``cols``."""
-        d = self.d
+        d, a, b = self.d, len(rows), len(cols)
         ri, ci = _coordinate_rows(d, self.f, rows), _coordinate_rows(d, self.f, cols)
         out = self.gram[np.ix_(ri, ci)]
-        if self.means is not None:
-            re, ce = np.repeat(np.arange(d), len(rows)), np.repeat(np.arange(d), len(cols))
-            out -= self.means[ri][:, ce]  # mean_t G[(c, a), (e, t)]
-            out -= self.means[ci][:, re].T  # mean_t G[(c, t), (e, b)] = mean_t G[(e, b), (c, t)]
-            out += self.both[re][:, ce]
+        if self.means is not None:  # in place on the (c, a, e, b) view, the mean terms broadcast
+            view = out.reshape(d, a, d, b)
+            view -= self.means[ri].reshape(d, a, d)[..., None]  # mean_t G[(c, a), (e, t)]
+            view -= self.means[ci].reshape(d, b, d).transpose(2, 0, 1)[:, None]  # = mean_t G[(e, b), (c, t)]
+            view += self.both[:, None, :, None]
         return out
 
     def trace(self, frames) -> float:

@@ -54,7 +54,7 @@ from .gltf_write import (GlbInfo, NestedWork, _extras, _prefix, _version, base_a
 from .gltf_mesh import merge_extras
 from .rigid import node_motion, unmove
 from .projection import shift_frames
-from .shape_space import ShapeSpace, _float_array
+from .shape_space import ShapeSpace, float_array
 
 __all__ = ["EXTENSION", "encode_quaternion_glb", "write_quaternion_glb", "read_quaternion_basis",
            "decode_quaternion_frames", "QuaternionBasisFile", "im_products"]
@@ -296,14 +296,14 @@ def decode_quaternion_frames(path_or_file, weights=None, centroids=None) -> np.n
         if w.ndim != 3 or w.shape[1:] != (K, 4):
             raise ValueError(f"weight shape: the file has {K} quaternion components, so weights must have shape "
                              f"(frames, {K}, 4), got {w.shape}")
-        w = _float_array(w, "weights", (None, K, 4))  # real and finite, as a shape space's weights
+        w = float_array(w, "weights", (None, K, 4))  # real and finite, as a shape space's weights
         base_weights = ((qf.extras.get("qshape") or {}).get("base") or {}).get("weights")
         if base_weights is not None:
             w = w - np.asarray(base_weights, dtype=float).reshape(1, K, 4)
         c = None if centroids is None else np.asarray(centroids)
         if c is not None and c.shape != (len(w), 3):
             raise ValueError(f"centroids must have shape ({len(w)}, 3), one per frame of the weights, got {c.shape}")
-        c = None if c is None else _float_array(c, "centroids", (len(w), 3))
+        c = None if c is None else float_array(c, "centroids", (len(w), 3))
         if c is None:
             c = np.zeros((len(w), 3))
         if qf.rotations is not None:  # the root's static rotation is frame 0's: not these frames'

@@ -42,7 +42,7 @@ from .rigid import check_align, check_motions, kabsch, move, unmove
 from .shape_space_file import FORMAT, FORMAT_VERSION
 from .sparse_algebra import QuaternionAlgebra, RealAlgebra
 
-__all__ = ["ShapeSpace", "Encoding", "FORMAT", "FORMAT_VERSION"]
+__all__ = ["ShapeSpace", "Encoding", "FORMAT", "FORMAT_VERSION", "float_array"]
 
 _FLOAT32_BYTES = 4
 
@@ -78,8 +78,10 @@ def _jsonable(value):
     return value
 
 
-def _float_array(value, name: str, shape: tuple) -> np.ndarray:
-    """A finite float64 array of exactly ``shape`` (None entries match any length)."""
+def float_array(value, name: str, shape: tuple) -> np.ndarray:
+    """A finite float64 array of exactly ``shape`` (None entries match any length): the one check of
+    the numbers a shape space is made of and decodes, here and in
+    :func:`qcore.gltf_quaternion.decode_quaternion_frames`."""
     a = np.asarray(value)
     if not (np.issubdtype(a.dtype, np.floating) or np.issubdtype(a.dtype, np.integer)) or a.dtype == bool:
         raise ValueError(f"{name} must be real numbers, got dtype {a.dtype}")
@@ -139,7 +141,7 @@ class ShapeSpace:
         self.quaternion = method in QUATERNION_METHODS
         self.sparse = method in SPARSE_METHODS
         d = 4 if self.quaternion else 3
-        comps = _float_array(components, "components", (None, None, d))
+        comps = float_array(components, "components", (None, None, d))
         if comps.shape[0] < 1 or comps.shape[1] < 1:
             raise ValueError(f"components must hold at least one component of at least one vertex, got {comps.shape}")
         self.components = comps
@@ -155,12 +157,12 @@ class ShapeSpace:
         if self.align == "rigid":
             if reference is None:
                 raise ValueError("align='rigid' needs the reference pose (n, 3) that frames are aligned to")
-            self.reference = _float_array(reference, "reference", (n, 3))
+            self.reference = float_array(reference, "reference", (n, 3))
             if (rotations is None) != (translations is None):
                 raise ValueError("rotations and translations go together (the training frames' motions)")
             if rotations is not None:
-                R = _float_array(rotations, "rotations", (None, 3, 3))
-                self.rotations, self.translations = check_motions((R, _float_array(translations, "translations", (len(R), 3))), len(R))
+                R = float_array(rotations, "rotations", (None, 3, 3))
+                self.rotations, self.translations = check_motions((R, float_array(translations, "translations", (len(R), 3))), len(R))
         elif reference is not None or rotations is not None or translations is not None:
             raise ValueError("reference, rotations and translations belong to align='rigid'")
 
@@ -174,11 +176,11 @@ class ShapeSpace:
                     raise ValueError(f"{name} belongs to pca/qpca, not to the sparse method {method}")
             if rest_shape is None:
                 raise ValueError(f"{method} needs its rest shape (n, 3)")
-            self.rest_shape = _float_array(rest_shape, "rest_shape", (n, 3))
-            self.scale = None if scale is None else float(_float_array(scale, "scale", ()))
-            self.offset = None if offset is None else _float_array(offset, "offset", (3,))
-            self.std = None if std is None else float(_float_array(std, "std", ()))
-            self.e_sparsity = None if e_sparsity is None else float(_float_array(e_sparsity, "e_sparsity", ()))
+            self.rest_shape = float_array(rest_shape, "rest_shape", (n, 3))
+            self.scale = None if scale is None else float(float_array(scale, "scale", ()))
+            self.offset = None if offset is None else float_array(offset, "offset", (3,))
+            self.std = None if std is None else float(float_array(std, "std", ()))
+            self.e_sparsity = None if e_sparsity is None else float(float_array(e_sparsity, "e_sparsity", ()))
         else:
             for name, value in (("rest_shape", rest_shape), ("scale", scale), ("offset", offset), ("std", std),
                                 ("e_sparsity", e_sparsity)):
@@ -189,17 +191,17 @@ class ShapeSpace:
                 raise ValueError(f"center must be one of {pre.CENTERS}, got {center!r}")
             self.center = str(center)
             if masses is not None:
-                self.masses = _float_array(masses, "masses", (n,))
+                self.masses = float_array(masses, "masses", (n,))
                 if (self.masses <= 0).any():
                     raise ValueError("masses must be positive")
             if self.center == "mass" and self.masses is None:
                 raise ValueError("center='mass' needs the vertex masses")
             if mean is not None:
-                self.mean = _float_array(mean, "mean", (n, 3))
+                self.mean = float_array(mean, "mean", (n, 3))
             if eigenvalues is not None:
-                self.eigenvalues = _float_array(eigenvalues, "eigenvalues", (K,))
+                self.eigenvalues = float_array(eigenvalues, "eigenvalues", (K,))
             if explained_variance_ratio is not None:
-                self.explained_variance_ratio = _float_array(explained_variance_ratio, "explained_variance_ratio", (K,))
+                self.explained_variance_ratio = float_array(explained_variance_ratio, "explained_variance_ratio", (K,))
         self._cache = {}
 
     # ------------------------------------------------------------------ construction
@@ -316,7 +318,7 @@ class ShapeSpace:
         c = np.asarray(centroids)
         if c.shape != (n_frames, 3):
             raise ValueError(f"centroids must have shape ({n_frames}, 3), one per frame of the weights, got {c.shape}")
-        return _float_array(c, "centroids", (n_frames, 3))
+        return float_array(c, "centroids", (n_frames, 3))
 
     def check_motions(self, motions, n_frames: int):
         """Validate per-frame motions (rotations (frames, 3, 3), translations (frames, 3)) or None."""
